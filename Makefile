@@ -1,0 +1,33 @@
+# RT-Cache: `make demo` runs the main job end to end on embedded defaults; `make test` runs the tests.
+# Both create .venv at the repo root from the pinned requirements when it is missing or stale.
+SHELL := /bin/bash
+.SHELLFLAGS := -o pipefail -c
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+DEMO_DIR ?= demo-data
+
+.PHONY: venv demo test bench clean
+
+venv: $(STAMP)
+
+$(STAMP): requirements.txt requirements-lock.txt pyproject.toml
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "make: $(PYTHON) not found (RT-Cache needs Python 3.11)"; exit 1; }
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q -r requirements.txt -c requirements-lock.txt 2>&1 | sed '/^WARNING: Location/d'
+	$(PY) -m pip install -q --no-deps --no-build-isolation -e . 2>&1 | sed '/^WARNING: Location/d'
+	$(PY) -m pip check 2>&1 | sed '/^WARNING: Location/d'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(PY) -m flows.demo --out $(DEMO_DIR)
+
+test: $(STAMP)
+	$(PY) -m pytest $(PYTEST_ARGS)
+
+bench: $(STAMP)
+	$(PY) bench/ingest.py
+
+clean:
+	rm -rf $(VENV) $(DEMO_DIR) .rtcache

@@ -1,0 +1,63 @@
+"""Composing a new version from its parent: the datasets an operation touched replace their old
+partitions; every other dataset is carried over unchanged."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from typing import Any, Iterable, Optional
+
+from catalog.versions import Version, VersionDraft
+from warehouse.lake import FileEntry
+
+
+def dataset_record(
+    *, hz: float, kind: str, status: str, reason: Optional[str], source: str, input_hash: str,
+    spec_hash: str, episodes_in: int, files: Iterable[FileEntry], episodes_filtered: int = 0,
+) -> dict[str, Any]:
+    """A dataset's line in the manifest; counts come from the files actually written."""
+    rows: dict[str, int] = {}
+    for e in files:
+        rows[e.table] = rows.get(e.table, 0) + e.rows
+    return {
+        "hz": hz,
+        "kind": kind,
+        "status": status,
+        "reason": reason,
+        "source": source,
+        "input_hash": input_hash,
+        "spec_hash": spec_hash,
+        "episodes_in": episodes_in,
+        "episodes_ingested": rows.get("episodes", 0),
+        "episodes_quarantined": rows.get("quarantine", 0),
+        "episodes_filtered": episodes_filtered,
+        "steps": rows.get("steps", 0),
+        "frames": rows.get("frames", 0),
+    }
+
+
+def replace_datasets(
+    parent: Optional[Version],
+    operation: str,
+    datasets: dict[str, dict[str, Any]],
+    files: list[FileEntry],
+    inputs: list[dict[str, Any]],
+) -> VersionDraft:
+    """The parent with `datasets` replaced (their files, records and inputs)."""
+    touched = set(datasets)
+    tables: dict[str, list[FileEntry]] = {}
+    if parent is not None:
+        for table, entries in parent.tables.items():
+            tables[table] = [e for e in entries if e.dataset not in touched]
+    for e in files:
+        tables.setdefault(e.table, []).append(e)
+    merged = {k: v for k, v in (parent.datasets.items() if parent else []) if k not in touched}
+    merged.update(datasets)
+    kept_inputs = [i for i in (parent.inputs if parent else []) if i.get("dataset") not in touched]
+    return VersionDraft(operation, merged, tables, kept_inputs + inputs, config_hash(merged))
+
+
+def config_hash(datasets: dict[str, dict[str, Any]]) -> str:
+    """Hash of the specs (adapter config) of every dataset in a version."""
+    blob = json.dumps(sorted((name, d.get("spec_hash", "")) for name, d in datasets.items()))
+    return hashlib.sha256(blob.encode()).hexdigest()

@@ -1,0 +1,92 @@
+"""DuckDB over one lake version: a view per table (read_parquet over the version's file list), plus
+`datasets` (from the manifest) and `versions` (the lineage)."""
+
+from __future__ import annotations
+
+import base64
+import math
+from pathlib import Path
+from typing import Any, Optional
+
+import duckdb
+import pyarrow as pa
+
+from catalog.versions import Version, get_version, list_versions
+from schemas.errors import RTCacheError
+from schemas.lake import DATASETS, LAKE_TABLES
+from warehouse.lake import lake_dir
+
+
+def _sql_list(paths: list[str]) -> str:
+    return "[" + ", ".join("'" + p.replace("'", "''") + "'" for p in paths) + "]"
+
+
+def datasets_table(version: Version) -> pa.Table:
+    rows = []
+    for name, d in version.datasets.items():
+        rows.append({f.name: d.get(f.name) if f.name != "dataset" else name for f in DATASETS})
+    return pa.Table.from_pylist(rows, schema=DATASETS)
+
+
+def versions_table(root: str | Path) -> pa.Table:
+    rows = [
+        {"id": v.id, "seq": v.seq, "parent": v.parent, "created": v.created, "content_hash": v.content_hash,
+         "operation": v.operation}
+        for v in list_versions(root)
+    ]
+    schema = pa.schema([("id", pa.string()), ("seq", pa.int64()), ("parent", pa.string()), ("created", pa.string()),
+                        ("content_hash", pa.string()), ("operation", pa.string())])
+    return pa.Table.from_pylist(rows, schema=schema)
+
+
+def connect(root: str | Path, version: Optional[str] = None) -> tuple[duckdb.DuckDBPyConnection, Version]:
+    """An in-memory DuckDB connection whose views show the given (default: current) version."""
+    v = get_version(root, version)
+    con = duckdb.connect(":memory:")
+    lake = lake_dir(root)
+    for table, schema in LAKE_TABLES.items():
+        files = [str(lake / e.path) for e in v.files(table)]
+        missing = [f for f in files if not Path(f).is_file()]
+        if missing:
+            raise RTCacheError(f"{missing[0]}: file of version {v.id} is missing from the lake")
+        if files:
+            con.execute(f"CREATE VIEW {table} AS SELECT * FROM read_parquet({_sql_list(files)})")
+        else:
+            con.register(f"_empty_{table}", schema.empty_table())
+            con.execute(f"CREATE VIEW {table} AS SELECT * FROM _empty_{table}")
+    con.register("_datasets", datasets_table(v))
+    con.execute("CREATE VIEW datasets AS SELECT * FROM _datasets")
+    con.register("_versions", versions_table(root))
+    con.execute("CREATE VIEW versions AS SELECT * FROM _versions")
+    return con, v
+
+
+def query(root: str | Path, sql: str, version: Optional[str] = None) -> pa.Table:
+    """Run SQL on a version's views; SQL errors come back as one-line RTCacheErrors."""
+    con, _ = connect(root, version)
+    try:
+        rel = con.sql(sql)
+        return rel.to_arrow_table() if rel is not None else pa.table({})
+    except duckdb.Error as exc:
+        raise RTCacheError(f"query failed: {str(exc).splitlines()[0]}") from None
+    finally:
+        con.close()
+
+
+def jsonable(value: Any) -> Any:
+    """Row values as JSON: binary as base64, non-finite floats as null."""
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        return base64.b64encode(bytes(value)).decode("ascii")
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    return str(value)
+
+
+def rows_as_json(table: pa.Table) -> list[dict[str, Any]]:
+    return [jsonable(row) for row in table.to_pylist()]

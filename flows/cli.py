@@ -1,0 +1,180 @@
+"""`rtcache`: one entry point whose subcommands call the same flows users schedule.
+
+Every command takes --root (default $RTCACHE_ROOT, else ./.rtcache) and --json (one JSON document on
+stdout). Errors are one line on stderr and a non-zero exit; set RTCACHE_DEBUG=1 for a trace."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+from typing import Any, Optional, Sequence
+
+
+def _quiet_environment(verbose: bool) -> None:
+    """Keep library chatter (Prefect, Beam, TensorFlow) off the user's terminal unless asked for."""
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    if not verbose:
+        os.environ.setdefault("PREFECT_LOGGING_LEVEL", "CRITICAL")
+        logging.getLogger().setLevel(logging.ERROR)
+        for name in ("apache_beam", "prefect", "absl", "tensorflow", "distributed"):
+            logging.getLogger(name).setLevel(logging.CRITICAL)
+
+
+def default_root() -> str:
+    return os.environ.get("RTCACHE_ROOT") or os.path.join(os.getcwd(), ".rtcache")
+
+
+def _emit(args, payload: Any, text: str) -> None:
+    if args.json:
+        sys.stdout.write(json.dumps(payload, default=str) + "\n")
+    else:
+        sys.stdout.write(text.rstrip("\n") + "\n")
+
+
+def _table_text(rows: list[dict], columns: Optional[Sequence[str]] = None, max_width: int = 48) -> str:
+    if not rows:
+        return "(no rows)"
+    cols = list(columns or rows[0].keys())
+
+    def cell(v):
+        s = "" if v is None else (f"<{len(v)} bytes>" if isinstance(v, (bytes, bytearray)) else str(v))
+        return s if len(s) <= max_width else s[: max_width - 1] + "…"
+
+    cells = [[cell(r.get(c)) for c in cols] for r in rows]
+    widths = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(cols)]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(cols, widths)), "  ".join("-" * w for w in widths)]
+    lines += ["  ".join(v.ljust(w) for v, w in zip(row, widths)) for row in cells]
+    return "\n".join(lines)
+
+
+# --- commands ---------------------------------------------------------------------------------------
+
+def cmd_fixtures(args) -> int:
+    from transforms.fixtures import DEFAULT_DATASETS, DEFAULT_IMAGE_SIZE, write_fixtures
+
+    datasets = [d.strip() for d in args.datasets.split(",") if d.strip()] if args.datasets else list(DEFAULT_DATASETS)
+    size = None if args.image_size == "real" else int(args.image_size or DEFAULT_IMAGE_SIZE)
+    paths = write_fixtures(args.out, datasets, args.episodes, args.seed, size)
+    payload = {"out": os.path.abspath(args.out), "datasets": {p.parent.name: str(p) for p in paths},
+               "episodes": args.episodes, "seed": args.seed, "image_size": args.image_size or DEFAULT_IMAGE_SIZE}
+    _emit(args, payload, "\n".join(f"wrote {p}" for p in paths))
+    return 0
+
+
+def cmd_ingest(args) -> int:
+    from flows.ingest import ingest_flow
+
+    report = ingest_flow(
+        sources=list(args.source), specs=list(args.spec or []), root=args.root,
+        pipeline_args=_pipeline_args(args), progress=not args.json,
+    )
+    rows = [{"dataset": n, **d} for n, d in report["datasets"].items()]
+    head = (f"version {report['version']} (parent {report['parent']}), content hash {report['content_hash'][:16]}"
+            + ("" if report["created"] else " [unchanged: nothing new to commit]"))
+    cols = ["dataset", "status", "episodes_in", "episodes_ingested", "episodes_quarantined", "episodes_filtered", "steps", "frames"]
+    _emit(args, report, head + "\n" + _table_text(rows, cols))
+    return 0
+
+
+def cmd_query(args) -> int:
+    from catalog.duck import query, rows_as_json
+
+    table = query(args.root, args.sql, args.version)
+    if args.json:
+        _emit(args, rows_as_json(table), "")
+    else:
+        _emit(args, None, _table_text(table.to_pylist()))
+    return 0
+
+
+def cmd_versions(args) -> int:
+    from catalog.versions import list_versions
+
+    versions = [v.summary() for v in list_versions(args.root)]
+    text = "\n".join(
+        f"{v['id']:>5}  parent {str(v['parent']):>5}  {v['created']}  {v['content_hash'][:16]}  {v['operation']}  "
+        + ", ".join(f"{k}={n}" for k, n in v["counts"].items())
+        for v in versions
+    ) or "(no versions)"
+    _emit(args, versions, text)
+    return 0
+
+
+def _pipeline_args(args) -> list[str]:
+    out = []
+    if args.runner:
+        out.append(f"--runner={args.runner}")
+    if args.dask_address:
+        out.append(f"--dask_client_address={args.dask_address}")
+    for opt in args.pipeline_option or []:
+        out.append(opt if opt.startswith("--") else f"--{opt}")
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--root", default=None, help="lake root (default $RTCACHE_ROOT, else ./.rtcache)")
+    common.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    common.add_argument("--verbose", action="store_true", help="show library logs")
+
+    beam_opts = argparse.ArgumentParser(add_help=False)
+    beam_opts.add_argument("--runner", default=None, help="Beam runner (default DirectRunner; DaskRunner, DataflowRunner, ...)")
+    beam_opts.add_argument("--dask-address", default=None, help="dask.distributed scheduler address for DaskRunner")
+    beam_opts.add_argument("--pipeline-option", action="append", metavar="KEY=VALUE",
+                           help="any other Beam pipeline option, passed through (repeatable)")
+
+    p = argparse.ArgumentParser(prog="rtcache", description="RT-Cache: robot experience as a retrievable memory.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    f = sub.add_parser("fixtures", parents=[common], help="write synthetic Open-X-shaped RLDS datasets")
+    f.add_argument("--out", required=True)
+    f.add_argument("--datasets", default=None, help="comma-separated names (default: all fixture datasets)")
+    f.add_argument("--episodes", type=int, default=4)
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--image-size", default=None, help="longest image side in px (default 64), or 'real'")
+    f.set_defaults(func=cmd_fixtures)
+
+    i = sub.add_parser("ingest", parents=[common, beam_opts], help="ingest RLDS builder dirs into a new lake version")
+    i.add_argument("--source", action="append", required=True, help="tfds builder directory (repeatable)")
+    i.add_argument("--spec", action="append", help="dataset spec file, JSON or YAML (repeatable)")
+    i.set_defaults(func=cmd_ingest)
+
+    q = sub.add_parser("query", parents=[common], help="run SQL on the catalog views")
+    q.add_argument("sql")
+    q.add_argument("--version", default=None, help="pin a version (id, number or content-hash prefix)")
+    q.set_defaults(func=cmd_query)
+
+    v = sub.add_parser("versions", parents=[common], help="list lake versions, oldest first")
+    v.set_defaults(func=cmd_versions)
+    return p
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    args.root = os.path.abspath(args.root or default_root())
+    _quiet_environment(args.verbose)
+    from schemas.errors import RTCacheError
+
+    try:
+        return args.func(args)
+    except RTCacheError as exc:
+        print(f"rtcache: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("rtcache: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # the interface is one line, never a trace
+        if os.environ.get("RTCACHE_DEBUG"):
+            raise
+        msg = str(exc).splitlines()[0] if str(exc) else ""
+        print(f"rtcache: internal error: {type(exc).__name__}: {msg} (set RTCACHE_DEBUG=1 for the trace)", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,53 @@
+"""`make demo`: the main job end to end on embedded defaults: fixtures -> ingest -> a few queries.
+
+It drives the `rtcache` CLI itself, so the demo exercises exactly what users run."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+
+from flows.cli import main as rtcache
+
+QUERIES = (
+    "SELECT dataset, status, episodes_in, episodes_ingested, episodes_quarantined, episodes_filtered, steps FROM datasets ORDER BY dataset",
+    "SELECT dataset, count(*) AS steps, round(sum(t) / count(*), 2) AS mean_t, count(DISTINCT episode_id) AS episodes FROM steps GROUP BY dataset ORDER BY dataset",
+    "SELECT camera, count(*) AS frames, min(height) AS min_h, max(width) AS max_w FROM frames GROUP BY camera ORDER BY frames DESC",
+    "SELECT dataset, episode_id, step_id, round(action[1], 4) AS dx, round(action[7], 1) AS gripper FROM steps WHERE is_last ORDER BY dataset LIMIT 5",
+)
+
+
+def _step(argv: list[str]) -> None:
+    print(f"\n$ rtcache {' '.join(argv)}", flush=True)
+    if rtcache(argv) != 0:
+        raise SystemExit(1)
+
+
+def run(out: str, episodes: int = 4, seed: int = 0) -> int:
+    fixtures = os.path.join(out, "fixtures")
+    root = os.path.join(out, "root")
+    shutil.rmtree(root, ignore_errors=True)
+    if not os.path.isdir(fixtures):  # fixtures are deterministic by seed: reuse them when present
+        _step(["fixtures", "--out", fixtures, "--episodes", str(episodes), "--seed", str(seed)])
+    sources = [x for name in sorted(os.listdir(fixtures)) for x in ("--source", os.path.join(fixtures, name))]
+    _step(["ingest", *sources, "--root", root])
+    _step(["versions", "--root", root])
+    for sql in QUERIES:
+        _step(["query", sql, "--root", root])
+    print(f"\nDemo lake at {root}. Try: .venv/bin/rtcache query \"SELECT * FROM datasets\" --root {root}")
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--out", default="demo-data")
+    p.add_argument("--episodes", type=int, default=4)
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args(argv)
+    return run(a.out, a.episodes, a.seed)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

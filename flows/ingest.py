@@ -1,0 +1,106 @@
+"""The ingest flow: plan (check every source) -> Beam pipeline into staging -> commit one version."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+from prefect import flow, task
+from prefect.cache_policies import NO_CACHE
+
+from catalog.drafts import dataset_record, replace_datasets
+from catalog.versions import Version, commit_version, current_version
+from schemas.errors import RTCacheError
+from schemas.spec import load_spec_file
+from transforms.ingest import run_ingest_pipeline
+from transforms.plan import DatasetPlan, plan_ingest
+from transforms.registry import resolve_specs
+from warehouse.lake import FileEntry, lake_dir, publish_staged, remove_staging
+
+
+@task(name="plan-ingest", cache_policy=NO_CACHE)
+def plan_task(sources: Sequence[str], spec_files: Sequence[str]) -> list[DatasetPlan]:
+    specs = resolve_specs(load_spec_file(f) for f in spec_files)
+    return plan_ingest(sources, specs)
+
+
+@task(name="run-ingest-pipeline", cache_policy=NO_CACHE)
+def pipeline_task(plans: list[DatasetPlan], root: str, staging: str, pipeline_args: Sequence[str], progress: bool) -> list[FileEntry]:
+    tasks = [t for p in plans if p.filter_reason is None for t in p.tasks()]
+    if not tasks:
+        return []
+    specs = {p.name: p.spec for p in plans}
+    return run_ingest_pipeline(tasks, specs, str(lake_dir(root)), staging, pipeline_args, progress=progress)
+
+
+def _dataset_records(plans: list[DatasetPlan], files: list[FileEntry]) -> dict[str, dict[str, Any]]:
+    records = {}
+    for p in plans:
+        mine = [f for f in files if f.dataset == p.name]
+        filtered = p.source.expected_episodes if p.filter_reason else 0
+        rec = dataset_record(
+            hz=p.spec.hz, kind=p.spec.action.kind, status="filtered" if p.filter_reason else "ingested",
+            reason=p.filter_reason, source=p.source.path, input_hash=p.input_hash, spec_hash=p.spec.config_hash(),
+            episodes_in=p.source.expected_episodes, files=mine, episodes_filtered=filtered,
+        )
+        accounted = rec["episodes_ingested"] + rec["episodes_quarantined"] + rec["episodes_filtered"]
+        if accounted != rec["episodes_in"]:
+            raise RTCacheError(
+                f"{p.source.path}: counts do not add up: dataset_info.json lists {rec['episodes_in']} episodes, "
+                f"ingest accounted for {accounted}"
+            )
+        records[p.name] = rec
+    return records
+
+
+@task(name="commit-ingest", cache_policy=NO_CACHE)
+def commit_task(root: str, plans: list[DatasetPlan], files: list[FileEntry], staging: str) -> tuple[Version, bool]:
+    records = _dataset_records(plans, files)
+    published = publish_staged(lake_dir(root), files, staging)
+    inputs = [p.input_record() for p in plans]
+    version, created = commit_version(root, lambda parent: replace_datasets(parent, "ingest", records, published, inputs))
+    remove_staging(lake_dir(root), staging)
+    return version, created
+
+
+def _unchanged(plans: list[DatasetPlan], current: Optional[Version]) -> bool:
+    if current is None:
+        return False
+    return all(current.datasets.get(p.name, {}).get("input_hash") == p.input_hash for p in plans)
+
+
+def ingest_report(version: Version, names: Sequence[str], created: bool, wall_s: float) -> dict[str, Any]:
+    keys = ("status", "reason", "episodes_in", "episodes_ingested", "episodes_quarantined", "episodes_filtered", "steps", "frames")
+    return {
+        "version": version.id,
+        "parent": version.parent,
+        "content_hash": version.content_hash,
+        "created": created,
+        "datasets": {n: {k: version.datasets[n].get(k) for k in keys} for n in names},
+        "wall_s": round(wall_s, 3),
+    }
+
+
+@flow(name="ingest")
+def ingest_flow(
+    sources: list[str],
+    specs: Optional[list[str]] = None,
+    root: str = ".rtcache",
+    pipeline_args: Optional[list[str]] = None,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Ingest RLDS builder dirs into a new lake version under `root` (a no-op if nothing changed)."""
+    t0 = time.perf_counter()
+    plans = plan_task(sources, specs or [])
+    current = current_version(root)
+    if _unchanged(plans, current):
+        return ingest_report(current, [p.name for p in plans], False, time.perf_counter() - t0)
+    staging = f"staging/{time.time_ns()}-{os.getpid()}"
+    try:
+        files = pipeline_task(plans, root, staging, pipeline_args or [], progress)
+        version, created = commit_task(root, plans, files, staging)
+    finally:
+        remove_staging(lake_dir(root), staging)
+    return ingest_report(version, [p.name for p in plans], created, time.perf_counter() - t0)

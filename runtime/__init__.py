@@ -1,0 +1,1 @@
+"""Runtime: retrieval controller, simulation and evaluation (later issues). Reads artifacts only."""

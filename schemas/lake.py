@@ -1,0 +1,86 @@
+"""Arrow schemas of the trajectory lake. The schema is the contract: bump LAKE_SCHEMA_VERSION on any
+change, since it feeds every dataset version's content hash and is checked when a lake is read."""
+
+from __future__ import annotations
+
+import pyarrow as pa
+
+LAKE_SCHEMA_VERSION = "1"
+TARGET_HZ = 10.0
+ACTION_DIM = 7  # [dx, dy, dz, droll, dpitch, dyaw, gripper]; metres, radians, gripper 1=open 0=closed
+
+EPISODES = pa.schema(
+    [
+        ("dataset", pa.string()),
+        ("episode_id", pa.string()),
+        ("n_steps", pa.int32()),
+        ("source_n_steps", pa.int32()),
+        ("source_hz", pa.float32()),
+        ("language_instruction", pa.string()),
+        ("source", pa.string()),
+        ("source_shard", pa.string()),
+        ("record_index", pa.int64()),
+        ("record_sha1", pa.string()),
+    ]
+)
+
+STEPS = pa.schema(
+    [
+        ("dataset", pa.string()),
+        ("episode_id", pa.string()),
+        ("step_id", pa.int32()),
+        ("t", pa.float64()),
+        ("action", pa.list_(pa.float32(), ACTION_DIM)),
+        ("is_first", pa.bool_()),
+        ("is_last", pa.bool_()),
+        ("is_terminal", pa.bool_()),
+        ("language_instruction", pa.string()),
+    ]
+)
+
+FRAMES = pa.schema(
+    [
+        ("dataset", pa.string()),
+        ("episode_id", pa.string()),
+        ("step_id", pa.int32()),
+        ("camera", pa.string()),
+        ("jpeg", pa.binary()),
+        ("height", pa.int32()),
+        ("width", pa.int32()),
+    ]
+)
+
+QUARANTINE = pa.schema(
+    [
+        ("dataset", pa.string()),
+        ("source", pa.string()),
+        ("reference", pa.string()),
+        ("reason", pa.string()),
+    ]
+)
+
+# Tables stored as Parquet, partitioned by dataset, in every lake version.
+LAKE_TABLES: dict[str, pa.Schema] = {
+    "episodes": EPISODES,
+    "steps": STEPS,
+    "frames": FRAMES,
+    "quarantine": QUARANTINE,
+}
+
+# The `datasets` view is built from the version manifest, not from Parquet.
+DATASETS = pa.schema(
+    [
+        ("dataset", pa.string()),
+        ("hz", pa.float64()),
+        ("kind", pa.string()),
+        ("status", pa.string()),  # "ingested" or "filtered"
+        ("reason", pa.string()),
+        ("source", pa.string()),
+        ("episodes_in", pa.int64()),
+        ("episodes_ingested", pa.int64()),
+        ("episodes_quarantined", pa.int64()),
+        ("episodes_filtered", pa.int64()),
+        ("steps", pa.int64()),
+        ("frames", pa.int64()),
+    ]
+)

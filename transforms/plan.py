@@ -1,0 +1,76 @@
+"""Planning an ingest: resolve and check every source before any work starts, and derive the input
+hash of each dataset (shard checksums + spec + schema version) that its lake version hash is made of."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from typing import Iterable, Optional
+
+from schemas.errors import SourceError
+from schemas.lake import LAKE_SCHEMA_VERSION, TARGET_HZ
+from schemas.spec import DatasetSpec
+from transforms.images import JPEG_QUALITY
+from transforms.ingest import ShardTask
+from transforms.rlds import Source, resolve_source
+
+
+@dataclass(frozen=True)
+class DatasetPlan:
+    source: Source
+    spec: DatasetSpec
+    input_hash: str
+
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+    @property
+    def filter_reason(self) -> Optional[str]:
+        return self.spec.filter_reason
+
+    def tasks(self) -> list[ShardTask]:
+        return [ShardTask(self.name, self.source.path, shard, self.input_hash) for shard in self.source.shards]
+
+    def input_record(self) -> dict:
+        return {
+            "dataset": self.name,
+            "path": self.source.path,
+            "version": self.source.version,
+            "shards": [
+                {"file": s.name, "split": s.split, "records": s.expected_records, "bytes": s.size, "sha256": s.sha256}
+                for s in self.source.shards
+            ],
+        }
+
+
+def dataset_input_hash(source: Source, spec: DatasetSpec) -> str:
+    """Same shards (by content, not path) + same spec + same schema -> same hash."""
+    blob = {
+        "schema": LAKE_SCHEMA_VERSION,
+        "target_hz": TARGET_HZ,
+        "jpeg_quality": JPEG_QUALITY,
+        "spec": spec.config_hash(),
+        "shards": [[s.split, s.index, s.expected_records, s.sha256] for s in source.shards],
+    }
+    return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()
+
+
+def plan_ingest(source_dirs: Iterable[str], specs: dict[str, DatasetSpec]) -> list[DatasetPlan]:
+    """Resolve every source; raise SourceError (naming the path) on the first unusable one."""
+    plans: list[DatasetPlan] = []
+    seen: dict[str, str] = {}
+    dirs = list(source_dirs)
+    if not dirs:
+        raise SourceError("--source", "no source directory given")
+    for d in dirs:
+        source = resolve_source(d)
+        spec = specs.get(source.name)
+        if spec is None:
+            raise SourceError(source.path, f"dataset {source.name!r} has no registry entry and no --spec file")
+        if source.name in seen:
+            raise SourceError(source.path, f"dataset {source.name!r} is also given by {seen[source.name]}")
+        seen[source.name] = source.path
+        plans.append(DatasetPlan(source, spec, dataset_input_hash(source, spec)))
+    return plans

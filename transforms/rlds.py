@@ -1,0 +1,242 @@
+"""Reading tfds RLDS builder directories: source resolution, TFRecord records with CRC checks, and
+episode decoding with the builder's own features (numpy path, no tf.data)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from schemas.errors import EpisodeError, SourceError
+
+_MASK_DELTA = 0xA282EAD8
+
+
+@dataclass(frozen=True)
+class Shard:
+    """One TFRecord file of a split, with the record count dataset_info.json promises."""
+
+    path: str
+    split: str
+    index: int
+    expected_records: int
+    size: int
+    sha256: str
+
+    @property
+    def name(self) -> str:
+        return Path(self.path).name
+
+
+@dataclass(frozen=True)
+class Source:
+    """A resolved tfds builder directory."""
+
+    path: str
+    name: str
+    version: str
+    shards: tuple[Shard, ...]
+
+    @property
+    def expected_episodes(self) -> int:
+        return sum(s.expected_records for s in self.shards)
+
+
+class ShardCorruption(Exception):
+    """A shard could not be read past record `index` (bad CRC or truncation)."""
+
+    def __init__(self, index: int, offset: int, reason: str):
+        super().__init__(f"{reason} at record {index} (byte {offset})")
+        self.index = index
+        self.offset = offset
+        self.reason = reason
+
+
+def _masked_crc(data: bytes) -> int:
+    import google_crc32c
+
+    crc = google_crc32c.value(data)
+    return ((((crc >> 15) | (crc << 17)) & 0xFFFFFFFF) + _MASK_DELTA) & 0xFFFFFFFF
+
+
+def read_tfrecords(path: str) -> Iterator[tuple[int, bytes]]:
+    """Yield (index, payload) for each record, verifying both CRCs; raise ShardCorruption on the
+    first bad or truncated record so that the records before it are kept."""
+    with open(path, "rb") as f:
+        index = 0
+        offset = 0
+        while True:
+            header = f.read(12)
+            if not header:
+                return
+            if len(header) < 12:
+                raise ShardCorruption(index, offset, "truncated record header")
+            (length,) = struct.unpack("<Q", header[:8])
+            (length_crc,) = struct.unpack("<I", header[8:])
+            if _masked_crc(header[:8]) != length_crc:
+                raise ShardCorruption(index, offset, "bad length CRC")
+            payload = f.read(length)
+            footer = f.read(4)
+            if len(payload) < length or len(footer) < 4:
+                raise ShardCorruption(index, offset, "truncated record")
+            if _masked_crc(payload) != struct.unpack("<I", footer)[0]:
+                raise ShardCorruption(index, offset, "bad data CRC")
+            yield index, payload
+            index += 1
+            offset += 16 + length
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _builder_dir(path: Path) -> Path:
+    """Accept a builder version dir, or a dataset dir holding version dirs (the newest is taken)."""
+    if (path / "dataset_info.json").is_file():
+        return path
+    versions = sorted(
+        (p for p in path.iterdir() if p.is_dir() and (p / "dataset_info.json").is_file()),
+        key=lambda p: tuple(int(x) if x.isdigit() else 0 for x in p.name.split(".")),
+    ) if path.is_dir() else []
+    if versions:
+        return versions[-1]
+    raise SourceError(str(path), "not a tfds builder directory (no dataset_info.json)")
+
+
+def resolve_source(path: str | Path) -> Source:
+    """Check that `path` is a readable tfds builder dir and list its shards with checksums."""
+    p = Path(path).expanduser()
+    if not p.exists():
+        raise SourceError(str(p), "source directory does not exist")
+    p = _builder_dir(p)
+    if not (p / "features.json").is_file():
+        raise SourceError(str(p), "not a tfds builder directory (no features.json)")
+    try:
+        info = json.loads((p / "dataset_info.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise SourceError(str(p / "dataset_info.json"), f"unreadable dataset_info.json: {exc}") from None
+    name = info.get("name")
+    if not name:
+        raise SourceError(str(p / "dataset_info.json"), "dataset_info.json has no dataset name")
+    file_format = info.get("fileFormat", "tfrecord")
+    if file_format != "tfrecord":
+        raise SourceError(str(p), f"unsupported file format {file_format!r} (only tfrecord)")
+    shards: list[Shard] = []
+    for split in info.get("splits", []):
+        lengths = [int(x) for x in split.get("shardLengths", [])]
+        template = split.get("filepathTemplate", "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}")
+        n = len(lengths)
+        for i, expected in enumerate(lengths):
+            fname = (
+                template.replace("{DATASET}", name)
+                .replace("{SPLIT}", split["name"])
+                .replace("{FILEFORMAT}", file_format)
+                .replace("{SHARD_X_OF_Y}", f"{i:05d}-of-{n:05d}")
+                .replace("{SHARD_INDEX}", f"{i:05d}")
+                .replace("{NUM_SHARDS}", f"{n:05d}")
+            )
+            fpath = p / fname
+            if not fpath.is_file():
+                raise SourceError(str(fpath), "shard listed in dataset_info.json is missing")
+            shards.append(Shard(str(fpath), split["name"], i, expected, fpath.stat().st_size, _sha256(fpath)))
+    if not shards:
+        raise SourceError(str(p), "dataset_info.json lists no shards")
+    version = info.get("version", p.name)
+    return Source(str(p), name, str(version), tuple(shards))
+
+
+def load_features(builder_dir: str):
+    """The builder's own feature connector, from its features.json."""
+    import tensorflow_datasets as tfds
+
+    try:
+        return tfds.features.FeatureConnector.from_config(builder_dir)
+    except Exception as exc:
+        raise SourceError(str(Path(builder_dir) / "features.json"), f"cannot load features: {exc}".splitlines()[0]) from None
+
+
+def skip_image_decoders(features) -> dict[str, Any]:
+    """Decoders that leave every Image feature as its encoded bytes (JPEG passes through untouched)."""
+    import tensorflow_datasets as tfds
+
+    def walk(feature):
+        if isinstance(feature, tfds.features.Image):
+            return tfds.decode.SkipDecoding()
+        if isinstance(feature, tfds.features.Dataset):
+            return walk(feature.feature)
+        if isinstance(feature, tfds.features.FeaturesDict):
+            out = {}
+            for k, v in feature.items():
+                d = walk(v)
+                if d is not None:
+                    out[k] = d
+            return out or None
+        return None
+
+    return walk(features) or {}
+
+
+def _flatten(prefix: str, value: Any, out: dict[str, Any]) -> None:
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _flatten(f"{prefix}/{k}" if prefix else k, v, out)
+    else:
+        out[prefix] = value
+
+
+@dataclass
+class DecodedEpisode:
+    """One RLDS episode: top-level values and per-step values stacked by '/'-path."""
+
+    top: dict[str, Any]
+    steps: dict[str, list]
+    n_steps: int
+
+
+def decode_episode(features, raw: bytes, decoders: dict[str, Any]) -> DecodedEpisode:
+    """Decode one serialized episode with the builder's features; images stay encoded bytes."""
+    try:
+        example = features.deserialize_example_np(raw, decoders=decoders)
+        steps_source = example.get("steps")
+        if steps_source is None:
+            raise EpisodeError("record has no 'steps'")
+        steps: dict[str, list] = {}
+        n = len(steps_source)
+        for i in range(n):
+            flat: dict[str, Any] = {}
+            _flatten("", steps_source[i], flat)
+            for k, v in flat.items():
+                steps.setdefault(k, []).append(v)
+        top: dict[str, Any] = {}
+        _flatten("", {k: v for k, v in example.items() if k != "steps"}, top)
+    except EpisodeError:
+        raise
+    except Exception as exc:
+        raise EpisodeError(f"record does not decode with the builder's features: {type(exc).__name__}: {exc}".splitlines()[0][:300]) from None
+    return DecodedEpisode(top=top, steps=steps, n_steps=n)
+
+
+def as_text(value: Any) -> str:
+    """A language value as text: bytes, str, or an int array of UTF-8 codes (language_table)."""
+    if value is None:
+        return ""
+    if isinstance(value, bytes):
+        return value.decode("utf-8", errors="replace").rstrip("\x00")
+    if isinstance(value, str):
+        return value
+    arr = np.asarray(value)
+    if arr.dtype.kind in "iu":
+        codes = arr[arr != 0].astype(np.uint8).tobytes()
+        return codes.decode("utf-8", errors="replace")
+    if arr.dtype.kind in "SO" and arr.shape == ():
+        return as_text(arr.item())
+    return str(value)

@@ -1,0 +1,1 @@
+"""Storage: the Parquet lake's files, and (later) Qdrant and MongoDB."""

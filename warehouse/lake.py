@@ -1,0 +1,84 @@
+"""The lake's files: immutable Parquet, partitioned by dataset, staged then moved into place.
+
+A file only becomes visible when a version manifest (catalog/versions.py) lists it, so files left by
+a crashed run are never read."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Iterable
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from schemas.lake import LAKE_TABLES
+
+
+@dataclass(frozen=True)
+class FileEntry:
+    """One Parquet file of one table and dataset; `path` is relative to the lake directory."""
+
+    table: str
+    dataset: str
+    path: str
+    rows: int
+    bytes: int
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> "FileEntry":
+        return FileEntry(d["table"], d["dataset"], d["path"], int(d["rows"]), int(d["bytes"]))
+
+
+def lake_dir(root: str | Path) -> Path:
+    return Path(root) / "lake"
+
+
+def partition_dir(table: str, dataset: str) -> str:
+    return f"data/{table}/dataset={dataset}"
+
+
+def write_partition_file(
+    lake: str | Path, subdir: str, table: str, dataset: str, columns: dict[str, list], name_key: str
+) -> FileEntry:
+    """Write one Parquet file of `table` rows under lake/subdir; the name derives from `name_key`
+    (the inputs and the episodes it holds), so a retried write lands on the same file."""
+    schema = LAKE_TABLES[table]
+    arrow = pa.Table.from_pydict({f.name: columns[f.name] for f in schema}, schema=schema)
+    name = hashlib.sha1(f"{table}|{dataset}|{name_key}".encode()).hexdigest()[:20]
+    rel = f"{subdir}/{partition_dir(table, dataset)}/part-{name}.parquet"
+    path = Path(lake) / rel
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    pq.write_table(arrow, tmp, compression="zstd", row_group_size=4096 if table == "frames" else 65536)
+    os.replace(tmp, path)
+    return FileEntry(table, dataset, rel, arrow.num_rows, path.stat().st_size)
+
+
+def publish_staged(lake: str | Path, staged: Iterable[FileEntry], staging_subdir: str) -> list[FileEntry]:
+    """Move staged files under lake/data (same names), fsync'd; returns the entries' new paths."""
+    lake = Path(lake)
+    out = []
+    for entry in staged:
+        src = lake / entry.path
+        rel = entry.path[len(staging_subdir) + 1 :] if entry.path.startswith(staging_subdir + "/") else entry.path
+        dst = lake / rel
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if src.exists():
+            with open(src, "rb") as f:
+                os.fsync(f.fileno())
+            os.replace(src, dst)
+        elif not dst.exists():
+            raise FileNotFoundError(f"staged file vanished: {src}")
+        out.append(FileEntry(entry.table, entry.dataset, rel, entry.rows, entry.bytes))
+    return out
+
+
+def remove_staging(lake: str | Path, staging_subdir: str) -> None:
+    shutil.rmtree(Path(lake) / staging_subdir, ignore_errors=True)
