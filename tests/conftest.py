@@ -1,0 +1,90 @@
+"""Shared test fixtures: tiny Open-X-shaped datasets written once per session, a Prefect test
+harness, and helpers that damage RLDS records the way real files get damaged."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Callable, Optional
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+os.environ["PREFECT_SERVER_ANALYTICS_ENABLED"] = "false"
+os.environ.setdefault("PREFECT_HOME", tempfile.mkdtemp(prefix="rtcache-prefect-"))
+os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+
+import pytest
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+TEST_IMAGE_SIZE = 32
+
+
+@pytest.fixture(scope="session")
+def prefect_harness():
+    """One Prefect test server for the session; yields its API URL for subprocesses."""
+    from prefect.settings import PREFECT_API_URL
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=120):
+        yield PREFECT_API_URL.value()
+
+
+@pytest.fixture(scope="session")
+def fixtures_dir(tmp_path_factory) -> Path:
+    """Every fixture dataset, 2 episodes each, 32 px images."""
+    from transforms.fixtures import DEFAULT_DATASETS, write_fixtures
+
+    out = tmp_path_factory.mktemp("fixtures")
+    write_fixtures(out, DEFAULT_DATASETS, episodes=2, seed=0, image_size=TEST_IMAGE_SIZE)
+    return out
+
+
+def builder(fixtures_dir: Path, name: str) -> Path:
+    return fixtures_dir / name / "0.1.0"
+
+
+def shard_paths(builder_dir: Path) -> list[Path]:
+    return sorted(p for p in builder_dir.iterdir() if ".tfrecord-" in p.name)
+
+
+def copy_builder(src: Path, dst_root: Path, name: Optional[str] = None) -> Path:
+    """Copy a builder dir (optionally renaming the dataset in dataset_info.json and shard names)."""
+    name = name or json.loads((src / "dataset_info.json").read_text())["name"]
+    old = json.loads((src / "dataset_info.json").read_text())["name"]
+    dst = dst_root / name / src.name
+    dst.mkdir(parents=True)
+    for f in src.iterdir():
+        shutil.copy(f, dst / f.name.replace(old, name, 1) if f.name.startswith(old) else dst / f.name)
+    info = json.loads((dst / "dataset_info.json").read_text())
+    info["name"] = name
+    (dst / "dataset_info.json").write_text(json.dumps(info))
+    return dst
+
+
+def rewrite_records(builder_dir: Path, fn: Callable[[int, bytes], bytes]) -> None:
+    """Rewrite every record of the first shard through fn, with valid CRCs (tf's writer)."""
+    import tensorflow as tf
+
+    shard = shard_paths(builder_dir)[0]
+    records = [r.numpy() for r in tf.data.TFRecordDataset(str(shard))]
+    with tf.io.TFRecordWriter(str(shard)) as w:
+        for i, r in enumerate(records):
+            w.write(fn(i, r))
+
+
+def edit_example(raw: bytes, edit: Callable) -> bytes:
+    """Parse a tfds-serialized episode (tf.train.Example), let `edit(features_map)` change it."""
+    import tensorflow as tf
+
+    ex = tf.train.Example.FromString(raw)
+    edit(ex.features.feature)
+    return ex.SerializeToString()
+
+
+@pytest.fixture
+def shared_dir() -> Path:
+    if not SHARED.is_dir():
+        pytest.skip("../shared is not beside this checkout")
+    return SHARED
