@@ -129,7 +129,7 @@ def test_language_and_step_flags(lake):
 
 def test_rate_changes_step_counts_as_expected(lake):
     root, _ = lake
-    rows = {r["dataset"]: r for r in query(root, "SELECT dataset, sum(n_steps) AS n, sum(source_n_steps) AS src FROM episodes GROUP BY dataset").to_pylist()}
+    rows = {r["dataset"]: r for r in query(root, "SELECT dataset, sum(n_steps)::DOUBLE AS n, sum(source_n_steps)::DOUBLE AS src FROM episodes GROUP BY dataset").to_pylist()}
     fractal = rows["fractal20220817_data"]  # 3 Hz: about 10/3 as many steps
     assert abs(fractal["n"] / fractal["src"] - 10 / 3) < 0.2
     taco = rows["taco_play"]  # 15 Hz: about 2/3
