@@ -6,6 +6,7 @@ stdout). Errors are one line on stderr and a non-zero exit; set RTCACHE_DEBUG=1 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
@@ -18,8 +19,14 @@ def _quiet_environment(verbose: bool) -> None:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     if not verbose:
-        os.environ.setdefault("PREFECT_LOGGING_LEVEL", "CRITICAL")
+        os.environ["PREFECT_LOGGING_LEVEL"] = "CRITICAL"
+        import prefect  # noqa: F401  (configures its logging on import; quieten it after)
+
         logging.getLogger().setLevel(logging.ERROR)
+        # Beam warns on the root logger when it first imports its BigQuery clients (inside pipeline
+        # construction, after Prefect has put a handler on root): import them now, while quiet.
+        with contextlib.suppress(Exception):
+            import apache_beam.io.gcp.internal.clients.bigquery  # noqa: F401
         for name in ("apache_beam", "prefect", "absl", "tensorflow", "distributed"):
             logging.getLogger(name).setLevel(logging.CRITICAL)
 
