@@ -19,6 +19,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Iterator, Optional
 
+from catalog.faults import kill_point
 from schemas.errors import RTCacheError
 from schemas.lake import LAKE_SCHEMA_VERSION, LAKE_TABLES
 from warehouse.lake import FileEntry, lake_dir
@@ -227,5 +228,6 @@ def commit_version(root: str | Path, build: Callable[[Optional[Version]], Option
         )
         d = _versions_dir(root)
         d.mkdir(parents=True, exist_ok=True)
+        kill_point("commit:before-manifest")
         _atomic_write(d / f"{seq:06d}.json", json.dumps(version.to_dict(), indent=1))
         return version, True

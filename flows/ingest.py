@@ -10,6 +10,7 @@ from typing import Any, Optional, Sequence
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 
+from catalog.faults import kill_point
 from catalog.drafts import dataset_record, replace_datasets
 from catalog.versions import Version, commit_version, current_version
 from schemas.errors import RTCacheError
@@ -57,8 +58,10 @@ def _dataset_records(plans: list[DatasetPlan], files: list[FileEntry]) -> dict[s
 
 @task(name="commit-ingest", cache_policy=NO_CACHE)
 def commit_task(root: str, plans: list[DatasetPlan], files: list[FileEntry], staging: str) -> tuple[Version, bool]:
+    kill_point("ingest:staged")
     records = _dataset_records(plans, files)
     published = publish_staged(lake_dir(root), files, staging)
+    kill_point("ingest:published")
     inputs = [p.input_record() for p in plans]
     version, created = commit_version(root, lambda parent: replace_datasets(parent, "ingest", records, published, inputs))
     remove_staging(lake_dir(root), staging)
