@@ -165,9 +165,5 @@ def unify_episode(episode: DecodedEpisode, spec: DatasetSpec, ref: RecordRef) ->
     return EpisodeRows(episode_id, {"episodes": episodes, "steps": steps, "frames": frames})
 
 
-def quarantine_row(ref: RecordRef, reason: str) -> dict[str, Any]:
-    return {"dataset": ref.dataset, "source": ref.source, "reference": ref.reference, "reason": reason}
-
-
 def record_ref(dataset: str, source: str, shard: str, index: int, raw: bytes) -> RecordRef:
     return RecordRef(dataset, source, shard, index, hashlib.sha1(raw).hexdigest())

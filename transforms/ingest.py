@@ -1,7 +1,9 @@
 """The ingest pipeline: TFRecord shards -> decoded episodes -> unified rows -> staged Parquet files.
 
-    shards | ReadShardRecords | UnifyEpisodes -+-> WriteLakePartitions -> CollectStagedFiles
-                         \\-- quarantine ------/
+    shards | ReadShardRecords | UnifyEpisodes | WriteLakePartitions | CollectStagedFiles
+
+One element type flows after decoding, `TableRows` (quarantine entries are rows of the quarantine
+table), so the pipeline needs no tagged outputs and runs the same on every runner.
 
 Per-episode problems become `quarantine` rows; records lost to a corrupt shard are quarantined one
 by one (dataset_info.json says how many there were), so input = ingested + quarantined + filtered."""
@@ -19,7 +21,7 @@ from apache_beam.options.pipeline_options import PipelineOptions
 
 from schemas.errors import EpisodeError
 from schemas.spec import DatasetSpec
-from transforms.adapters import quarantine_row, record_ref, unify_episode
+from transforms.adapters import record_ref, unify_episode
 from transforms.rlds import Shard, ShardCorruption, decode_episode, load_features, read_tfrecords, skip_image_decoders
 from warehouse.lake import FileEntry, write_partition_file
 
@@ -77,21 +79,18 @@ class ReadShardRecordsFn(beam.DoFn):
         except ShardCorruption as exc:
             lost = max(task.shard.expected_records, exc.index + 1)
             for i in range(exc.index, lost):
-                yield beam.pvalue.TaggedOutput(
-                    QUARANTINE, _quarantine_rows(task, f"{task.shard.name}#{i}", f"unreadable record: shard {exc}")
+                yield (
+                    _quarantine_rows(task, f"{task.shard.name}#{i}", f"unreadable record: shard {exc}")
                 )
             return
         except OSError as exc:
             for i in range(task.shard.expected_records):
-                yield beam.pvalue.TaggedOutput(
-                    QUARANTINE, _quarantine_rows(task, f"{task.shard.name}#{i}", f"unreadable shard: {exc}")
+                yield (
+                    _quarantine_rows(task, f"{task.shard.name}#{i}", f"unreadable shard: {exc}")
                 )
             return
         for i in range(n, task.shard.expected_records):
-            yield beam.pvalue.TaggedOutput(
-                QUARANTINE,
-                _quarantine_rows(task, f"{task.shard.name}#{i}", f"missing record: shard ended after {n} of {task.shard.expected_records}"),
-            )
+            yield _quarantine_rows(task, f"{task.shard.name}#{i}", f"missing record: shard ended after {n} of {task.shard.expected_records}")
 
     def teardown(self):
         if self._bar is not None:
@@ -115,6 +114,9 @@ class UnifyEpisodesFn(beam.DoFn):
         return self._features[builder_dir]
 
     def process(self, item):
+        if isinstance(item, TableRows):  # quarantined while reading: pass through
+            yield item
+            return
         task, index, raw = item
         ref = record_ref(task.dataset, task.source, task.shard.name, index, raw)
         try:
@@ -122,10 +124,7 @@ class UnifyEpisodesFn(beam.DoFn):
             episode = decode_episode(features, raw, decoders)
             rows = unify_episode(episode, self._specs[task.dataset], ref)
         except EpisodeError as exc:
-            row = quarantine_row(ref, str(exc))
-            yield beam.pvalue.TaggedOutput(
-                QUARANTINE, TableRows(QUARANTINE, task.dataset, task.input_hash, ref.reference, {k: [v] for k, v in row.items()})
-            )
+            yield _quarantine_rows(task, ref.reference, str(exc))
             return
         for table, columns in rows.tables.items():
             yield TableRows(table, task.dataset, task.input_hash, rows.episode_id, columns)
@@ -190,22 +189,23 @@ class IngestShards(beam.PTransform):
         self._progress_total = progress_total
 
     def expand(self, tasks):
-        read = tasks | "ReadShardRecords" >> beam.ParDo(ReadShardRecordsFn(self._progress_total)).with_outputs(
-            QUARANTINE, main="records"
-        )
-        unified = read.records | "UnifyEpisodes" >> beam.ParDo(UnifyEpisodesFn(self._specs)).with_outputs(
-            QUARANTINE, main="rows"
-        )
         return (
-            (unified.rows, unified[QUARANTINE], read[QUARANTINE])
-            | "MergeRows" >> beam.Flatten()
+            tasks
+            | "ReadShardRecords" >> beam.ParDo(ReadShardRecordsFn(self._progress_total))
+            | "UnifyEpisodes" >> beam.ParDo(UnifyEpisodesFn(self._specs))
             | "WriteLakePartitions" >> beam.ParDo(WriteLakePartitionsFn(self._lake, self._subdir))
         )
 
 
+RUNNER_ALIASES = {"DaskRunner": "apache_beam.runners.dask.dask_runner.DaskRunner"}
+
+
 def default_pipeline_options(args: Sequence[str] = ()) -> PipelineOptions:
     """DirectRunner unless the args say otherwise; any Beam option passes through."""
-    args = list(args)
+    args = [
+        f"--runner={RUNNER_ALIASES.get(a.split('=', 1)[1], a.split('=', 1)[1])}" if a.startswith("--runner=") else a
+        for a in args
+    ]
     if not any(a.startswith("--runner") for a in args):
         args.append("--runner=DirectRunner")
     return PipelineOptions(args)
