@@ -363,7 +363,10 @@ def write_fixture(
 ) -> Path:
     """Write one fixture dataset as a tfds builder dir out/<name>/<version>; returns that dir."""
     import tensorflow_datasets as tfds
+    from absl import logging as absl_logging
 
+    tfds.disable_progress_bar()
+    absl_logging.set_verbosity(absl_logging.ERROR)
     layout = LAYOUTS[name]
     hw = {k: scaled_size(v, image_size) for k, v in layout.images.items()}
     sample = motion_for(layout, seed, start_index)
