@@ -3,9 +3,10 @@ partitions; every other dataset is carried over unchanged."""
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
-from typing import Any, Iterable, Optional
+from typing import Any, Callable, Iterable, Optional
 
 from catalog.versions import Version, VersionDraft
 from warehouse.lake import FileEntry
@@ -54,7 +55,31 @@ def replace_datasets(
     merged = {k: v for k, v in (parent.datasets.items() if parent else []) if k not in touched}
     merged.update(datasets)
     kept_inputs = [i for i in (parent.inputs if parent else []) if i.get("dataset") not in touched]
-    return VersionDraft(operation, merged, tables, kept_inputs + inputs, config_hash(merged))
+    artifacts = drop_dataset_artifacts(parent.artifacts if parent else {}, touched)
+    return VersionDraft(operation, merged, tables, kept_inputs + inputs, config_hash(merged), artifacts)
+
+
+def drop_dataset_artifacts(artifacts: dict[str, Any], datasets: set[str]) -> dict[str, Any]:
+    """Artifacts with every trace of `datasets` removed (their frames were replaced: re-derive them)."""
+    out = copy.deepcopy(artifacts)
+    for enc in out.get("embeddings", {}).values():
+        enc["files"] = {f: d for f, d in enc.get("files", {}).items() if d not in datasets}
+    for idx in out.get("index", {}).values():
+        idx["datasets"] = {d: v for d, v in idx.get("datasets", {}).items() if d not in datasets}
+    return out
+
+
+def add_files(
+    parent: Version, operation: str, files: list[FileEntry], artifacts: dict[str, Any],
+    drop: Optional[Callable[[FileEntry], bool]] = None,
+) -> VersionDraft:
+    """The parent plus new files (and minus those `drop` selects), with updated artifacts."""
+    tables: dict[str, list[FileEntry]] = {}
+    for table, entries in parent.tables.items():
+        tables[table] = [e for e in entries if not (drop and drop(e))]
+    for e in files:
+        tables.setdefault(e.table, []).append(e)
+    return VersionDraft(operation, dict(parent.datasets), tables, list(parent.inputs), parent.config_hash, artifacts)
 
 
 def config_hash(datasets: dict[str, dict[str, Any]]) -> str:

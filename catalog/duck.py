@@ -21,6 +21,20 @@ def _sql_list(paths: list[str]) -> str:
     return "[" + ", ".join("'" + p.replace("'", "''") + "'" for p in paths) + "]"
 
 
+def _duckdb_compatible(schema: pa.Schema) -> pa.Schema:
+    """DuckDB reads float16 Parquet as FLOAT but cannot register float16 Arrow: widen for empty views."""
+    def widen(t: pa.DataType) -> pa.DataType:
+        if pa.types.is_float16(t):
+            return pa.float32()
+        if pa.types.is_list(t):
+            return pa.list_(widen(t.value_type))
+        if pa.types.is_fixed_size_list(t):
+            return pa.list_(widen(t.value_type), t.list_size)
+        return t
+
+    return pa.schema([pa.field(f.name, widen(f.type)) for f in schema])
+
+
 def datasets_table(version: Version) -> pa.Table:
     rows = []
     for name, d in version.datasets.items():
@@ -52,7 +66,7 @@ def connect(root: str | Path, version: Optional[str] = None) -> tuple[duckdb.Duc
         if files:
             con.execute(f"CREATE VIEW {table} AS SELECT * FROM read_parquet({_sql_list(files)})")
         else:
-            con.register(f"_empty_{table}", schema.empty_table())
+            con.register(f"_empty_{table}", _duckdb_compatible(schema).empty_table())
             con.execute(f"CREATE VIEW {table} AS SELECT * FROM _empty_{table}")
     con.register("_datasets", datasets_table(v))
     con.execute("CREATE VIEW datasets AS SELECT * FROM _datasets")

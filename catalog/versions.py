@@ -42,7 +42,7 @@ class Version:
     datasets: dict[str, dict[str, Any]]
     tables: dict[str, list[FileEntry]]
     schema_version: str = LAKE_SCHEMA_VERSION
-    extra: dict[str, Any] = field(default_factory=dict)
+    artifacts: dict[str, Any] = field(default_factory=dict)
 
     def files(self, table: str) -> list[FileEntry]:
         return list(self.tables.get(table, []))
@@ -64,7 +64,7 @@ class Version:
             "datasets": self.datasets,
             "counts": self.counts(),
             "tables": {t: [e.to_dict() for e in entries] for t, entries in self.tables.items()},
-            "extra": self.extra,
+            "artifacts": self.artifacts,
         }
 
     def summary(self) -> dict[str, Any]:
@@ -87,14 +87,18 @@ class Version:
             datasets=d.get("datasets", {}),
             tables={t: [FileEntry.from_dict(e) for e in entries] for t, entries in d.get("tables", {}).items()},
             schema_version=d.get("schema_version", "?"),
-            extra=d.get("extra", {}),
+            artifacts=d.get("artifacts", {}),
         )
 
 
-def content_hash(dataset_hashes: dict[str, str]) -> str:
+def content_hash(dataset_hashes: dict[str, str], artifacts: Optional[dict[str, Any]] = None) -> str:
     """A version's content hash: derived from each dataset's input hash (its inputs, its spec and the
-    schema version), so the same inputs and config give the same hash on any root, in any order."""
-    blob = json.dumps({"schema": LAKE_SCHEMA_VERSION, "datasets": dict(sorted(dataset_hashes.items()))}, sort_keys=True)
+    schema version) and the config of its derived artifacts (embeddings, indexes), so the same inputs
+    and config give the same hash on any root, in any order."""
+    blob = json.dumps(
+        {"schema": LAKE_SCHEMA_VERSION, "datasets": dict(sorted(dataset_hashes.items())), "artifacts": artifacts or {}},
+        sort_keys=True,
+    )
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
@@ -192,7 +196,7 @@ class VersionDraft:
     tables: dict[str, list[FileEntry]]
     inputs: list[dict[str, Any]]
     config_hash: str
-    extra: dict[str, Any] = field(default_factory=dict)
+    artifacts: dict[str, Any] = field(default_factory=dict)
 
 
 def commit_version(root: str | Path, build: Callable[[Optional[Version]], Optional[VersionDraft]]) -> tuple[Version, bool]:
@@ -208,7 +212,7 @@ def commit_version(root: str | Path, build: Callable[[Optional[Version]], Option
             if parent is None:
                 raise RTCacheError("nothing to commit")
             return parent, False
-        chash = content_hash({name: d["input_hash"] for name, d in draft.datasets.items()})
+        chash = content_hash({name: d["input_hash"] for name, d in draft.datasets.items()}, draft.artifacts)
         if parent is not None and parent.content_hash == chash:
             return parent, False
         seq = (parent.seq + 1) if parent else 1
@@ -224,7 +228,7 @@ def commit_version(root: str | Path, build: Callable[[Optional[Version]], Option
             inputs=draft.inputs,
             datasets=dict(sorted(draft.datasets.items())),
             tables=tables,
-            extra=draft.extra,
+            artifacts=draft.artifacts,
         )
         d = _versions_dir(root)
         d.mkdir(parents=True, exist_ok=True)

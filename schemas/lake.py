@@ -59,12 +59,57 @@ QUARANTINE = pa.schema(
     ]
 )
 
+# Embeddings are stored as float16: half the bytes of float32 (the paper's ~95 GB becomes ~48 GB)
+# and retrieval is exact over these stored values (float16 -> float32 is lossless). Encoders differ in
+# width, so the vector is a list whose length is the encoder's dimension.
+VECTOR16 = pa.list_(pa.float16())
+
+EMBEDDINGS = pa.schema(
+    [
+        ("dataset", pa.string()),
+        ("episode_id", pa.string()),
+        ("step_id", pa.int32()),
+        ("camera", pa.string()),
+        ("encoder", pa.string()),
+        ("vector", VECTOR16),
+    ]
+)
+
+# Paper eq. 2: the mean embedding per dataset (camera null) and per (dataset, camera), with its count,
+# in float64 so that appends update it exactly by a running mean.
+CENTROIDS = pa.schema(
+    [
+        ("dataset", pa.string()),
+        ("camera", pa.string()),
+        ("encoder", pa.string()),
+        ("count", pa.int64()),
+        ("vector", pa.list_(pa.float64())),
+    ]
+)
+
+# Paper Stage 2: a seeded sample of each dataset's (and each camera's; camera null = all cameras)
+# embeddings. `priority` is the seeded hash that orders the uniform sample (bottom-k sampling).
+LOCAL_INDEX = pa.schema(
+    [
+        ("dataset", pa.string()),
+        ("camera", pa.string()),
+        ("encoder", pa.string()),
+        ("episode_id", pa.string()),
+        ("step_id", pa.int32()),
+        ("priority", pa.float64()),
+        ("vector", VECTOR16),
+    ]
+)
+
 # Tables stored as Parquet, partitioned by dataset, in every lake version.
 LAKE_TABLES: dict[str, pa.Schema] = {
     "episodes": EPISODES,
     "steps": STEPS,
     "frames": FRAMES,
     "quarantine": QUARANTINE,
+    "embeddings": EMBEDDINGS,
+    "centroids": CENTROIDS,
+    "local_index": LOCAL_INDEX,
 }
 
 # The `datasets` view is built from the version manifest, not from Parquet.

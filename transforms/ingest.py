@@ -10,23 +10,24 @@ by one (dataset_info.json says how many there were), so input = ingested + quara
 
 from __future__ import annotations
 
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Optional, Sequence
 
 import apache_beam as beam
-from apache_beam.options.pipeline_options import PipelineOptions
 
 from schemas.errors import EpisodeError
 from schemas.spec import DatasetSpec
 from transforms.adapters import record_ref, unify_episode
+from transforms.lakeio import (
+    STAGED_MANIFEST, TableRows, WriteLakePartitionsFn, default_pipeline_options, read_staged_manifest,
+    write_staged_manifest,
+)
 from transforms.rlds import Shard, ShardCorruption, decode_episode, load_features, read_tfrecords, skip_image_decoders
-from warehouse.lake import FileEntry, write_partition_file
+from warehouse.lake import FileEntry
 
 QUARANTINE = "quarantine"
-STAGED_MANIFEST = "staged.json"
 
 
 @dataclass(frozen=True)
@@ -37,17 +38,6 @@ class ShardTask:
     source: str
     shard: Shard
     input_hash: str
-
-
-@dataclass(frozen=True)
-class TableRows:
-    """Rows of one table for one episode (or one quarantine entry), routed to the writer."""
-
-    table: str
-    dataset: str
-    input_hash: str
-    key: str
-    columns: dict[str, list]
 
 
 def _quarantine_rows(task: ShardTask, reference: str, reason: str) -> TableRows:
@@ -130,54 +120,6 @@ class UnifyEpisodesFn(beam.DoFn):
             yield TableRows(table, task.dataset, task.input_hash, rows.episode_id, columns)
 
 
-class WriteLakePartitionsFn(beam.DoFn):
-    """Buffer rows per (table, dataset) and write Parquet files of bounded size into staging.
-
-    Rows inside a file are sorted by key, and a file's name derives from its inputs and keys, so the
-    same episodes always give the same file."""
-
-    def __init__(self, lake: str, staging_subdir: str, max_bytes: int = 64 << 20):
-        self._lake = lake
-        self._subdir = staging_subdir
-        self._max_bytes = max_bytes
-
-    def start_bundle(self):
-        self._buffers: dict[tuple[str, str, str], list[TableRows]] = {}
-        self._sizes: dict[tuple[str, str, str], int] = {}
-
-    def _flush(self, group) -> FileEntry:
-        items = sorted(self._buffers.pop(group), key=lambda r: r.key)
-        self._sizes.pop(group, None)
-        table, dataset, input_hash = group
-        columns: dict[str, list] = {}
-        for item in items:
-            for name, values in item.columns.items():
-                columns.setdefault(name, []).extend(values)
-        keys = "|".join(dict.fromkeys(item.key for item in items))
-        return write_partition_file(self._lake, self._subdir, table, dataset, columns, f"{input_hash}|{keys}")
-
-    def process(self, rows: TableRows):
-        group = (rows.table, rows.dataset, rows.input_hash)
-        self._buffers.setdefault(group, []).append(rows)
-        size = sum(len(v) for v in rows.columns.get("jpeg", ())) + 64 * len(next(iter(rows.columns.values())))
-        self._sizes[group] = self._sizes.get(group, 0) + size
-        if self._sizes[group] >= self._max_bytes:
-            yield self._flush(group)
-
-    def finish_bundle(self):
-        from apache_beam.transforms.window import GlobalWindow
-        from apache_beam.utils.windowed_value import WindowedValue
-
-        for group in list(self._buffers):
-            yield WindowedValue(self._flush(group), 0, [GlobalWindow()])
-
-
-def _write_staged_manifest(entries: list[FileEntry], path: str) -> str:
-    data = sorted((e.to_dict() for e in entries), key=lambda d: d["path"])
-    Path(path).write_text(json.dumps({"files": data}, indent=1))
-    return path
-
-
 class IngestShards(beam.PTransform):
     """Composite: shard tasks -> staged Parquet files (one FileEntry per file written)."""
 
@@ -195,20 +137,6 @@ class IngestShards(beam.PTransform):
             | "UnifyEpisodes" >> beam.ParDo(UnifyEpisodesFn(self._specs))
             | "WriteLakePartitions" >> beam.ParDo(WriteLakePartitionsFn(self._lake, self._subdir))
         )
-
-
-RUNNER_ALIASES = {"DaskRunner": "apache_beam.runners.dask.dask_runner.DaskRunner"}
-
-
-def default_pipeline_options(args: Sequence[str] = ()) -> PipelineOptions:
-    """DirectRunner unless the args say otherwise; any Beam option passes through."""
-    args = [
-        f"--runner={RUNNER_ALIASES.get(a.split('=', 1)[1], a.split('=', 1)[1])}" if a.startswith("--runner=") else a
-        for a in args
-    ]
-    if not any(a.startswith("--runner") for a in args):
-        args.append("--runner=DirectRunner")
-    return PipelineOptions(args)
 
 
 def run_ingest_pipeline(
@@ -232,7 +160,6 @@ def run_ingest_pipeline(
             | "ListShards" >> beam.Create(tasks)
             | "Ingest" >> IngestShards(specs, lake, staging_subdir, total)
             | "CollectStagedFiles" >> beam.combiners.ToList()
-            | "WriteStagedManifest" >> beam.Map(_write_staged_manifest, manifest)
+            | "WriteStagedManifest" >> beam.Map(write_staged_manifest, manifest)
         )
-    data = json.loads(Path(manifest).read_text())
-    return [FileEntry.from_dict(d) for d in data["files"]]
+    return read_staged_manifest(manifest)

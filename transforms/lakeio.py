@@ -1,0 +1,105 @@
+"""Beam pieces shared by every pipeline that writes the lake: the row type, the partition writer,
+the staged-files manifest and the pipeline options."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import apache_beam as beam
+import numpy as np
+from apache_beam.options.pipeline_options import PipelineOptions
+
+from warehouse.lake import FileEntry, write_partition_file
+
+STAGED_MANIFEST = "staged.json"
+
+
+@dataclass(frozen=True)
+class TableRows:
+    """Rows of one table for one episode (or one quarantine entry), routed to the writer."""
+
+    table: str
+    dataset: str
+    input_hash: str
+    key: str
+    columns: dict[str, list]
+
+
+def _row_bytes(columns: dict[str, list]) -> int:
+    """Rough in-memory size of some rows (binary and array values counted; 64 bytes a row else)."""
+    n = 0
+    for values in columns.values():
+        for v in values:
+            if isinstance(v, (bytes, bytearray)):
+                n += len(v)
+            elif isinstance(v, np.ndarray):
+                n += v.nbytes
+    return n + 64 * len(next(iter(columns.values()), ()))
+
+
+class WriteLakePartitionsFn(beam.DoFn):
+    """Buffer rows per (table, dataset) and write Parquet files of bounded size into staging.
+
+    Rows inside a file are sorted by key, and a file's name derives from its inputs and keys, so the
+    same episodes always give the same file."""
+
+    def __init__(self, lake: str, staging_subdir: str, max_bytes: int = 64 << 20):
+        self._lake = lake
+        self._subdir = staging_subdir
+        self._max_bytes = max_bytes
+
+    def start_bundle(self):
+        self._buffers: dict[tuple[str, str, str], list[TableRows]] = {}
+        self._sizes: dict[tuple[str, str, str], int] = {}
+
+    def _flush(self, group) -> FileEntry:
+        items = sorted(self._buffers.pop(group), key=lambda r: r.key)
+        self._sizes.pop(group, None)
+        table, dataset, input_hash = group
+        columns: dict[str, list] = {}
+        for item in items:
+            for name, values in item.columns.items():
+                columns.setdefault(name, []).extend(values)
+        keys = "|".join(dict.fromkeys(item.key for item in items))
+        return write_partition_file(self._lake, self._subdir, table, dataset, columns, f"{input_hash}|{keys}")
+
+    def process(self, rows: TableRows):
+        group = (rows.table, rows.dataset, rows.input_hash)
+        self._buffers.setdefault(group, []).append(rows)
+        self._sizes[group] = self._sizes.get(group, 0) + _row_bytes(rows.columns)
+        if self._sizes[group] >= self._max_bytes:
+            yield self._flush(group)
+
+    def finish_bundle(self):
+        from apache_beam.transforms.window import GlobalWindow
+        from apache_beam.utils.windowed_value import WindowedValue
+
+        for group in list(self._buffers):
+            yield WindowedValue(self._flush(group), 0, [GlobalWindow()])
+
+
+def write_staged_manifest(entries: list[FileEntry], path: str) -> str:
+    data = sorted((e.to_dict() for e in entries), key=lambda d: d["path"])
+    Path(path).write_text(json.dumps({"files": data}, indent=1))
+    return path
+
+
+def read_staged_manifest(path: str) -> list[FileEntry]:
+    return [FileEntry.from_dict(d) for d in json.loads(Path(path).read_text())["files"]]
+
+
+RUNNER_ALIASES = {"DaskRunner": "apache_beam.runners.dask.dask_runner.DaskRunner"}
+
+
+def default_pipeline_options(args: Sequence[str] = ()) -> PipelineOptions:
+    """DirectRunner unless the args say otherwise; any Beam option passes through."""
+    args = [
+        f"--runner={RUNNER_ALIASES.get(a.split('=', 1)[1], a.split('=', 1)[1])}" if a.startswith("--runner=") else a
+        for a in args
+    ]
+    if not any(a.startswith("--runner") for a in args):
+        args.append("--runner=DirectRunner")
+    return PipelineOptions(args)
