@@ -42,6 +42,25 @@ def datasets_table(version: Version) -> pa.Table:
     return pa.Table.from_pylist(rows, schema=DATASETS)
 
 
+LOCAL_INDEX_STATS = pa.schema([
+    ("dataset", pa.string()), ("camera", pa.string()), ("encoder", pa.string()), ("sampling", pa.string()),
+    ("seed", pa.int64()), ("sample_size", pa.int64()), ("frames", pa.int64()), ("sampled", pa.int64()),
+    ("fraction", pa.float64()), ("note", pa.string()),
+])
+
+
+def local_index_stats_table(version: Version) -> pa.Table:
+    """Per dataset (camera null) and camera: what fraction of its frames the local index holds."""
+    rows = []
+    for enc, idx in version.artifacts.get("index", {}).items():
+        for ds, cams in idx.get("datasets", {}).items():
+            for cam, st in cams.items():
+                rows.append({"dataset": ds, "camera": None if cam == "_dataset" else cam, "encoder": enc,
+                             "sampling": idx["sampling"], "seed": idx["seed"], "sample_size": idx["sample_size"],
+                             "frames": st["frames"], "sampled": st["rows"], "fraction": st["fraction"], "note": st.get("note")})
+    return pa.Table.from_pylist(rows, schema=LOCAL_INDEX_STATS)
+
+
 def versions_table(root: str | Path) -> pa.Table:
     rows = [
         {"id": v.id, "seq": v.seq, "parent": v.parent, "created": v.created, "content_hash": v.content_hash,
@@ -70,6 +89,8 @@ def connect(root: str | Path, version: Optional[str] = None) -> tuple[duckdb.Duc
             con.execute(f"CREATE VIEW {table} AS SELECT * FROM _empty_{table}")
     con.register("_datasets", datasets_table(v))
     con.execute("CREATE VIEW datasets AS SELECT * FROM _datasets")
+    con.register("_local_index_stats", local_index_stats_table(v))
+    con.execute("CREATE VIEW local_index_stats AS SELECT * FROM _local_index_stats")
     con.register("_versions", versions_table(root))
     con.execute("CREATE VIEW versions AS SELECT * FROM _versions")
     return con, v

@@ -27,7 +27,10 @@ def _quiet_environment(verbose: bool) -> None:
         # construction, after Prefect has put a handler on root): import them now, while quiet.
         with contextlib.suppress(Exception):
             import apache_beam.io.gcp.internal.clients.bigquery  # noqa: F401
-        for name in ("apache_beam", "prefect", "absl", "tensorflow", "distributed"):
+        os.environ.setdefault("HF_HUB_OFFLINE", "1")
+        os.environ.setdefault("TRANSFORMERS_VERBOSITY", "error")
+        os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
+        for name in ("apache_beam", "prefect", "absl", "tensorflow", "distributed", "transformers"):
             logging.getLogger(name).setLevel(logging.CRITICAL)
 
 
@@ -111,6 +114,42 @@ def cmd_versions(args) -> int:
     return 0
 
 
+def cmd_embed(args) -> int:
+    from flows.embed import embed_flow
+
+    r = embed_flow(encoder=args.encoder, model_dir=args.model_dir, root=args.root, batch_size=args.batch_size,
+                   device=args.device, pipeline_args=_pipeline_args(args))
+    text = (f"version {r['version']}: {r['frames_embedded']} frames embedded with {r['encoder']} ({r['dim']}-d), "
+            f"{r['frames_quarantined']} quarantined" + ("" if r["created"] else " [nothing new to embed]"))
+    if r["tiny_random_weights"]:
+        text += "\nnote: these are tiny random models (rtcache models init-tiny): a weak key, for tests only"
+    _emit(args, r, text)
+    return 0
+
+
+def cmd_index(args) -> int:
+    from flows.index import index_flow
+
+    r = index_flow(root=args.root, encoder=args.encoder, sample_size=args.sample_size, sampling=args.sampling,
+                   seed=args.seed, clusters=args.clusters, version=args.version, pipeline_args=_pipeline_args(args))
+    rows = [{"dataset": ds, "camera": cam, "frames": st["frames"], "sampled": st["rows"], "fraction": st["fraction"]}
+            for ds, cams in r["datasets"].items() for cam, st in cams.items() if cam != "_dataset"]
+    text = f"version {r['version']}: {r['sampling']} local indexes (S={r['sample_size']}, seed {r['seed']}) for {r['encoder']}\n"
+    text += _table_text(rows) + "".join(f"\nnote: {n}" for n in r["notes"])
+    _emit(args, r, text)
+    return 0
+
+
+def cmd_models_init_tiny(args) -> int:
+    from transforms.encoders import write_tiny_models
+
+    written = write_tiny_models(args.out, seed=args.seed)
+    _emit(args, {"out": os.path.abspath(args.out), "models": written},
+          "\n".join(f"wrote {repo} -> {path}" for repo, path in written.items())
+          + "\nnote: random weights make a weak retrieval key; use them for tests and the offline demo only")
+    return 0
+
+
 def _pipeline_args(args) -> list[str]:
     out = []
     if args.runner:
@@ -157,6 +196,29 @@ def build_parser() -> argparse.ArgumentParser:
 
     v = sub.add_parser("versions", parents=[common], help="list lake versions, oldest first")
     v.set_defaults(func=cmd_versions)
+
+    e = sub.add_parser("embed", parents=[common, beam_opts], help="embed lake frames (RunInference) into a new version")
+    e.add_argument("--encoder", default="dinov2-siglip", help="dinov2-siglip (default), clip, clip:<model dir>, pixels")
+    e.add_argument("--model-dir", default=None, help="local model directory (default $RTCACHE_MODEL_DIR, else the HF cache)")
+    e.add_argument("--batch-size", type=int, default=64)
+    e.add_argument("--device", default="auto", help="auto (CUDA + float16 when present, else CPU float32), cpu, cuda")
+    e.set_defaults(func=cmd_embed)
+
+    x = sub.add_parser("index", parents=[common, beam_opts], help="build centroids and sampled local indexes")
+    x.add_argument("--encoder", default="dinov2-siglip")
+    x.add_argument("--sample-size", type=int, default=5000)
+    x.add_argument("--sampling", choices=["random", "cluster"], default="random")
+    x.add_argument("--seed", type=int, default=0)
+    x.add_argument("--clusters", type=int, default=16, help="k of k-means for --sampling cluster")
+    x.add_argument("--version", default=None, help="build from this version's embeddings (default: current)")
+    x.set_defaults(func=cmd_index)
+
+    m = sub.add_parser("models", help="model utilities")
+    msub = m.add_subparsers(dest="models_command", required=True)
+    t = msub.add_parser("init-tiny", parents=[common], help="write tiny random DINOv2, SigLIP and CLIP models")
+    t.add_argument("--out", required=True)
+    t.add_argument("--seed", type=int, default=0)
+    t.set_defaults(func=cmd_models_init_tiny)
     return p
 
 

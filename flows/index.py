@@ -1,0 +1,119 @@
+"""The index flow: centroids and sampled local indexes from one encoder's embeddings of a version."""
+
+from __future__ import annotations
+
+import copy
+import os
+import time
+from typing import Any, Optional
+
+import pyarrow.parquet as pq
+from prefect import flow, task
+from prefect.cache_policies import NO_CACHE
+
+from catalog.drafts import add_files
+from catalog.versions import Version, commit_version, get_version
+from schemas.errors import RTCacheError
+from transforms.index import EmbeddingsTask, IndexParams, run_index_pipeline, write_mmap_sidecars
+from warehouse.lake import FileEntry, lake_dir, publish_staged, remove_staging
+
+
+def _embeddings_outputs(version: Version, encoder: str) -> list[str]:
+    art = version.artifacts.get("embeddings", {}).get(encoder)
+    if not art:
+        have = ", ".join(version.artifacts.get("embeddings", {})) or "none"
+        raise RTCacheError(f"version {version.id} has no embeddings for encoder {encoder!r} (have: {have}); run `rtcache embed` first")
+    return list(art["outputs"])
+
+
+@task(name="plan-index", cache_policy=NO_CACHE)
+def plan_index_task(root: str, params: IndexParams, version: Optional[str]) -> tuple[Version, list[EmbeddingsTask]]:
+    if params.sample_size < 1:
+        raise RTCacheError("--sample-size must be at least 1")
+    if params.sampling not in ("random", "cluster"):
+        raise RTCacheError(f"unknown sampling {params.sampling!r} (random or cluster)")
+    v = get_version(root, version)
+    outputs = set(_embeddings_outputs(v, params.encoder))
+    lake = lake_dir(root)
+    return v, [EmbeddingsTask(e.dataset, str(lake / e.path)) for e in v.files("embeddings") if e.path in outputs]
+
+
+@task(name="run-index-pipeline", cache_policy=NO_CACHE)
+def index_pipeline_task(tasks: list[EmbeddingsTask], params: IndexParams, root: str, staging: str, pipeline_args: list[str]) -> list[FileEntry]:
+    return run_index_pipeline(tasks, params, str(lake_dir(root)), staging, pipeline_args) if tasks else []
+
+
+def index_stats(lake, files: list[FileEntry], sidecars: dict[str, Any], params: IndexParams) -> dict[str, Any]:
+    """Per dataset and camera: frames, sampled rows, the fraction sampled, and a note when S > frames."""
+    totals: dict[tuple[str, Optional[str]], int] = {}
+    for f in files:
+        if f.table == "centroids":
+            t = pq.read_table(lake / f.path, columns=["dataset", "camera", "count"]).to_pylist()
+            for r in t:
+                totals[(r["dataset"], r["camera"])] = int(r["count"])
+    out: dict[str, Any] = {}
+    for ds, cams in sidecars.items():
+        for cam, info in cams.items():
+            total = totals.get((ds, cam), info["rows"])
+            rec = {**info, "frames": total, "fraction": round(info["rows"] / total, 6) if total else 0.0}
+            if params.sample_size >= total:
+                rec["note"] = f"sample size {params.sample_size} >= the {total} frames of {ds}/{cam}: whole dataset taken"
+            out.setdefault(ds, {})[cam] = rec
+        ds_total = totals.get((ds, None), sum(c["frames"] for c in out[ds].values()))
+        out[ds]["_dataset"] = {"frames": ds_total, "rows": sum(c["rows"] for k, c in out[ds].items() if k != "_dataset"),
+                               "fraction": round(sum(c["rows"] for k, c in out[ds].items() if k != "_dataset") / ds_total, 6) if ds_total else 0.0}
+    return out
+
+
+@task(name="commit-index", cache_policy=NO_CACHE)
+def commit_index_task(root: str, params: IndexParams, built_from: Version, files: list[FileEntry], staging: str) -> tuple[Version, bool, dict]:
+    lake = lake_dir(root)
+    published = publish_staged(lake, files, staging)
+    sidecars = write_mmap_sidecars(lake, published, params)
+    stats = index_stats(lake, published, sidecars, params)
+    source_outputs = sorted(_embeddings_outputs(built_from, params.encoder))
+
+    def build(parent: Optional[Version]):
+        if parent is None or sorted(_embeddings_outputs(parent, params.encoder)) != source_outputs:
+            raise RTCacheError(f"the embeddings of {params.encoder!r} changed since {built_from.id}; run `rtcache index` again")
+        old = set(parent.artifacts.get("index", {}).get(params.encoder, {}).get("outputs", []))
+        artifacts = copy.deepcopy(parent.artifacts)
+        artifacts.setdefault("index", {})[params.encoder] = {
+            "sample_size": params.sample_size, "sampling": params.sampling, "seed": params.seed,
+            "clusters": params.clusters, "built_from": source_outputs,
+            "outputs": sorted(e.path for e in published), "datasets": stats,
+        }
+        return add_files(parent, "index", published, artifacts, drop=lambda e: e.path in old)
+
+    version, created = commit_version(root, build)
+    remove_staging(lake, staging)
+    return version, created, stats
+
+
+@flow(name="index")
+def index_flow(
+    root: str = ".rtcache",
+    encoder: str = "dinov2-siglip",
+    sample_size: int = 5000,
+    sampling: str = "random",
+    seed: int = 0,
+    clusters: int = 16,
+    version: Optional[str] = None,
+    pipeline_args: Optional[list[str]] = None,
+) -> dict[str, Any]:
+    """Build per-dataset centroids and seeded local-index samples; commit a new version."""
+    t0 = time.perf_counter()
+    params = IndexParams(encoder, sample_size, sampling, seed, clusters)
+    built_from, tasks = plan_index_task(root, params, version)
+    staging = f"staging/{time.time_ns()}-{os.getpid()}"
+    try:
+        files = index_pipeline_task(tasks, params, root, staging, pipeline_args or [])
+        v, created, stats = commit_index_task(root, params, built_from, files, staging)
+    finally:
+        remove_staging(lake_dir(root), staging)
+    notes = [c["note"] for ds in stats.values() for c in ds.values() if c.get("note")]
+    return {
+        "version": v.id, "parent": v.parent, "content_hash": v.content_hash, "created": created, "encoder": encoder,
+        "sample_size": sample_size, "sampling": sampling, "seed": seed, "built_from": built_from.id,
+        "datasets": stats, "notes": notes, "wall_s": round(time.perf_counter() - t0, 3),
+    }

@@ -1,0 +1,170 @@
+"""Batch embedding of lake frames with Beam's RunInference.
+
+    frames files | ReadFrames (decode JPEG) | RunInference(KeyedModelHandler(EncoderModelHandler))
+                 | ToEmbeddingRows | WriteLakePartitions | CollectStagedFiles
+
+Frames that fail to decode reach the handler as `DecodeFailure` and come out as quarantine rows;
+embedding proceeds for the rest. Each frames file gives its own embeddings file(s), named from the
+encoder, its weights hash and the frames file, so incremental runs embed only new frames files."""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Optional, Sequence
+
+import apache_beam as beam
+import numpy as np
+from apache_beam.ml.inference.base import KeyedModelHandler, ModelHandler, PredictionResult, RunInference
+
+from transforms.encoders import Encoder, EncoderInfo
+from transforms.lakeio import (
+    STAGED_MANIFEST, TableRows, WriteLakePartitionsFn, default_pipeline_options, read_staged_manifest,
+    write_staged_manifest,
+)
+from warehouse.lake import FileEntry
+
+
+@dataclass(frozen=True)
+class FramesTask:
+    """One frames file of the lake to embed."""
+
+    dataset: str
+    path: str  # absolute
+    rel_path: str  # as in the manifest
+
+
+@dataclass(frozen=True)
+class FrameKey:
+    dataset: str
+    episode_id: str
+    step_id: int
+    camera: str
+    frames_file: str
+
+    @property
+    def reference(self) -> str:
+        return f"{self.episode_id}/{self.step_id}/{self.camera}"
+
+
+@dataclass(frozen=True)
+class DecodeFailure:
+    reason: str
+
+
+def decode_jpeg(data: bytes) -> np.ndarray:
+    from PIL import Image
+
+    with Image.open(io.BytesIO(data)) as img:
+        return np.asarray(img.convert("RGB"))
+
+
+class ReadFramesFn(beam.DoFn):
+    """Stream a frames Parquet file in record batches; decode each JPEG (failures travel as values)."""
+
+    def __init__(self, batch_rows: int = 256):
+        self._batch_rows = batch_rows
+
+    def process(self, task: FramesTask):
+        import pyarrow.parquet as pq
+
+        pf = pq.ParquetFile(task.path)
+        cols = ["dataset", "episode_id", "step_id", "camera", "jpeg"]
+        for batch in pf.iter_batches(batch_size=self._batch_rows, columns=cols):
+            d = batch.to_pydict()
+            for ds, ep, st, cam, jpeg in zip(d["dataset"], d["episode_id"], d["step_id"], d["camera"], d["jpeg"]):
+                key = FrameKey(ds, ep, int(st), cam, task.rel_path)
+                try:
+                    value: Any = decode_jpeg(jpeg)
+                except Exception as exc:  # any decoder failure is the frame's problem, not the run's
+                    value = DecodeFailure(f"frame does not decode: {type(exc).__name__}: {exc}".splitlines()[0][:200])
+                yield key, value
+
+
+class EncoderModelHandler(ModelHandler[Any, Optional[np.ndarray], Encoder]):
+    """RunInference handler: loads the encoder once per worker, embeds batches of decoded frames."""
+
+    def __init__(self, info: EncoderInfo, device: str = "auto", min_batch_size: int = 8, max_batch_size: int = 64):
+        super().__init__(min_batch_size=min_batch_size, max_batch_size=max_batch_size)
+        self._info = info
+        self._device = device
+
+    def load_model(self) -> Encoder:
+        return Encoder(self._info, self._device)
+
+    def run_inference(self, batch: Sequence[Any], model: Encoder, inference_args: Optional[dict] = None) -> Iterable[PredictionResult]:
+        good = [i for i, x in enumerate(batch) if isinstance(x, np.ndarray)]
+        vectors = model.embed([batch[i] for i in good])
+        out: list[Optional[np.ndarray]] = [None] * len(batch)
+        for i, v in zip(good, vectors):
+            out[i] = v
+        return [PredictionResult(x, v) for x, v in zip(batch, out)]
+
+    def get_num_bytes(self, batch: Sequence[Any]) -> int:
+        return sum(x.nbytes for x in batch if isinstance(x, np.ndarray))
+
+    def get_metrics_namespace(self) -> str:
+        return "rtcache_embed"
+
+
+class ToEmbeddingRowsFn(beam.DoFn):
+    """(key, prediction) -> an embeddings row (float16) or a quarantine row with the reason."""
+
+    def __init__(self, info: EncoderInfo):
+        self._encoder = info.name
+        self._group = f"{info.name}|{info.weights_hash}"
+
+    def process(self, item):
+        key, result = item
+        group = f"{self._group}|{key.frames_file}"
+        sort_key = f"{key.episode_id}|{key.step_id:08d}|{key.camera}"
+        if result.inference is None:
+            reason = result.example.reason if isinstance(result.example, DecodeFailure) else "no embedding produced"
+            yield TableRows("quarantine", key.dataset, group, sort_key, {
+                "dataset": [key.dataset], "source": [f"embed:{self._encoder}:{key.frames_file}"],
+                "reference": [key.reference], "reason": [reason]})
+            return
+        yield TableRows("embeddings", key.dataset, group, sort_key, {
+            "dataset": [key.dataset], "episode_id": [key.episode_id], "step_id": [key.step_id], "camera": [key.camera],
+            "encoder": [self._encoder], "vector": [np.asarray(result.inference, dtype=np.float16)]})
+
+
+class EmbedFrames(beam.PTransform):
+    """Composite: frames-file tasks -> staged embeddings (and quarantine) files."""
+
+    def __init__(self, info: EncoderInfo, lake: str, staging_subdir: str, device: str = "auto",
+                 min_batch_size: int = 8, max_batch_size: int = 64):
+        super().__init__()
+        self._info = info
+        self._lake = lake
+        self._subdir = staging_subdir
+        self._handler = KeyedModelHandler(EncoderModelHandler(info, device, min_batch_size, max_batch_size))
+
+    def expand(self, tasks):
+        return (
+            tasks
+            | "ReadFrames" >> beam.ParDo(ReadFramesFn())
+            | "Embed" >> RunInference(self._handler)
+            | "ToEmbeddingRows" >> beam.ParDo(ToEmbeddingRowsFn(self._info))
+            | "WriteLakePartitions" >> beam.ParDo(WriteLakePartitionsFn(self._lake, self._subdir))
+        )
+
+
+def run_embed_pipeline(
+    tasks: Sequence[FramesTask], info: EncoderInfo, lake: str, staging_subdir: str, device: str = "auto",
+    batch_size: int = 64, pipeline_args: Sequence[str] = (), pipeline: Optional[beam.Pipeline] = None,
+) -> list[FileEntry]:
+    """Embed the frames of `tasks`; returns the staged files written."""
+    manifest = str(Path(lake) / staging_subdir / STAGED_MANIFEST)
+    (Path(lake) / staging_subdir).mkdir(parents=True, exist_ok=True)
+    p = pipeline if pipeline is not None else beam.Pipeline(options=default_pipeline_options(pipeline_args))
+    with p:
+        (
+            p
+            | "ListFramesFiles" >> beam.Create(list(tasks))
+            | "EmbedFrames" >> EmbedFrames(info, lake, staging_subdir, device, min(8, batch_size), batch_size)
+            | "CollectStagedFiles" >> beam.combiners.ToList()
+            | "WriteStagedManifest" >> beam.Map(write_staged_manifest, manifest)
+        )
+    return read_staged_manifest(manifest)
