@@ -1,0 +1,100 @@
+"""Embedding throughput: the whole embed pipeline against the bare model forward pass.
+
+    .venv/bin/python bench/embed.py [--episodes 8] [--image-size 128] [--batch-size 64] [--model-dir DIR] [--json]
+
+Both sides run on the same device over the same frames in the same batches, in one run. The
+pipeline figure covers reading frames from the lake, JPEG decode, batched preprocessing, the
+forward pass, float16 conversion and writing Parquet (Beam DirectRunner, RunInference). The bare
+figure is the model forward alone on already-preprocessed batches. Without --model-dir the tiny
+random models of `rtcache models init-tiny` are used (real widths 1024 + 1152, one layer, 56 px)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+DATASETS = ("jaco_play", "taco_play", "austin_buds_dataset_converted_externally_to_rlds", "fractal20220817_data")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("--episodes", type=int, default=8)
+    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--encoder", default="dinov2-siglip")
+    p.add_argument("--model-dir", default=None)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--json", action="store_true")
+    a = p.parse_args(argv)
+
+    from flows.cli import _quiet_environment
+
+    _quiet_environment(False)
+    import pyarrow.parquet as pq
+
+    from catalog.versions import current_version
+    from flows.ingest import ingest_flow
+    from transforms.embed import FramesTask, decode_jpeg, run_embed_pipeline
+    from transforms.encoders import Encoder, resolve_encoder, write_tiny_models
+    from transforms.fixtures import write_fixtures
+    from warehouse.lake import lake_dir
+
+    work = Path(tempfile.mkdtemp(prefix="rtcache-bench-embed-"))
+    model_dir = a.model_dir or str(work / "models")
+    if not a.model_dir:
+        write_tiny_models(model_dir)
+    dirs = write_fixtures(work / "src", DATASETS, episodes=a.episodes, seed=0, image_size=a.image_size)
+    root = work / "root"
+    ingest_flow(sources=[str(d) for d in dirs], root=str(root))
+    v = current_version(root)
+    tasks = [FramesTask(e.dataset, str(lake_dir(root) / e.path), e.path) for e in v.files("frames")]
+    info = resolve_encoder(a.encoder, model_dir)
+
+    # bare forward pass: the same frames, preprocessed ahead of time, in the same batch size
+    enc = Encoder(info, a.device)
+    frames = [decode_jpeg(j) for t in tasks for j in pq.read_table(t.path, columns=["jpeg"])["jpeg"].to_pylist()]
+    batches = [frames[i : i + a.batch_size] for i in range(0, len(frames), a.batch_size)]
+    pre = [[part.pre(b).to(part.device, part.dtype) for part in enc._parts] for b in batches]
+    enc.forward_preprocessed(pre[0])  # warm-up
+    t0 = time.perf_counter()
+    for x in pre:
+        enc.forward_preprocessed(x)
+    if enc.device.startswith("cuda"):
+        import torch
+
+        torch.cuda.synchronize()
+    forward_s = time.perf_counter() - t0
+
+    run_embed_pipeline(tasks[:1], info, str(lake_dir(root)), "bench/warm", a.device, a.batch_size)  # warm-up
+    t0 = time.perf_counter()
+    files = run_embed_pipeline(tasks, info, str(lake_dir(root)), "bench/run", a.device, a.batch_size)
+    pipeline_s = time.perf_counter() - t0
+    embedded = sum(f.rows for f in files if f.table == "embeddings")
+    assert embedded == len(frames), (embedded, len(frames))
+
+    result = {
+        "encoder": info.name, "dim": info.dim, "tiny_random_weights": info.tiny, "device": enc.device,
+        "frames": len(frames), "batch_size": a.batch_size, "image_size": a.image_size,
+        "pipeline_s": round(pipeline_s, 3), "forward_s": round(forward_s, 3),
+        "pipeline_frames_per_s": round(len(frames) / pipeline_s, 1), "forward_frames_per_s": round(len(frames) / forward_s, 1),
+        "ratio_pipeline_to_forward": round(pipeline_s / forward_s, 3), "target_ratio": 1.3,
+    }
+    if a.json:
+        print(json.dumps(result))
+    else:
+        for k, val in result.items():
+            print(f"{k:>28}: {val}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
