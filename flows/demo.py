@@ -1,4 +1,5 @@
-"""`make demo`: the main job end to end on embedded defaults: fixtures -> ingest -> a few queries.
+"""`make demo`: the main job end to end on embedded defaults: fixtures -> ingest -> tiny random
+encoders -> embed -> centroids and local indexes -> a few queries.
 
 It drives the `rtcache` CLI itself, so the demo exercises exactly what users run."""
 
@@ -16,6 +17,8 @@ QUERIES = (
     "SELECT dataset, count(*) AS steps, round(sum(t) / count(*), 2) AS mean_t, count(DISTINCT episode_id) AS episodes FROM steps GROUP BY dataset ORDER BY dataset",
     "SELECT camera, count(*) AS frames, min(height) AS min_h, max(width) AS max_w FROM frames GROUP BY camera ORDER BY frames DESC",
     "SELECT dataset, episode_id, step_id, round(action[1], 4) AS dx, round(action[7], 1) AS gripper FROM steps WHERE is_last ORDER BY dataset LIMIT 5",
+    "SELECT encoder, count(*) AS frames, len(any_value(vector)) AS dim FROM embeddings GROUP BY encoder",
+    "SELECT dataset, camera, frames, sampled, round(fraction, 3) AS fraction FROM local_index_stats WHERE camera IS NOT NULL ORDER BY dataset, camera LIMIT 8",
 )
 
 
@@ -32,7 +35,12 @@ def run(out: str, episodes: int = 4, seed: int = 0) -> int:
     if not os.path.isdir(fixtures):  # fixtures are deterministic by seed: reuse them when present
         _step(["fixtures", "--out", fixtures, "--episodes", str(episodes), "--seed", str(seed)])
     sources = [x for name in sorted(os.listdir(fixtures)) for x in ("--source", os.path.join(fixtures, name))]
+    models = os.path.join(out, "models")
     _step(["ingest", *sources, "--root", root])
+    if not os.path.isdir(models):
+        _step(["models", "init-tiny", "--out", models])
+    _step(["embed", "--encoder", "dinov2-siglip", "--model-dir", models, "--root", root])
+    _step(["index", "--encoder", "dinov2-siglip", "--sample-size", "50", "--sampling", "random", "--seed", "0", "--root", root])
     _step(["versions", "--root", root])
     for sql in QUERIES:
         _step(["query", sql, "--root", root])
