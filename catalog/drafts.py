@@ -62,10 +62,17 @@ def replace_datasets(
 def drop_dataset_artifacts(artifacts: dict[str, Any], datasets: set[str]) -> dict[str, Any]:
     """Artifacts with every trace of `datasets` removed (their frames were replaced: re-derive them)."""
     out = copy.deepcopy(artifacts)
+
+    def kept(path: str) -> bool:
+        return not any(f"/dataset={d}/" in path for d in datasets)
+
     for enc in out.get("embeddings", {}).values():
         enc["files"] = {f: d for f, d in enc.get("files", {}).items() if d not in datasets}
+        enc["outputs"] = [p for p in enc.get("outputs", []) if kept(p)]
     for idx in out.get("index", {}).values():
         idx["datasets"] = {d: v for d, v in idx.get("datasets", {}).items() if d not in datasets}
+        idx["outputs"] = [p for p in idx.get("outputs", []) if kept(p)]
+        idx["built_from"] = [p for p in idx.get("built_from", []) if kept(p)]
     return out
 
 

@@ -75,7 +75,8 @@ def commit_embed_task(root: str, info: EncoderInfo, tasks: list[FramesTask], fil
         done = {f: d for f, d in (art.get("files", {}).items() if same_weights else []) if f in present}
         done.update({t.rel_path: t.dataset for t in tasks if t.rel_path in present})
         new_embeddings = [e for e in published if e.table == "embeddings"]
-        outputs = [p for p in (art.get("outputs", []) if same_weights else []) if any(e.path == p for e in parent.files("embeddings"))]
+        stored = {e.path for e in parent.files("embeddings")}
+        outputs = [p for p in (art.get("outputs", []) if same_weights else []) if p in stored]
         artifacts = copy.deepcopy(parent.artifacts)
         artifacts.setdefault("embeddings", {})[info.name] = {
             "dim": info.dim, "weights_hash": info.weights_hash, "dtype": "float16", "tiny": info.tiny,

@@ -6,6 +6,8 @@ adapters recover it."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -372,11 +374,12 @@ def write_fixture(
     sample = motion_for(layout, seed, start_index)
     features = _features(layout, hw, sample)
     examples = [(i, _episode(layout, seed, i, hw)) for i in range(start_index, start_index + episodes)]
-    tfds.dataset_builders.store_as_tfds_dataset(
-        name=name, version=FIXTURE_VERSION, features=features, split_datasets={"train": examples},
-        data_dir=str(out), disable_shuffling=True,
-        description=f"RT-Cache synthetic fixture shaped like Open-X {name} (seed {seed}).",
-    )
+    with contextlib.redirect_stdout(io.StringIO()):  # tfds prints "Downloading and preparing ..."
+        tfds.dataset_builders.store_as_tfds_dataset(
+            name=name, version=FIXTURE_VERSION, features=features, split_datasets={"train": examples},
+            data_dir=str(out), disable_shuffling=True,
+            description=f"RT-Cache synthetic fixture shaped like Open-X {name} (seed {seed}).",
+        )
     return Path(out) / name / FIXTURE_VERSION
 
 
