@@ -1,6 +1,6 @@
 """Ingest throughput: `rtcache ingest` against tfds alone iterating the same steps (images not decoded).
 
-    .venv/bin/python bench/ingest.py [--episodes 20] [--image-size 128] [--json]
+    .venv/bin/python bench/ingest.py [--episodes 100] [--image-size 128] [--json]
 
 Prints steps/s and the wall-time ratio ingest / tfds, measured in one run. Two ingest figures:
 the whole CLI command (a fresh process: imports, Prefect's temporary server, Beam, commit) and the
@@ -43,7 +43,7 @@ def tfds_iterate(dirs: list[Path]) -> tuple[float, int]:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser()
-    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--image-size", default="128")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import io
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Iterable, Optional, Sequence
 
 import apache_beam as beam
@@ -19,10 +18,7 @@ import numpy as np
 from apache_beam.ml.inference.base import KeyedModelHandler, ModelHandler, PredictionResult, RunInference
 
 from transforms.encoders import Encoder, EncoderInfo
-from transforms.lakeio import (
-    STAGED_MANIFEST, TableRows, WriteLakePartitionsFn, default_pipeline_options, read_staged_manifest,
-    write_staged_manifest,
-)
+from transforms.lakeio import TableRows, WriteLakePartitionsFn, run_to_staging
 from warehouse.lake import FileEntry
 
 
@@ -156,15 +152,5 @@ def run_embed_pipeline(
     batch_size: int = 64, pipeline_args: Sequence[str] = (), pipeline: Optional[beam.Pipeline] = None,
 ) -> list[FileEntry]:
     """Embed the frames of `tasks`; returns the staged files written."""
-    manifest = str(Path(lake) / staging_subdir / STAGED_MANIFEST)
-    (Path(lake) / staging_subdir).mkdir(parents=True, exist_ok=True)
-    p = pipeline if pipeline is not None else beam.Pipeline(options=default_pipeline_options(pipeline_args))
-    with p:
-        (
-            p
-            | "ListFramesFiles" >> beam.Create(list(tasks))
-            | "EmbedFrames" >> EmbedFrames(info, lake, staging_subdir, device, min(8, batch_size), batch_size)
-            | "CollectStagedFiles" >> beam.combiners.ToList()
-            | "WriteStagedManifest" >> beam.Map(write_staged_manifest, manifest)
-        )
-    return read_staged_manifest(manifest)
+    transform = EmbedFrames(info, lake, staging_subdir, device, min(8, batch_size), batch_size)
+    return run_to_staging(lake, staging_subdir, "EmbedFrames", tasks, transform, pipeline_args, pipeline)

@@ -18,10 +18,7 @@ from typing import Any, Optional, Sequence
 import apache_beam as beam
 import numpy as np
 
-from transforms.lakeio import (
-    STAGED_MANIFEST, TableRows, WriteLakePartitionsFn, default_pipeline_options, read_staged_manifest,
-    write_staged_manifest,
-)
+from transforms.lakeio import TableRows, WriteLakePartitionsFn, run_to_staging
 from warehouse.lake import FileEntry
 
 ALL_CAMERAS = None  # camera value of dataset-wide centroids and samples
@@ -188,18 +185,8 @@ def run_index_pipeline(
     tasks: Sequence[EmbeddingsTask], params: IndexParams, lake: str, staging_subdir: str,
     pipeline_args: Sequence[str] = (), pipeline: Optional[beam.Pipeline] = None,
 ) -> list[FileEntry]:
-    manifest = str(Path(lake) / staging_subdir / STAGED_MANIFEST)
-    (Path(lake) / staging_subdir).mkdir(parents=True, exist_ok=True)
-    p = pipeline if pipeline is not None else beam.Pipeline(options=default_pipeline_options(pipeline_args))
-    with p:
-        (
-            p
-            | "ListEmbeddingsFiles" >> beam.Create(list(tasks))
-            | "BuildIndex" >> BuildIndex(params, lake, staging_subdir)
-            | "CollectStagedFiles" >> beam.combiners.ToList()
-            | "WriteStagedManifest" >> beam.Map(write_staged_manifest, manifest)
-        )
-    return read_staged_manifest(manifest)
+    return run_to_staging(lake, staging_subdir, "BuildIndex", tasks, BuildIndex(params, lake, staging_subdir),
+                          pipeline_args, pipeline)
 
 
 def write_mmap_sidecars(lake: str | Path, version_files: Sequence[FileEntry], params: IndexParams) -> dict[str, Any]:

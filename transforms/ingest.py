@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import sys
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Iterable, Optional, Sequence
 
 import apache_beam as beam
@@ -20,10 +19,7 @@ import apache_beam as beam
 from schemas.errors import EpisodeError
 from schemas.spec import DatasetSpec
 from transforms.adapters import record_ref, unify_episode
-from transforms.lakeio import (
-    STAGED_MANIFEST, TableRows, WriteLakePartitionsFn, default_pipeline_options, read_staged_manifest,
-    write_staged_manifest,
-)
+from transforms.lakeio import TableRows, WriteLakePartitionsFn, run_to_staging
 from transforms.rlds import Shard, ShardCorruption, decode_episode, load_features, read_tfrecords, skip_image_decoders
 from warehouse.lake import FileEntry
 
@@ -150,16 +146,6 @@ def run_ingest_pipeline(
 ) -> list[FileEntry]:
     """Run the ingest on the given (or a new) pipeline; returns the staged files it wrote."""
     tasks = list(tasks)
-    manifest = str(Path(lake) / staging_subdir / STAGED_MANIFEST)
-    (Path(lake) / staging_subdir).mkdir(parents=True, exist_ok=True)
     total = sum(t.shard.expected_records for t in tasks) if progress else 0
-    p = pipeline if pipeline is not None else beam.Pipeline(options=default_pipeline_options(pipeline_args))
-    with p:
-        (
-            p
-            | "ListShards" >> beam.Create(tasks)
-            | "Ingest" >> IngestShards(specs, lake, staging_subdir, total)
-            | "CollectStagedFiles" >> beam.combiners.ToList()
-            | "WriteStagedManifest" >> beam.Map(write_staged_manifest, manifest)
-        )
-    return read_staged_manifest(manifest)
+    return run_to_staging(lake, staging_subdir, "Ingest", tasks, IngestShards(specs, lake, staging_subdir, total),
+                          pipeline_args, pipeline)

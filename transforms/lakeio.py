@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Optional, Sequence
 
 import apache_beam as beam
 import numpy as np
@@ -103,3 +103,24 @@ def default_pipeline_options(args: Sequence[str] = ()) -> PipelineOptions:
     if not any(a.startswith("--runner") for a in args):
         args.append("--runner=DirectRunner")
     return PipelineOptions(args)
+
+
+def run_to_staging(
+    lake: str, staging_subdir: str, label: str, items: Sequence, transform: beam.PTransform,
+    pipeline_args: Sequence[str] = (), pipeline: Optional[beam.Pipeline] = None,
+) -> list[FileEntry]:
+    """Run `Create(items) | transform` (a transform that writes staged lake files and emits their
+    FileEntry) on the given or a new pipeline; collect the entries through a staged manifest."""
+    manifest = str(Path(lake) / staging_subdir / STAGED_MANIFEST)
+    (Path(lake) / staging_subdir).mkdir(parents=True, exist_ok=True)
+    p = pipeline if pipeline is not None else beam.Pipeline(options=default_pipeline_options(pipeline_args))
+    with p:
+        (
+            p
+            | f"List{label}" >> beam.Create(list(items))
+            | label >> transform
+            | "CollectStagedFiles" >> beam.combiners.ToList()
+            | "WriteStagedManifest" >> beam.Map(write_staged_manifest, manifest)
+        )
+    return read_staged_manifest(manifest)
+
