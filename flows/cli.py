@@ -13,6 +13,8 @@ import os
 import sys
 from typing import Any, Optional, Sequence
 
+import numpy as np
+
 
 def _quiet_environment(verbose: bool) -> None:
     """Keep library chatter (Prefect, Beam, TensorFlow) off the user's terminal unless asked for."""
@@ -150,6 +152,83 @@ def cmd_models_init_tiny(args) -> int:
     return 0
 
 
+def _qdrant_args(args) -> tuple:
+    return getattr(args, "qdrant_url", None), getattr(args, "qdrant_path", None)
+
+
+def cmd_publish(args) -> int:
+    from flows.publish import publish_flow
+
+    url, path = _qdrant_args(args)
+    r = publish_flow(root=args.root, version=args.version, qdrant_url=url, qdrant_path=path,
+                     mongo_uri=args.mongo_uri or os.environ.get("RTCACHE_MONGO_URI"),
+                     mongo_db=args.mongo_db, mongo_collection=args.mongo_collection)
+    lines = [f"published {r['version']} to Qdrant {r['qdrant']['endpoint']}: "
+             + ", ".join(f"{c['collection']} ({c['points']} points)" for c in r["qdrant"]["collections"].values())]
+    if "mongodb" in r:
+        lines.append(f"published {r['mongodb']['documents']} step documents to MongoDB {r['mongodb']['endpoint']}")
+    _emit(args, r, "\n".join(lines))
+    return 0
+
+
+def cmd_search(args) -> int:
+    import time
+
+    from runtime.memory import Memory
+    from runtime.records import LakeRecordStore, MongoRecordStore
+    from runtime.search import SearchParams, load_query_image, search_vector
+    from transforms.encoders import Encoder, resolve_encoder
+    from warehouse.publish import published_version, qdrant_target
+
+    image = load_query_image(args.image)
+    version = args.version or published_version(args.root)
+    memory = Memory(args.root, args.encoder, version)
+    camera = None if args.any_camera else args.camera
+    if camera is not None:
+        memory.check_query(np.zeros(memory.dim, np.float32) + 1, camera)  # unknown camera: fail before embedding
+    t = time.perf_counter()
+    encoder = Encoder(resolve_encoder(args.encoder, args.model_dir), args.device)
+    load_ms = (time.perf_counter() - t) * 1e3
+    t = time.perf_counter()
+    vector = encoder.embed([image])[0]
+    embed_ms = (time.perf_counter() - t) * 1e3
+    mongo_uri = args.mongo_uri or os.environ.get("RTCACHE_MONGO_URI")
+    if mongo_uri:
+        from warehouse.mongo import MongoStore
+
+        records = MongoRecordStore(MongoStore(mongo_uri, args.mongo_db, args.mongo_collection))
+    else:
+        records = LakeRecordStore(args.root, memory.version.id)
+    qdrant = None
+    url, path = _qdrant_args(args)
+    if url or path:
+        from warehouse.qdrant import QdrantStore, collection_name
+
+        qdrant = (QdrantStore(qdrant_target(args.root, url, path)), collection_name(args.encoder))
+    params = SearchParams(args.k, args.m, args.n, args.mode, camera, args.choice, args.weighted)
+    result = search_vector(memory, records, vector, params, qdrant)
+    result["timing_ms"] = {"model_load": round(load_ms, 3), "embed": round(embed_ms, 3), **result["timing_ms"]}
+    rows = [{k: nb[k] for k in ("score", "dataset", "episode_id", "step_id", "camera", "short")} for nb in result["neighbours"][:10]]
+    text = _table_text(rows) + "\nsnippet:\n" + "\n".join("  " + " ".join(f"{x:+.4f}" for x in a) for a in result["snippet"])
+    text += "\ntiming (ms): " + ", ".join(f"{k} {v:.1f}" for k, v in result["timing_ms"].items())
+    _emit(args, result, text)
+    return 0
+
+
+def cmd_verify(args) -> int:
+    from catalog.versions import get_version
+    from warehouse.publish import published_version, qdrant_target, verify
+
+    url, path = _qdrant_args(args)
+    version = get_version(args.root, args.version or published_version(args.root))
+    mongo_uri = args.mongo_uri or os.environ.get("RTCACHE_MONGO_URI")
+    r = verify(args.root, version, qdrant_target(args.root, url, path),
+               (mongo_uri, args.mongo_db, args.mongo_collection) if mongo_uri else None)
+    text = _table_text([{k: c.get(k) for k in ("store", "dataset", "camera", "lake", "store_count", "sampled", "ok")} for c in r["checks"]])
+    _emit(args, r, text + f"\n{'OK' if r['ok'] else 'MISMATCH'}: version {r['version']}")
+    return 0 if r["ok"] else 1
+
+
 def _pipeline_args(args) -> list[str]:
     out = []
     if args.runner:
@@ -212,6 +291,37 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--clusters", type=int, default=16, help="k of k-means for --sampling cluster")
     x.add_argument("--version", default=None, help="build from this version's embeddings (default: current)")
     x.set_defaults(func=cmd_index)
+
+    stores = argparse.ArgumentParser(add_help=False)
+    stores.add_argument("--qdrant-url", default=None, help="Qdrant server URL (API key from $RTCACHE_QDRANT_API_KEY)")
+    stores.add_argument("--qdrant-path", default=None, help="embedded Qdrant directory (default ROOT/qdrant)")
+    stores.add_argument("--mongo-uri", default=None, help="MongoDB URI (default $RTCACHE_MONGO_URI; none: the lake)")
+    stores.add_argument("--mongo-db", default="rtcache")
+    stores.add_argument("--mongo-collection", default="steps")
+
+    pb = sub.add_parser("publish", parents=[common, stores], help="publish a version to Qdrant (and MongoDB)")
+    pb.add_argument("--version", default=None)
+    pb.set_defaults(func=cmd_publish)
+
+    se = sub.add_parser("search", parents=[common, stores], help="retrieve neighbours and an N-step snippet for a frame")
+    se.add_argument("--image", required=True)
+    se.add_argument("--camera", default="front", help="camera role of the query (frames of that role only)")
+    se.add_argument("--any-camera", action="store_true", help="search frames of every camera role")
+    se.add_argument("--k", type=int, default=50)
+    se.add_argument("--m", type=int, default=3)
+    se.add_argument("--n", type=int, default=3)
+    se.add_argument("--mode", choices=["hierarchical", "filtered", "exact"], default="hierarchical")
+    se.add_argument("--choice", choices=["best", "mean"], default="best")
+    se.add_argument("--weighted", action="store_true", help="similarity-weighted mean")
+    se.add_argument("--encoder", default="dinov2-siglip")
+    se.add_argument("--model-dir", default=None)
+    se.add_argument("--device", default="auto")
+    se.add_argument("--version", default=None, help="pin a memory version (default: the latest published)")
+    se.set_defaults(func=cmd_search)
+
+    vf = sub.add_parser("verify", parents=[common, stores], help="cross-check counts and ids: lake vs Qdrant vs MongoDB")
+    vf.add_argument("--version", default=None)
+    vf.set_defaults(func=cmd_verify)
 
     m = sub.add_parser("models", help="model utilities")
     msub = m.add_subparsers(dest="models_command", required=True)

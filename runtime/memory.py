@@ -1,0 +1,194 @@
+"""The memory as the runtime sees it: centroids, sampled local indexes and all embeddings of one
+encoder in one lake version, searched three ways.
+
+- `hierarchical` (the paper's Stage 2-3): cosine to per-dataset centroids -> top m datasets -> k-NN in
+  each one's sampled local index -> pool -> top K.
+- `filtered`: top m datasets by centroid, then k-NN over all their frames (here, or Qdrant with a
+  dataset filter), so no recall is lost to sampling.
+- `exact`: brute force over everything; the ground truth.
+Camera-consistent by default: only frames (and centroids) of the query's camera role."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from schemas.errors import RTCacheError
+
+MODES = ("hierarchical", "filtered", "exact")
+
+
+@dataclass(frozen=True)
+class Neighbour:
+    score: float
+    dataset: str
+    episode_id: str
+    step_id: int
+    camera: str
+
+
+@dataclass
+class Block:
+    """Vectors of one (dataset, camera) with their ids; float32 rows, unit norm."""
+
+    dataset: str
+    camera: str
+    episodes: list
+    steps: np.ndarray
+    vectors: np.ndarray
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float32)
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+
+
+class Memory:
+    def __init__(self, root: str, encoder: str, version: Optional[str] = None):
+        from catalog.versions import get_version
+
+        self.root = root
+        self.encoder = encoder
+        self.version = get_version(root, version)
+        emb = self.version.artifacts.get("embeddings", {}).get(encoder)
+        if not emb:
+            raise RTCacheError(f"memory {self.version.id} has no embeddings for encoder {encoder!r}: run `rtcache embed`")
+        self.dim = int(emb["dim"])
+        self._index = self.version.artifacts.get("index", {}).get(encoder)
+        self._full: dict[tuple[str, str], Block] = {}
+        self._local: dict[tuple[str, str], Block] = {}
+        self._load_centroids()
+
+    # --- loading -------------------------------------------------------------------------------
+    def _load_centroids(self) -> None:
+        import pyarrow.parquet as pq
+
+        from warehouse.lake import lake_dir
+
+        outputs = set(self._index.get("outputs", [])) if self._index else set()
+        rows = []
+        for f in self.version.files("centroids"):
+            if f.path in outputs:
+                rows += pq.read_table(lake_dir(self.root) / f.path).to_pylist()
+        if not rows:  # no index yet: centroids computed from the embeddings themselves
+            rows = self._centroids_from_embeddings()
+        self.cameras = sorted({r["camera"] for r in rows if r["camera"] is not None})
+        self._cent_keys = [(r["dataset"], r["camera"]) for r in rows]
+        self._cent = _unit(np.asarray([r["vector"] for r in rows], dtype=np.float64)) if rows else np.zeros((0, self.dim), np.float32)
+        self._cent_count = {(r["dataset"], r["camera"]): int(r["count"]) for r in rows}
+        if not rows:
+            raise RTCacheError(f"memory {self.version.id} is empty for encoder {self.encoder!r}")
+
+    def _centroids_from_embeddings(self) -> list[dict]:
+        rows = []
+        for ds in sorted({f.dataset for f in self.version.files("embeddings")}):
+            blocks = [b for (d, _), b in self._all_full_blocks().items() if d == ds]
+            for b in blocks:
+                rows.append({"dataset": ds, "camera": b.camera, "count": len(b.steps), "vector": b.vectors.mean(0)})
+            allv = np.concatenate([b.vectors for b in blocks])
+            rows.append({"dataset": ds, "camera": None, "count": len(allv), "vector": allv.mean(0)})
+        return rows
+
+    def _all_full_blocks(self) -> dict[tuple[str, str], Block]:
+        import pyarrow as pa
+        import pyarrow.compute as pc
+        import pyarrow.parquet as pq
+
+        from warehouse.lake import lake_dir
+
+        if getattr(self, "_all_loaded", False):
+            return self._full
+        outputs = set(self.version.artifacts["embeddings"][self.encoder].get("outputs", []))
+        tables = [pq.read_table(lake_dir(self.root) / f.path) for f in self.version.files("embeddings") if f.path in outputs]
+        if tables:
+            t = pa.concat_tables(tables)
+            for ds in sorted(set(t.column("dataset").to_pylist())):
+                sub = t.filter(pc.equal(t["dataset"], ds))
+                for cam in sorted(set(sub.column("camera").to_pylist())):
+                    s = sub.filter(pc.equal(sub["camera"], cam))
+                    vec = s.column("vector").combine_chunks()
+                    arr = vec.values.to_numpy(zero_copy_only=False).reshape(len(s), -1).astype(np.float32)
+                    self._full[(ds, cam)] = Block(ds, cam, s.column("episode_id").to_pylist(),
+                                                  np.asarray(s.column("step_id").to_pylist()), _unit(arr))
+        self._all_loaded = True
+        return self._full
+
+    def _local_block(self, ds: str, cam: str) -> Optional[Block]:
+        import pyarrow.parquet as pq
+
+        from warehouse.lake import lake_dir
+
+        if (ds, cam) not in self._local:
+            info = (self._index or {}).get("datasets", {}).get(ds, {}).get(cam)
+            if not info or "vectors" not in info:
+                return None
+            vec = np.load(lake_dir(self.root) / info["vectors"], mmap_mode="r")
+            ids = pq.read_table(lake_dir(self.root) / info["ids"])
+            self._local[(ds, cam)] = Block(ds, cam, ids.column("episode_id").to_pylist(),
+                                           np.asarray(ids.column("step_id").to_pylist()), _unit(vec))
+        return self._local[(ds, cam)]
+
+    # --- search --------------------------------------------------------------------------------
+    def check_query(self, vector: np.ndarray, camera: Optional[str]) -> np.ndarray:
+        v = np.asarray(vector, dtype=np.float32).reshape(-1)
+        if v.shape[0] != self.dim:
+            raise RTCacheError(f"query vector has {v.shape[0]} dimensions; encoder {self.encoder!r} gives {self.dim}")
+        if camera is not None and camera not in self.cameras:
+            raise RTCacheError(f"unknown camera role {camera!r} (this memory has: {', '.join(self.cameras)})")
+        return _unit(v)
+
+    def top_datasets(self, q: np.ndarray, m: int, camera: Optional[str]) -> list[str]:
+        idx = [i for i, (_, c) in enumerate(self._cent_keys) if c == camera]
+        scores = self._cent[idx] @ q
+        order = np.argsort(-scores, kind="stable")[:m]
+        return [self._cent_keys[idx[i]][0] for i in order]
+
+    def _blocks(self, datasets: Optional[list[str]], camera: Optional[str], local: bool) -> list[Block]:
+        keys = [k for k in self._cent_keys if k[1] is not None and (camera is None or k[1] == camera)
+                and (datasets is None or k[0] in datasets)]
+        if local:
+            return [b for b in (self._local_block(*k) for k in keys) if b is not None]
+        full = self._all_full_blocks()
+        return [full[k] for k in keys if k in full]
+
+    @staticmethod
+    def _knn(blocks: list[Block], q: np.ndarray, k: int) -> list[Neighbour]:
+        cands: list[tuple[float, Block, int]] = []
+        for b in blocks:
+            if len(b.steps) == 0:
+                continue
+            s = b.vectors @ q
+            top = np.argpartition(-s, min(k, len(s) - 1))[:k] if len(s) > k else np.arange(len(s))
+            cands += [(float(s[i]), b, int(i)) for i in top]
+        cands.sort(key=lambda c: (-c[0], c[1].dataset, c[1].camera, c[1].episodes[c[2]], int(c[1].steps[c[2]])))
+        return [Neighbour(sc, b.dataset, b.episodes[i], int(b.steps[i]), b.camera) for sc, b, i in cands[:k]]
+
+    def search(self, vector: np.ndarray, k: int = 50, m: int = 3, mode: str = "hierarchical",
+               camera: Optional[str] = None, qdrant=None) -> tuple[list[Neighbour], dict[str, float]]:
+        if mode not in MODES:
+            raise RTCacheError(f"unknown mode {mode!r} ({', '.join(MODES)})")
+        q = self.check_query(vector, camera)
+        timing: dict[str, float] = {}
+        t = time.perf_counter()
+        datasets = None
+        if mode in ("hierarchical", "filtered"):
+            datasets = self.top_datasets(q, m, camera)
+            timing["centroids"] = (time.perf_counter() - t) * 1e3
+            t = time.perf_counter()
+        if mode == "hierarchical":
+            if not self._index:
+                raise RTCacheError(f"memory {self.version.id} has no local indexes for {self.encoder!r}: run `rtcache index`")
+            result = self._knn(self._blocks(datasets, camera, local=True), q, k)
+            timing["local_knn"] = (time.perf_counter() - t) * 1e3
+        elif qdrant is not None:
+            store, name = qdrant
+            hits = store.search(name, q, k, datasets=datasets, camera=camera)
+            result = [Neighbour(s, p["dataset"], p["episode_id"], int(p["step_id"]), p["camera"]) for s, p in hits]
+            timing["qdrant_knn"] = (time.perf_counter() - t) * 1e3
+        else:
+            result = self._knn(self._blocks(datasets, camera, local=False), q, k)
+            timing["knn"] = (time.perf_counter() - t) * 1e3
+        return result, timing

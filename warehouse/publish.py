@@ -1,0 +1,166 @@
+"""Publishing a lake version's memory: embeddings -> Qdrant points, steps -> MongoDB documents; the
+published state per target (what version went where) in ROOT/publish.json; and verification."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+from pathlib import Path
+from typing import Any, Iterator, Optional
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from catalog.versions import Version
+from warehouse.lake import lake_dir
+from warehouse.mongo import MongoStore, step_doc_id
+from warehouse.qdrant import QdrantStore, QdrantTarget, point_id
+
+STATE_FILE = "publish.json"
+
+
+def default_qdrant_path(root: str) -> str:
+    return str(Path(root) / "qdrant")
+
+
+def qdrant_target(root: str, url: Optional[str] = None, path: Optional[str] = None) -> QdrantTarget:
+    return QdrantTarget(url=url) if url else QdrantTarget(path=path or default_qdrant_path(root))
+
+
+def read_state(root: str) -> dict[str, Any]:
+    p = Path(root) / STATE_FILE
+    return json.loads(p.read_text()) if p.is_file() else {}
+
+
+def record_state(root: str, key: str, value: dict[str, Any]) -> None:
+    state = read_state(root)
+    state[key] = value
+    p = Path(root) / STATE_FILE
+    tmp = p.with_suffix(f".tmp{os.getpid()}")
+    tmp.write_text(json.dumps(state, indent=1))
+    os.replace(tmp, p)
+
+
+def published_version(root: str) -> Optional[str]:
+    """The lake version most recently published anywhere (searches default to it)."""
+    versions = [v.get("version") for v in read_state(root).values() if isinstance(v, dict)]
+    versions = [v for v in versions if v]
+    return max(versions, key=lambda v: int(v.lstrip("v"))) if versions else None
+
+
+def _embedding_batches(root: str, version: Version, encoder: str, batch: int = 256) -> Iterator[tuple[list[dict], np.ndarray]]:
+    outputs = set(version.artifacts["embeddings"][encoder].get("outputs", []))
+    for f in version.files("embeddings"):
+        if f.path not in outputs:
+            continue
+        pf = pq.ParquetFile(lake_dir(root) / f.path)
+        for b in pf.iter_batches(batch_size=batch):
+            rows = b.select(["dataset", "episode_id", "step_id", "camera"]).to_pylist()
+            vec = b.column("vector")
+            yield rows, vec.values.to_numpy(zero_copy_only=False).reshape(len(rows), -1)
+
+
+def publish_qdrant(root: str, version: Version, target: QdrantTarget) -> dict[str, Any]:
+    store = QdrantStore(target)
+    try:
+        out = {}
+        for encoder, art in version.artifacts.get("embeddings", {}).items():
+            name = store.ensure_collection(encoder, int(art["dim"]))
+            n = 0
+            for rows, vectors in _embedding_batches(root, version, encoder):
+                store.upsert(name, rows, vectors, version.id)
+                n += len(rows)
+            out[encoder] = {"collection": name, "points": n}
+        return {"endpoint": target.endpoint, "version": version.id, "collections": out}
+    finally:
+        store.close()
+
+
+def step_documents(root: str, version: Version, dataset: str) -> list[dict]:
+    import duckdb
+
+    from catalog.duck import connect
+
+    con, _ = connect(root, version.id)
+    try:
+        cams = [r[0] for r in con.execute("SELECT DISTINCT camera FROM frames WHERE dataset = ? ORDER BY 1", [dataset]).fetchall()]
+        rows = con.execute("""SELECT episode_id, step_id, t, action, language_instruction FROM steps
+                              WHERE dataset = ? ORDER BY episode_id, step_id""", [dataset]).fetchall()
+    except duckdb.Error:
+        raise
+    finally:
+        con.close()
+    return [{
+        "_id": step_doc_id(dataset, ep, st), "dataset": dataset, "episode_id": ep, "step_id": int(st), "t": float(t),
+        "action": [float(x) for x in act], "language": lang, "lake_version": version.id,
+        "frames": {c: point_id(dataset, ep, int(st), c) for c in cams},
+    } for ep, st, t, act, lang in rows]
+
+
+def publish_mongo(root: str, version: Version, uri: str, database: str, collection: str) -> dict[str, Any]:
+    store = MongoStore(uri, database, collection)
+    try:
+        store.ensure_indexes()
+        n = 0
+        for dataset, d in version.datasets.items():
+            if d.get("status") != "ingested":
+                continue
+            docs = step_documents(root, version, dataset)
+            store.upsert_steps(docs)
+            n += len(docs)
+        return {"endpoint": uri.split("@")[-1], "database": database, "collection": collection, "version": version.id, "documents": n}
+    finally:
+        store.close()
+
+
+def verify(root: str, version: Version, target: Optional[QdrantTarget], mongo: Optional[tuple[str, str, str]],
+           sample: int = 20, seed: int = 0) -> dict[str, Any]:
+    """Counts per dataset and camera in the lake, Qdrant and MongoDB, plus a sample of ids looked up."""
+    from catalog.duck import connect
+
+    con, _ = connect(root, version.id)
+    emb = con.execute("SELECT encoder, dataset, camera, count(*) FROM embeddings GROUP BY ALL ORDER BY ALL").fetchall()
+    steps = con.execute("SELECT dataset, count(*) FROM steps GROUP BY ALL ORDER BY ALL").fetchall()
+    rng = random.Random(seed)
+    checks: list[dict[str, Any]] = []
+    ok = True
+    if target is not None:
+        store = QdrantStore(target)
+        try:
+            from warehouse.qdrant import collection_name
+
+            for enc, ds, cam, n in emb:
+                name = collection_name(enc)
+                exists = store.client.collection_exists(name)
+                got = store.count(name, ds, cam) if exists else 0
+                keys = con.execute("SELECT episode_id, step_id FROM embeddings WHERE encoder = ? AND dataset = ? AND camera = ?",
+                                   [enc, ds, cam]).fetchall()
+                picked = rng.sample(keys, min(sample, len(keys)))
+                ids = [point_id(ds, ep, int(st), cam) for ep, st in picked]
+                found = store.existing(name, ids) if exists else set()
+                missing = [f"{ds}/{ep}/{st}/{cam}" for (ep, st), i in zip(picked, ids) if i not in found]
+                good = got == n and not missing
+                ok &= good
+                checks.append({"store": "qdrant", "encoder": enc, "dataset": ds, "camera": cam, "lake": n, "store_count": got,
+                               "sampled": len(ids), "missing": missing[:5], "ok": good})
+        finally:
+            store.close()
+    if mongo is not None:
+        m = MongoStore(*mongo)
+        try:
+            for ds, n in steps:
+                got = m.count(ds)
+                keys = con.execute("SELECT episode_id, step_id FROM steps WHERE dataset = ?", [ds]).fetchall()
+                picked = rng.sample(keys, min(sample, len(keys)))
+                ids = [step_doc_id(ds, ep, int(st)) for ep, st in picked]
+                found = m.existing(ids)
+                missing = [i for i in ids if i not in found]
+                good = got == n and not missing
+                ok &= good
+                checks.append({"store": "mongodb", "dataset": ds, "lake": n, "store_count": got, "sampled": len(ids),
+                               "missing": missing[:5], "ok": good})
+        finally:
+            m.close()
+    con.close()
+    return {"version": version.id, "ok": ok, "checks": checks}
