@@ -1,0 +1,197 @@
+"""Publishing and retrieval: idempotent Qdrant publish, hierarchical search against a brute-force
+reimplementation, camera filtering, snippets, verify, unreachable stores; MongoDB when a URI is set."""
+
+from __future__ import annotations
+
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from catalog.duck import query
+from conftest import builder
+from schemas.errors import RTCacheError
+
+NAMES = ["jaco_play", "bridge", "austin_buds_dataset_converted_externally_to_rlds", "taco_play"]
+
+
+@pytest.fixture(scope="module")
+def memory_root(fixtures_dir, prefect_harness, tmp_path_factory):
+    from flows.embed import embed_flow
+    from flows.index import index_flow
+    from flows.ingest import ingest_flow
+
+    root = tmp_path_factory.mktemp("mem")
+    ingest_flow(sources=[str(builder(fixtures_dir, n)) for n in NAMES], root=str(root))
+    embed_flow(encoder="pixels", root=str(root))
+    index_flow(root=str(root), encoder="pixels", sample_size=15, sampling="random", seed=0)
+    return root
+
+
+def _vectors(root, where=""):
+    rows = query(root, f"SELECT dataset, episode_id, step_id, camera, vector FROM embeddings {where}").to_pylist()
+    v = np.asarray([r["vector"] for r in rows], dtype=np.float32)
+    return rows, v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def test_hierarchical_matches_a_brute_force_reimplementation(memory_root):
+    from runtime.memory import Memory
+
+    mem = Memory(str(memory_root), "pixels")
+    cents = query(memory_root, "SELECT dataset, camera, vector FROM centroids WHERE camera = 'front'").to_pylist()
+    local = query(memory_root, "SELECT dataset, camera, episode_id, step_id, vector FROM local_index WHERE camera = 'front'").to_pylist()
+    rows, vecs = _vectors(memory_root, "WHERE camera = 'front'")
+    for qi in (0, 17, 40):
+        q = vecs[qi]
+        c = np.asarray([r["vector"] for r in cents])
+        c = c / np.linalg.norm(c, axis=1, keepdims=True)
+        top = [cents[i]["dataset"] for i in np.argsort(-(c @ q), kind="stable")[:2]]
+        pool = [r for r in local if r["dataset"] in top]
+        pv = np.asarray([r["vector"] for r in pool], dtype=np.float32)
+        s = (pv / np.linalg.norm(pv, axis=1, keepdims=True)) @ q
+        expected = sorted(((float(s[i]), pool[i]["dataset"], pool[i]["episode_id"], pool[i]["step_id"]) for i in range(len(pool))),
+                          key=lambda x: -x[0])[:7]
+        got, timing = mem.search(q, k=7, m=2, mode="hierarchical", camera="front")
+        assert [(n.dataset, n.episode_id, n.step_id) for n in got] == [e[1:] for e in expected]
+        np.testing.assert_allclose([n.score for n in got], [e[0] for e in expected], atol=1e-5)
+        assert {"centroids", "local_knn"} <= set(timing)
+
+
+def test_exact_and_filtered_modes_and_camera_filter(memory_root):
+    from runtime.memory import Memory
+
+    mem = Memory(str(memory_root), "pixels")
+    rows, vecs = _vectors(memory_root, "WHERE camera = 'wrist'")
+    q = vecs[5]
+    exact, _ = mem.search(q, k=10, mode="exact", camera="wrist")
+    assert all(n.camera == "wrist" for n in exact)
+    assert exact[0].score == pytest.approx(1.0, abs=1e-5)  # the query frame itself (or an identical one) comes first
+    own = (rows[5]["dataset"], rows[5]["episode_id"], rows[5]["step_id"])
+    assert own in [(n.dataset, n.episode_id, n.step_id) for n in exact if n.score > 1 - 1e-5]
+    filtered, _ = mem.search(q, k=10, m=len(NAMES), mode="filtered", camera="wrist")
+    assert [(n.dataset, n.episode_id, n.step_id) for n in filtered] == [(n.dataset, n.episode_id, n.step_id) for n in exact]
+    anycam, _ = mem.search(q, k=40, mode="exact", camera=None)
+    assert {n.camera for n in anycam} - {"wrist"}  # other viewpoints appear without the filter
+    with pytest.raises(RTCacheError, match="unknown camera role 'side'"):
+        mem.search(q, camera="side")
+    with pytest.raises(RTCacheError, match="query vector has 5 dimensions"):
+        mem.search(np.ones(5), camera="wrist")
+
+
+def test_snippets_are_cut_at_episode_end_and_mean_is_the_numpy_average(memory_root):
+    from runtime.records import LakeRecordStore, choose_actions, snippet
+
+    store = LakeRecordStore(str(memory_root))
+    ep = query(memory_root, "SELECT episode_id, n_steps FROM episodes WHERE dataset = 'jaco_play' LIMIT 1").to_pylist()[0]
+    acts = np.asarray(query(memory_root, f"""SELECT action FROM steps WHERE dataset = 'jaco_play'
+                                             AND episode_id = '{ep['episode_id']}' ORDER BY step_id""")["action"].to_pylist(), dtype=np.float32)
+    mid = snippet(store, "jaco_play", ep["episode_id"], 2, 3)
+    np.testing.assert_array_equal(mid.actions, acts[2:5])
+    assert not mid.short
+    end = snippet(store, "jaco_play", ep["episode_id"], ep["n_steps"] - 2, 5)
+    assert end.short and len(end.actions) == 2
+    s = [snippet(store, "jaco_play", ep["episode_id"], i, 3) for i in (0, 3, 6)]
+    np.testing.assert_allclose(choose_actions(s, np.array([0.9, 0.5, 0.1]), 3, "mean"), np.mean([x.actions for x in s], axis=0), atol=1e-6)
+    w = np.array([0.9, 0.5, 0.1])
+    np.testing.assert_allclose(choose_actions(s, w, 3, "mean", weighted=True),
+                               np.tensordot(w / w.sum(), np.stack([x.actions for x in s]), axes=1), atol=1e-6)
+    np.testing.assert_array_equal(choose_actions(s, w, 3, "best"), s[0].actions)
+
+
+def test_publish_is_idempotent_ids_are_stable_and_verify_catches_a_deleted_point(memory_root, tmp_path, prefect_harness):
+    from catalog.versions import current_version
+    from flows.publish import publish_flow
+    from warehouse.publish import verify
+    from warehouse.qdrant import QdrantStore, QdrantTarget, collection_name, point_id
+
+    root = tmp_path / "root"
+    shutil.copytree(memory_root, root)
+    first = publish_flow(root=str(root))
+    again = publish_flow(root=str(root))
+    frames = query(root, "SELECT count(*) AS n FROM embeddings").to_pylist()[0]["n"]
+    assert first["qdrant"]["collections"]["pixels"]["points"] == frames
+    target = QdrantTarget(path=str(root / "qdrant"))
+    store = QdrantStore(target)
+    name = collection_name("pixels")
+    assert store.count(name) == frames  # twice published, counted once
+    assert point_id("a", "b", 1, "c") == point_id("a", "b", 1, "c") != point_id("a", "b", 2, "c")
+    store.close()
+    v = current_version(root)
+    assert verify(str(root), v, target, None)["ok"]
+    row = query(root, "SELECT dataset, episode_id, step_id, camera FROM embeddings WHERE dataset = 'bridge' LIMIT 1").to_pylist()[0]
+    store = QdrantStore(target)
+    store.delete(name, [point_id(row["dataset"], row["episode_id"], row["step_id"], row["camera"])])
+    store.close()
+    report = verify(str(root), v, target, None, sample=10_000)
+    assert not report["ok"]
+    bad = [c for c in report["checks"] if not c["ok"]]
+    assert len(bad) == 1 and bad[0]["dataset"] == "bridge" and bad[0]["store_count"] == bad[0]["lake"] - 1
+    publish_flow(root=str(root))  # a re-run completes the publish
+    assert verify(str(root), v, target, None)["ok"]
+
+
+def test_unreachable_qdrant_is_one_line_naming_the_endpoint(memory_root, tmp_path, prefect_harness, capsys):
+    from flows.cli import main as rtcache
+
+    root = tmp_path / "root"
+    shutil.copytree(memory_root, root)
+    before = sorted(p.name for p in (root / "lake" / "versions").iterdir())
+    code = rtcache(["publish", "--root", str(root), "--qdrant-url", "http://127.0.0.1:9"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    assert "Qdrant" in err[0] and "http://127.0.0.1:9 unreachable" in err[0]
+    assert sorted(p.name for p in (root / "lake" / "versions").iterdir()) == before  # the lake untouched
+
+
+def test_search_command_end_to_end(memory_root, tmp_path, capsys):
+    import base64
+    import json
+
+    from flows.cli import main as rtcache
+
+    row = query(memory_root, "SELECT jpeg FROM frames WHERE dataset = 'taco_play' AND camera = 'wrist' LIMIT 1").to_pylist()[0]
+    img = tmp_path / "q.jpg"
+    img.write_bytes(row["jpeg"])
+    code = rtcache(["search", "--image", str(img), "--camera", "wrist", "--k", "5", "--m", "2", "--n", "3",
+                    "--mode", "hierarchical", "--encoder", "pixels", "--root", str(memory_root), "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0 and len(out["neighbours"]) == 5 and len(out["snippet"]) == 3
+    assert all(len(a) == 7 for a in out["snippet"]) and {"embed", "centroids", "local_knn", "snippets"} <= set(out["timing_ms"])
+    assert set(out["neighbours"][0]) >= {"score", "dataset", "episode_id", "step_id", "camera", "actions"}
+    (tmp_path / "bad.png").write_bytes(b"not an image")
+    assert rtcache(["search", "--image", str(tmp_path / "bad.png"), "--encoder", "pixels", "--root", str(memory_root)]) == 2
+    assert "not a readable image" in capsys.readouterr().err
+    assert rtcache(["search", "--image", str(img), "--encoder", "pixels", "--root", str(tmp_path / "empty")]) == 2
+    assert "no lake version yet" in capsys.readouterr().err
+    del base64
+
+
+MONGO = os.environ.get("RTCACHE_TEST_MONGO_URI")
+
+
+@pytest.mark.skipif(not MONGO, reason="MongoDB integration: set RTCACHE_TEST_MONGO_URI to a reachable server (none can be installed on our machines)")
+def test_mongo_publish_is_idempotent_and_serves_snippets(memory_root, tmp_path, prefect_harness):
+    import uuid
+
+    from catalog.versions import current_version
+    from flows.publish import publish_flow
+    from runtime.records import LakeRecordStore, MongoRecordStore
+    from warehouse.mongo import MongoStore
+    from warehouse.publish import verify
+
+    db = f"rtcache_test_{uuid.uuid4().hex[:8]}"
+    try:
+        publish_flow(root=str(memory_root), mongo_uri=MONGO, mongo_db=db)
+        publish_flow(root=str(memory_root), mongo_uri=MONGO, mongo_db=db)
+        steps = query(memory_root, "SELECT count(*) AS n FROM steps").to_pylist()[0]["n"]
+        store = MongoStore(MONGO, db)
+        assert store.count() == steps
+        ep = query(memory_root, "SELECT episode_id FROM episodes WHERE dataset = 'bridge' LIMIT 1").to_pylist()[0]["episode_id"]
+        np.testing.assert_allclose(MongoRecordStore(store).actions("bridge", ep, 1, 3),
+                                   LakeRecordStore(str(memory_root)).actions("bridge", ep, 1, 3))
+        assert verify(str(memory_root), current_version(memory_root), None, (MONGO, db, "steps"))["ok"]
+    finally:
+        import pymongo
+
+        pymongo.MongoClient(MONGO).drop_database(db)
