@@ -62,6 +62,32 @@ class Memory:
         self._local: dict[tuple[str, str], Block] = {}
         self._load_centroids()
 
+    @classmethod
+    def from_blocks(cls, encoder: str, full: list[Block], local: list[Block], version_id: str = "in-memory") -> "Memory":
+        """A memory over in-process arrays (benchmarks, synthetic memories): same search code."""
+        from types import SimpleNamespace
+
+        self = cls.__new__(cls)
+        self.root, self.encoder = None, encoder
+        self.version = SimpleNamespace(id=version_id)
+        self.dim = full[0].vectors.shape[1]
+        self._index = {"synthetic": True}
+        self._full = {(b.dataset, b.camera): b for b in full}
+        self._all_loaded = True
+        self._local = {(b.dataset, b.camera): b for b in local}
+        rows = []
+        for ds in sorted({b.dataset for b in full}):
+            blocks = [b for b in full if b.dataset == ds]
+            for b in blocks:
+                rows.append({"dataset": ds, "camera": b.camera, "count": len(b.steps), "vector": b.vectors.mean(0)})
+            allv = np.concatenate([b.vectors for b in blocks])
+            rows.append({"dataset": ds, "camera": None, "count": len(allv), "vector": allv.mean(0)})
+        self.cameras = sorted({r["camera"] for r in rows if r["camera"] is not None})
+        self._cent_keys = [(r["dataset"], r["camera"]) for r in rows]
+        self._cent = _unit(np.asarray([r["vector"] for r in rows], dtype=np.float64))
+        self._cent_count = {(r["dataset"], r["camera"]): int(r["count"]) for r in rows}
+        return self
+
     # --- loading -------------------------------------------------------------------------------
     def _load_centroids(self) -> None:
         import pyarrow.parquet as pq
