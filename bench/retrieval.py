@@ -5,7 +5,9 @@ mixture of clusters, episodes of ~30 temporally correlated frames, 2176-d unit v
 
 For each mode (exact, filtered, hierarchical) it prints p50/p99 single-query latency, recall@10 and
 recall@50 against exact search, build time and resident memory, in one run, using runtime/memory.py's
-search code over in-process arrays (float32). Queries are held-out frames drawn like the memory."""
+search code over in-process arrays (float32). Queries are held-out frames drawn like the memory.
+`build_s` is the time to make the memory searchable (synthesis and loading included for every mode;
+`filtered` adds its IVF build: k-means lists over every dataset of at least 20k frames)."""
 
 from __future__ import annotations
 
@@ -80,6 +82,9 @@ def main(argv=None) -> int:
         queries.append(frames(rng, spec[qd][2], 1)[0])
     mem = Memory.from_blocks("synthetic", full, local)
     build_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    mem.build_ivf()
+    ivf_build_s = time.perf_counter() - t0
 
     def run(mode):
         lat, res = [], []
@@ -99,7 +104,8 @@ def main(argv=None) -> int:
         r50 = np.mean([len(set(r[:50]) & set(t[:50])) / 50 for r, t in zip(res, truth)])
         out["modes"][mode] = {"p50_ms": round(float(np.percentile(lat, 50)), 3), "p99_ms": round(float(np.percentile(lat, 99)), 3),
                               "recall_at_10": round(float(r10), 4), "recall_at_50": round(float(r50), 4),
-                              "build_s": round(build_s, 2), "memory_gb": round(rss_gb(), 2)}
+                              "build_s": round(build_s + (ivf_build_s if mode == "filtered" else 0.0), 2),
+                              "memory_gb": round(rss_gb(), 2)}
     if a.json:
         print(json.dumps(out))
     else:

@@ -41,12 +41,42 @@ class Block:
     vectors: np.ndarray
 
 
+class IVF:
+    """Inverted-file index over one block: k-means lists (fitted on a seeded subsample), searched by
+    probing the lists nearest the query. Used by `filtered` for blocks too large to scan per query."""
+
+    def __init__(self, block: "Block", nlist: int, seed: int = 0, fit_rows: int = 20000):
+        from scipy.cluster.vq import kmeans2
+
+        rng = np.random.default_rng(seed)
+        v = block.vectors
+        fit = v[np.sort(rng.choice(len(v), min(fit_rows, len(v)), replace=False))]
+        cents, _ = kmeans2(fit.astype(np.float32), nlist, seed=rng, minit="++", iter=10)
+        self.centroids = _unit(cents)
+        assign = np.empty(len(v), np.int64)
+        for i in range(0, len(v), 8192):  # chunked assignment keeps memory flat
+            assign[i : i + 8192] = np.argmax(v[i : i + 8192] @ self.centroids.T, axis=1)
+        order = np.argsort(assign, kind="stable")
+        self.vectors = np.ascontiguousarray(v[order])
+        self.rows = order
+        self.offsets = np.searchsorted(assign[order], np.arange(nlist + 1))
+
+    def candidates(self, q: np.ndarray, nprobe: int) -> tuple[np.ndarray, np.ndarray]:
+        """(scores, original row indices) of the rows in the nprobe lists nearest q."""
+        lists = np.argpartition(-(self.centroids @ q), min(nprobe, len(self.centroids) - 1))[:nprobe]
+        idx = np.concatenate([np.arange(self.offsets[c], self.offsets[c + 1]) for c in lists])
+        return self.vectors[idx] @ q, self.rows[idx]
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     v = np.asarray(v, dtype=np.float32)
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
 
 
 class Memory:
+    ivf_min_rows = 20000  # blocks at least this large are searched through an IVF in `filtered` mode
+    ivf_nprobe = 16
+
     def __init__(self, root: str, encoder: str, version: Optional[str] = None):
         from catalog.versions import get_version
 
@@ -60,6 +90,7 @@ class Memory:
         self._index = self.version.artifacts.get("index", {}).get(encoder)
         self._full: dict[tuple[str, str], Block] = {}
         self._local: dict[tuple[str, str], Block] = {}
+        self._ivf: dict[tuple[str, str], IVF] = {}
         self._load_centroids()
 
     @classmethod
@@ -75,6 +106,7 @@ class Memory:
         self._full = {(b.dataset, b.camera): b for b in full}
         self._all_loaded = True
         self._local = {(b.dataset, b.camera): b for b in local}
+        self._ivf = {}
         rows = []
         for ds in sorted({b.dataset for b in full}):
             blocks = [b for b in full if b.dataset == ds]
@@ -180,15 +212,29 @@ class Memory:
         full = self._all_full_blocks()
         return [full[k] for k in keys if k in full]
 
-    @staticmethod
-    def _knn(blocks: list[Block], q: np.ndarray, k: int) -> list[Neighbour]:
+    def ivf(self, b: Block) -> IVF:
+        key = (b.dataset, b.camera)
+        if key not in self._ivf:
+            self._ivf[key] = IVF(b, nlist=max(16, int(np.sqrt(len(b.steps)))))
+        return self._ivf[key]
+
+    def build_ivf(self) -> None:
+        """Build every large block's IVF now (else each is built on first use)."""
+        for b in self._all_full_blocks().values():
+            if len(b.steps) >= self.ivf_min_rows:
+                self.ivf(b)
+
+    def _knn(self, blocks: list[Block], q: np.ndarray, k: int, use_ivf: bool = False) -> list[Neighbour]:
         cands: list[tuple[float, Block, int]] = []
         for b in blocks:
             if len(b.steps) == 0:
                 continue
-            s = b.vectors @ q
+            if use_ivf and len(b.steps) >= self.ivf_min_rows:
+                s, rows = self.ivf(b).candidates(q, self.ivf_nprobe)
+            else:
+                s, rows = b.vectors @ q, None
             top = np.argpartition(-s, min(k, len(s) - 1))[:k] if len(s) > k else np.arange(len(s))
-            cands += [(float(s[i]), b, int(i)) for i in top]
+            cands += [(float(s[i]), b, int(i if rows is None else rows[i])) for i in top]
         cands.sort(key=lambda c: (-c[0], c[1].dataset, c[1].camera, c[1].episodes[c[2]], int(c[1].steps[c[2]])))
         return [Neighbour(sc, b.dataset, b.episodes[i], int(b.steps[i]), b.camera) for sc, b, i in cands[:k]]
 
@@ -215,6 +261,6 @@ class Memory:
             result = [Neighbour(s, p["dataset"], p["episode_id"], int(p["step_id"]), p["camera"]) for s, p in hits]
             timing["qdrant_knn"] = (time.perf_counter() - t) * 1e3
         else:
-            result = self._knn(self._blocks(datasets, camera, local=False), q, k)
+            result = self._knn(self._blocks(datasets, camera, local=False), q, k, use_ivf=(mode == "filtered"))
             timing["knn"] = (time.perf_counter() - t) * 1e3
         return result, timing
