@@ -106,12 +106,31 @@ def main(argv=None) -> int:
                               "recall_at_10": round(float(r10), 4), "recall_at_50": round(float(r50), 4),
                               "build_s": round(build_s + (ivf_build_s if mode == "filtered" else 0.0), 2),
                               "memory_gb": round(rss_gb(), 2)}
+    # one whole `search` call (embedding excluded): retrieval + N=3 snippets from a record store
+    from runtime.records import LakeRecordStore
+    from runtime.search import SearchParams, search_vector
+
+    class SyntheticRecords(LakeRecordStore):
+        def __init__(self):
+            self._acts = rng.normal(0, 0.01, (30, 7)).astype(np.float32)
+
+        def actions(self, dataset, episode_id, start, n):
+            return self._acts[start : start + n]
+
+    recs = SyntheticRecords()
+    lat = []
+    for q in queries[:50]:
+        t = time.perf_counter()
+        search_vector(mem, recs, q, SearchParams(k=50, m=a.m, n=3, mode="hierarchical", camera="front"))
+        lat.append((time.perf_counter() - t) * 1e3)
+    out["whole_search_hierarchical_p50_ms"] = round(float(np.percentile(lat, 50)), 3)
     if a.json:
         print(json.dumps(out))
     else:
         print(f"n={out['n']} datasets={out['datasets']} queries={a.queries} m={a.m} S={a.sample_size}")
         for mode, r in out["modes"].items():
             print(f"{mode:>13}: " + "  ".join(f"{k}={v}" for k, v in r.items()))
+        print(f"whole search call (hierarchical, N=3 snippets, embedding excluded): p50 {out['whole_search_hierarchical_p50_ms']} ms")
     return 0
 
 

@@ -45,14 +45,11 @@ class IVF:
     """Inverted-file index over one block: k-means lists (fitted on a seeded subsample), searched by
     probing the lists nearest the query. Used by `filtered` for blocks too large to scan per query."""
 
-    def __init__(self, block: "Block", nlist: int, seed: int = 0, fit_rows: int = 20000):
-        from scipy.cluster.vq import kmeans2
-
+    def __init__(self, block: "Block", nlist: int, seed: int = 0, fit_rows: int = 20000, iters: int = 8):
         rng = np.random.default_rng(seed)
         v = block.vectors
         fit = v[np.sort(rng.choice(len(v), min(fit_rows, len(v)), replace=False))]
-        cents, _ = kmeans2(fit.astype(np.float32), nlist, seed=rng, minit="++", iter=10)
-        self.centroids = _unit(cents)
+        self.centroids = spherical_kmeans(fit, nlist, rng, iters)
         assign = np.empty(len(v), np.int64)
         for i in range(0, len(v), 8192):  # chunked assignment keeps memory flat
             assign[i : i + 8192] = np.argmax(v[i : i + 8192] @ self.centroids.T, axis=1)
@@ -66,6 +63,20 @@ class IVF:
         lists = np.argpartition(-(self.centroids @ q), min(nprobe, len(self.centroids) - 1))[:nprobe]
         idx = np.concatenate([np.arange(self.offsets[c], self.offsets[c + 1]) for c in lists])
         return self.vectors[idx] @ q, self.rows[idx]
+
+
+def spherical_kmeans(x: np.ndarray, k: int, rng: np.random.Generator, iters: int = 8) -> np.ndarray:
+    """k-means on unit vectors by cosine (assignment is one BLAS matmul per iteration); seeded."""
+    k = min(k, len(x))
+    cents = x[rng.choice(len(x), k, replace=False)].copy()
+    for _ in range(iters):
+        assign = np.argmax(x @ cents.T, axis=1)
+        sums = np.zeros_like(cents)
+        np.add.at(sums, assign, x)
+        empty = np.bincount(assign, minlength=k) == 0
+        sums[empty] = x[rng.choice(len(x), int(empty.sum()), replace=False)]
+        cents = _unit(sums)
+    return cents
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
