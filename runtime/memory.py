@@ -43,7 +43,10 @@ class Block:
 
 class IVF:
     """Inverted-file index over one block: k-means lists (fitted on a seeded subsample), searched by
-    probing the lists nearest the query. Used by `filtered` for blocks too large to scan per query."""
+    probing the lists nearest the query. Used by `filtered` for blocks too large to scan per query.
+
+    Building reorders the block's rows by list (ids move with their vectors), so each list is a
+    contiguous slice and a probe reads views, never copies."""
 
     def __init__(self, block: "Block", nlist: int, seed: int = 0, fit_rows: int = 20000, iters: int = 8):
         rng = np.random.default_rng(seed)
@@ -54,15 +57,24 @@ class IVF:
         for i in range(0, len(v), 8192):  # chunked assignment keeps memory flat
             assign[i : i + 8192] = np.argmax(v[i : i + 8192] @ self.centroids.T, axis=1)
         order = np.argsort(assign, kind="stable")
-        self.vectors = np.ascontiguousarray(v[order])
-        self.rows = order
-        self.offsets = np.searchsorted(assign[order], np.arange(nlist + 1))
+        block.vectors = np.ascontiguousarray(v[order])
+        block.episodes = [block.episodes[i] for i in order]
+        block.steps = np.asarray(block.steps)[order]
+        self.block = block
+        self.offsets = np.searchsorted(assign[order], np.arange(len(self.centroids) + 1))
 
     def candidates(self, q: np.ndarray, nprobe: int) -> tuple[np.ndarray, np.ndarray]:
-        """(scores, original row indices) of the rows in the nprobe lists nearest q."""
+        """(scores, block row indices) of the rows in the nprobe lists nearest q."""
         lists = np.argpartition(-(self.centroids @ q), min(nprobe, len(self.centroids) - 1))[:nprobe]
-        idx = np.concatenate([np.arange(self.offsets[c], self.offsets[c + 1]) for c in lists])
-        return self.vectors[idx] @ q, self.rows[idx]
+        scores, rows = [], []
+        for c in lists:
+            a, b = self.offsets[c], self.offsets[c + 1]
+            if b > a:
+                scores.append(self.block.vectors[a:b] @ q)
+                rows.append(np.arange(a, b))
+        if not scores:
+            return np.zeros(0, np.float32), np.zeros(0, np.int64)
+        return np.concatenate(scores), np.concatenate(rows)
 
 
 def spherical_kmeans(x: np.ndarray, k: int, rng: np.random.Generator, iters: int = 8) -> np.ndarray:

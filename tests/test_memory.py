@@ -108,7 +108,7 @@ def test_publish_is_idempotent_ids_are_stable_and_verify_catches_a_deleted_point
     root = tmp_path / "root"
     shutil.copytree(memory_root, root)
     first = publish_flow(root=str(root))
-    again = publish_flow(root=str(root))
+    publish_flow(root=str(root))
     frames = query(root, "SELECT count(*) AS n FROM embeddings").to_pylist()[0]["n"]
     assert first["qdrant"]["collections"]["pixels"]["points"] == frames
     target = QdrantTarget(path=str(root / "qdrant"))
@@ -129,6 +129,51 @@ def test_publish_is_idempotent_ids_are_stable_and_verify_catches_a_deleted_point
     assert len(bad) == 1 and bad[0]["dataset"] == "bridge" and bad[0]["store_count"] == bad[0]["lake"] - 1
     publish_flow(root=str(root))  # a re-run completes the publish
     assert verify(str(root), v, target, None)["ok"]
+
+
+def test_publish_killed_half_way_completes_on_rerun(memory_root, tmp_path, prefect_harness):
+    import subprocess
+    import sys
+
+    from catalog.versions import current_version
+    from warehouse.publish import verify
+    from warehouse.qdrant import QdrantStore, QdrantTarget, collection_name
+
+    root = tmp_path / "root"
+    shutil.copytree(memory_root, root)
+    env = {**os.environ, "PREFECT_API_URL": prefect_harness, "RTCACHE_KILL_AT": "publish:qdrant-batch"}
+    cmd = [sys.executable, "-m", "flows.cli", "publish", "--root", str(root), "--json"]
+    assert subprocess.run(cmd, env=env, capture_output=True, timeout=300).returncode == -9
+    target = QdrantTarget(path=str(root / "qdrant"))
+    store = QdrantStore(target)
+    partial = store.count(collection_name("pixels"))
+    store.close()
+    frames = query(root, "SELECT count(*) AS n FROM embeddings").to_pylist()[0]["n"]
+    assert 0 < partial < frames
+    env.pop("RTCACHE_KILL_AT")
+    assert subprocess.run(cmd, env=env, capture_output=True, timeout=300).returncode == 0
+    assert verify(str(root), current_version(root), target, None, sample=10_000)["ok"]
+
+
+def test_filtered_through_qdrant_equals_in_process(memory_root, tmp_path, prefect_harness):
+    from flows.publish import publish_flow
+    from runtime.memory import Memory
+    from warehouse.qdrant import QdrantStore, QdrantTarget, collection_name
+
+    root = tmp_path / "root"
+    shutil.copytree(memory_root, root)
+    publish_flow(root=str(root))
+    mem = Memory(str(root), "pixels")
+    store = QdrantStore(QdrantTarget(path=str(root / "qdrant")))
+    _, vecs = _vectors(root, "WHERE camera = 'front'")
+    for q in vecs[[3, 30]]:
+        local, _ = mem.search(q, k=10, m=2, mode="filtered", camera="front")
+        remote, timing = mem.search(q, k=10, m=2, mode="filtered", camera="front", qdrant=(store, collection_name("pixels")))
+        np.testing.assert_allclose([n.score for n in remote], [n.score for n in local], atol=1e-4)
+        wider, _ = mem.search(q, k=30, m=2, mode="filtered", camera="front")  # ties may order differently
+        assert {(n.dataset, n.episode_id, n.step_id) for n in remote} <= {(n.dataset, n.episode_id, n.step_id) for n in wider}
+        assert all(n.camera == "front" for n in remote) and "qdrant_knn" in timing
+    store.close()
 
 
 def test_unreachable_qdrant_is_one_line_naming_the_endpoint(memory_root, tmp_path, prefect_harness, capsys):

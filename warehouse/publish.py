@@ -12,6 +12,7 @@ from typing import Any, Iterator, Optional
 import numpy as np
 import pyarrow.parquet as pq
 
+from catalog.faults import kill_point
 from catalog.versions import Version
 from warehouse.lake import lake_dir
 from warehouse.mongo import MongoStore, step_doc_id
@@ -71,6 +72,7 @@ def publish_qdrant(root: str, version: Version, target: QdrantTarget) -> dict[st
             for rows, vectors in _embedding_batches(root, version, encoder):
                 store.upsert(name, rows, vectors, version.id)
                 n += len(rows)
+                kill_point("publish:qdrant-batch")
             out[encoder] = {"collection": name, "points": n}
         return {"endpoint": target.endpoint, "version": version.id, "collections": out}
     finally:
