@@ -240,3 +240,25 @@ def test_mongo_publish_is_idempotent_and_serves_snippets(memory_root, tmp_path, 
         import pymongo
 
         pymongo.MongoClient(MONGO).drop_database(db)
+
+
+def test_filtered_ivf_on_a_large_block_keeps_recall():
+    from runtime.memory import Block, Memory
+
+    rng = np.random.default_rng(0)
+    centers = rng.normal(0, 1, (40, 64)).astype(np.float32)
+    big = centers[rng.integers(0, 40, 30000)] + 0.3 * rng.normal(0, 1, (30000, 64)).astype(np.float32)
+    small = rng.normal(0, 1, (500, 64)).astype(np.float32) + 3
+    unit = lambda v: v / np.linalg.norm(v, axis=1, keepdims=True)
+    blocks = [Block("big", "front", [f"e{i // 30}" for i in range(30000)], np.arange(30000) % 30, unit(big)),
+              Block("small", "front", [f"e{i // 30}" for i in range(500)], np.arange(500) % 30, unit(small))]
+    mem = Memory.from_blocks("synthetic", blocks, blocks)
+    queries = unit(centers[rng.integers(0, 40, 20)] + 0.3 * rng.normal(0, 1, (20, 64)).astype(np.float32))
+    exact = [{(n.dataset, n.episode_id, n.step_id) for n in mem.search(q, k=20, mode="exact", camera="front")[0]} for q in queries]
+    mem.build_ivf()
+    assert ("big", "front") in mem._ivf and ("small", "front") not in mem._ivf
+    got = [{(n.dataset, n.episode_id, n.step_id) for n in mem.search(q, k=20, m=2, mode="filtered", camera="front")[0]} for q in queries]
+    recall = np.mean([len(a & b) / 20 for a, b in zip(got, exact)])
+    assert recall >= 0.9
+    again = [{(n.dataset, n.episode_id, n.step_id) for n in mem.search(q, k=20, mode="exact", camera="front")[0]} for q in queries]
+    assert again == exact  # reordering rows for the IVF changes no exact result
