@@ -262,3 +262,34 @@ def test_filtered_ivf_on_a_large_block_keeps_recall():
     assert recall >= 0.9
     again = [{(n.dataset, n.episode_id, n.step_id) for n in mem.search(q, k=20, mode="exact", camera="front")[0]} for q in queries]
     assert again == exact  # reordering rows for the IVF changes no exact result
+
+
+QDRANT_URL = os.environ.get("RTCACHE_TEST_QDRANT_URL")
+
+
+@pytest.mark.skipif(not QDRANT_URL, reason="Qdrant server integration: set RTCACHE_TEST_QDRANT_URL (no Qdrant server binary can be installed on our machines)")
+def test_qdrant_server_publish_verify_and_filtered_search(memory_root, prefect_harness):
+    from catalog.versions import current_version
+    from flows.publish import publish_flow
+    from runtime.memory import Memory
+    from warehouse.publish import verify
+    from warehouse.qdrant import QdrantStore, QdrantTarget, collection_name
+
+    target = QdrantTarget(url=QDRANT_URL)
+    store = QdrantStore(target)
+    name = collection_name("pixels")
+    if store.client.collection_exists(name):
+        store.client.delete_collection(name)
+    try:
+        publish_flow(root=str(memory_root), qdrant_url=QDRANT_URL)
+        publish_flow(root=str(memory_root), qdrant_url=QDRANT_URL)
+        assert verify(str(memory_root), current_version(memory_root), target, None)["ok"]
+        info = store.client.get_collection(name)
+        assert info.config.quantization_config is not None and info.config.hnsw_config.m == 32
+        mem = Memory(str(memory_root), "pixels")
+        _, vecs = _vectors(memory_root, "WHERE camera = 'front'")
+        got, _ = mem.search(vecs[0], k=5, m=2, mode="filtered", camera="front", qdrant=(store, name))
+        assert got and all(n.camera == "front" for n in got)
+    finally:
+        store.client.delete_collection(name)
+        store.close()
