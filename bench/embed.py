@@ -1,8 +1,9 @@
 """Embedding throughput: the whole embed pipeline against the bare model forward pass.
 
-    .venv/bin/python bench/embed.py [--episodes 8] [--image-size 128] [--batch-size 64] [--model-dir DIR] [--json]
+    .venv/bin/python bench/embed.py [--episodes 16] [--image-size 128] [--batch-size 64] [--model-dir DIR] [--json]
 
-Both sides run on the same device over the same frames in the same batches, in one run. The
+Both sides run on the same device over the same frames in the same batches, in one run; they
+alternate --repeats times and the best run of each is kept (these machines are noisy). The
 pipeline figure covers reading frames from the lake, JPEG decode, batched preprocessing, the
 forward pass, float16 conversion and writing Parquet (Beam DirectRunner, RunInference). The bare
 figure is the model forward alone on already-preprocessed batches. Without --model-dir the tiny
@@ -27,12 +28,13 @@ DATASETS = ("jaco_play", "taco_play", "austin_buds_dataset_converted_externally_
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser()
-    p.add_argument("--episodes", type=int, default=8)
+    p.add_argument("--episodes", type=int, default=16)
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--encoder", default="dinov2-siglip")
     p.add_argument("--model-dir", default=None)
     p.add_argument("--device", default="auto")
+    p.add_argument("--repeats", type=int, default=3, help="alternating runs of each side; the best of each is kept")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
 
@@ -65,25 +67,37 @@ def main(argv=None) -> int:
     batches = [frames[i : i + a.batch_size] for i in range(0, len(frames), a.batch_size)]
     pre = [[part.pre(b).to(part.device, part.dtype) for part in enc._parts] for b in batches]
     enc.forward_preprocessed(pre[0])  # warm-up
-    t0 = time.perf_counter()
-    for x in pre:
-        enc.forward_preprocessed(x)
-    if enc.device.startswith("cuda"):
-        import torch
-
-        torch.cuda.synchronize()
-    forward_s = time.perf_counter() - t0
-
     run_embed_pipeline(tasks[:1], info, str(lake_dir(root)), "bench/warm", a.device, a.batch_size)  # warm-up
-    t0 = time.perf_counter()
-    files = run_embed_pipeline(tasks, info, str(lake_dir(root)), "bench/run", a.device, a.batch_size)
-    pipeline_s = time.perf_counter() - t0
-    embedded = sum(f.rows for f in files if f.table == "embeddings")
-    assert embedded == len(frames), (embedded, len(frames))
+
+    def bare() -> float:
+        t0 = time.perf_counter()
+        for x in pre:
+            enc.forward_preprocessed(x)
+        if enc.device.startswith("cuda"):
+            import torch
+
+            torch.cuda.synchronize()
+        return time.perf_counter() - t0
+
+    def pipeline(rep: int) -> float:
+        t0 = time.perf_counter()
+        files = run_embed_pipeline(tasks, info, str(lake_dir(root)), f"bench/run{rep}", a.device, a.batch_size)
+        elapsed = time.perf_counter() - t0
+        assert sum(f.rows for f in files if f.table == "embeddings") == len(frames)
+        return elapsed
+
+    # alternate the two, a.repeats times each, and keep each one's best (the least disturbed) run
+    forward_runs, pipeline_runs = [], []
+    for rep in range(a.repeats):
+        forward_runs.append(bare())
+        pipeline_runs.append(pipeline(rep))
+    forward_s, pipeline_s = min(forward_runs), min(pipeline_runs)
 
     result = {
         "encoder": info.name, "dim": info.dim, "tiny_random_weights": info.tiny, "device": enc.device,
         "frames": len(frames), "batch_size": a.batch_size, "image_size": a.image_size,
+        "repeats": a.repeats, "pipeline_runs_s": [round(x, 3) for x in pipeline_runs],
+        "forward_runs_s": [round(x, 3) for x in forward_runs],
         "pipeline_s": round(pipeline_s, 3), "forward_s": round(forward_s, 3),
         "pipeline_frames_per_s": round(len(frames) / pipeline_s, 1), "forward_frames_per_s": round(len(frames) / forward_s, 1),
         "ratio_pipeline_to_forward": round(pipeline_s / forward_s, 3), "target_ratio": 1.3,

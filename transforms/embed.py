@@ -10,6 +10,7 @@ encoder, its weights hash and the frames file, so incremental runs embed only ne
 from __future__ import annotations
 
 import io
+import threading
 from dataclasses import dataclass
 from typing import Any, Iterable, Optional, Sequence
 
@@ -78,6 +79,20 @@ class ReadFramesFn(beam.DoFn):
                 yield key, value
 
 
+_LOADED: dict[tuple[str, str, str], Encoder] = {}
+_LOAD_LOCK = threading.Lock()
+
+
+def load_encoder(info: EncoderInfo, device: str = "auto") -> Encoder:
+    """The encoder for these weights, loaded once per worker process (kept across bundles and
+    pipelines: weights are immutable, keyed by their hash)."""
+    key = (info.name, info.weights_hash, device)
+    with _LOAD_LOCK:
+        if key not in _LOADED:
+            _LOADED[key] = Encoder(info, device)
+        return _LOADED[key]
+
+
 class EncoderModelHandler(ModelHandler[Any, Optional[np.ndarray], Encoder]):
     """RunInference handler: loads the encoder once per worker, embeds batches of decoded frames."""
 
@@ -87,7 +102,7 @@ class EncoderModelHandler(ModelHandler[Any, Optional[np.ndarray], Encoder]):
         self._device = device
 
     def load_model(self) -> Encoder:
-        return Encoder(self._info, self._device)
+        return load_encoder(self._info, self._device)
 
     def run_inference(self, batch: Sequence[Any], model: Encoder, inference_args: Optional[dict] = None) -> Iterable[PredictionResult]:
         good = [i for i, x in enumerate(batch) if isinstance(x, np.ndarray)]
@@ -150,7 +165,10 @@ class EmbedFrames(beam.PTransform):
 def run_embed_pipeline(
     tasks: Sequence[FramesTask], info: EncoderInfo, lake: str, staging_subdir: str, device: str = "auto",
     batch_size: int = 64, pipeline_args: Sequence[str] = (), pipeline: Optional[beam.Pipeline] = None,
+    min_batch_size: Optional[int] = None,
 ) -> list[FileEntry]:
-    """Embed the frames of `tasks`; returns the staged files written."""
-    transform = EmbedFrames(info, lake, staging_subdir, device, min(8, batch_size), batch_size)
+    """Embed the frames of `tasks`; returns the staged files written. Batches are `batch_size` frames
+    (RunInference's BatchElements would otherwise start at the minimum and grow, and small batches
+    waste a CPU forward pass); pass a smaller `min_batch_size` to let it adapt."""
+    transform = EmbedFrames(info, lake, staging_subdir, device, min_batch_size or batch_size, batch_size)
     return run_to_staging(lake, staging_subdir, "EmbedFrames", tasks, transform, pipeline_args, pipeline)

@@ -64,13 +64,15 @@ class Preprocessor:
         import torch
         import torch.nn.functional as F
 
-        x = torch.from_numpy(np.ascontiguousarray(batch)).permute(0, 3, 1, 2).float()
+        # uint8 NCHW in channels-last memory: torch's fast uint8 antialiased resize path, and the
+        # same quantisation as HF's processors (they resize uint8 images)
+        x = torch.from_numpy(np.ascontiguousarray(batch)).permute(0, 3, 1, 2)
         if self.do_resize:
             h, w = self._resize_hw(x.shape[2], x.shape[3])
             if (h, w) != tuple(x.shape[2:]):
                 kwargs = {"antialias": True} if self.resample in ("bilinear", "bicubic") else {}
                 x = F.interpolate(x, size=(h, w), mode=self.resample, align_corners=False if self.resample != "nearest" else None, **kwargs)
-                x = x.clamp(0, 255).round()  # HF resizes uint8 images: keep its quantisation
+        x = x.float()
         if self.do_center_crop and self.crop_hw:
             ch, cw = self.crop_hw
             top = max(0, (x.shape[2] - ch) // 2)

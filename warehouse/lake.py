@@ -36,6 +36,9 @@ class FileEntry:
         return FileEntry(d["table"], d["dataset"], d["path"], int(d["rows"]), int(d["bytes"]))
 
 
+INCOMPRESSIBLE = {"jpeg", "vector"}
+
+
 def lake_dir(root: str | Path) -> Path:
     return Path(root) / "lake"
 
@@ -56,7 +59,9 @@ def write_partition_file(
     path = Path(lake) / rel
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp{os.getpid()}")
-    pq.write_table(arrow, tmp, compression="zstd", row_group_size=4096 if table == "frames" else 65536)
+    # JPEG bytes and float16 vectors do not compress: spend no CPU on them; zstd for everything else
+    compression = {f.name: ("none" if f.name in INCOMPRESSIBLE else "zstd") for f in schema}
+    pq.write_table(arrow, tmp, compression=compression, row_group_size=4096 if table == "frames" else 65536)
     os.replace(tmp, path)
     return FileEntry(table, dataset, rel, arrow.num_rows, path.stat().st_size)
 
