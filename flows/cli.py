@@ -19,6 +19,7 @@ import numpy as np
 def _quiet_environment(verbose: bool) -> None:
     """Keep library chatter (Prefect, Beam, TensorFlow) off the user's terminal unless asked for."""
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+    os.environ.setdefault("TF_ENABLE_ONEDNN_OPTS", "0")  # else TF logs a oneDNN notice before its log level applies
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     if not verbose:
         os.environ["PREFECT_LOGGING_LEVEL"] = "CRITICAL"

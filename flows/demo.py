@@ -11,6 +11,7 @@ import shutil
 import sys
 
 from flows.cli import main as rtcache
+from transforms.fixtures import LAYOUTS
 
 QUERIES = (
     "SELECT dataset, status, episodes_in, episodes_ingested, episodes_quarantined, episodes_filtered, steps FROM datasets ORDER BY dataset",
@@ -34,7 +35,8 @@ def run(out: str, episodes: int = 4, seed: int = 0) -> int:
     shutil.rmtree(root, ignore_errors=True)
     if not os.path.isdir(fixtures):  # fixtures are deterministic by seed: reuse them when present
         _step(["fixtures", "--out", fixtures, "--episodes", str(episodes), "--seed", str(seed)])
-    sources = [x for name in sorted(os.listdir(fixtures)) for x in ("--source", os.path.join(fixtures, name))]
+    names = sorted(n for n in os.listdir(fixtures) if n in LAYOUTS)
+    sources = [x for name in names for x in ("--source", os.path.join(fixtures, name))]
     models = os.path.join(out, "models")
     _step(["ingest", *sources, "--root", root])
     if not os.path.isdir(models):

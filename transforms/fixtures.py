@@ -392,4 +392,8 @@ def write_fixtures(
         from schemas.errors import RTCacheError
 
         raise RTCacheError(f"unknown fixture dataset {unknown[0]!r} (known: {', '.join(LAYOUTS)})")
-    return [write_fixture(out, d, episodes, seed, image_size) for d in datasets]
+    paths = [write_fixture(out, d, episodes, seed, image_size) for d in datasets]
+    scratch = Path(out) / "downloads"  # tfds leaves an empty download dir beside the builders
+    if scratch.is_dir() and not any(scratch.iterdir()):
+        scratch.rmdir()
+    return paths
