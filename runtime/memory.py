@@ -140,7 +140,6 @@ class Memory:
         self.cameras = sorted({r["camera"] for r in rows if r["camera"] is not None})
         self._cent_keys = [(r["dataset"], r["camera"]) for r in rows]
         self._cent = _unit(np.asarray([r["vector"] for r in rows], dtype=np.float64))
-        self._cent_count = {(r["dataset"], r["camera"]): int(r["count"]) for r in rows}
         return self
 
     # --- loading -------------------------------------------------------------------------------
@@ -159,7 +158,6 @@ class Memory:
         self.cameras = sorted({r["camera"] for r in rows if r["camera"] is not None})
         self._cent_keys = [(r["dataset"], r["camera"]) for r in rows]
         self._cent = _unit(np.asarray([r["vector"] for r in rows], dtype=np.float64)) if rows else np.zeros((0, self.dim), np.float32)
-        self._cent_count = {(r["dataset"], r["camera"]): int(r["count"]) for r in rows}
         if not rows:
             raise RTCacheError(f"memory {self.version.id} is empty for encoder {self.encoder!r}")
 
