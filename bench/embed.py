@@ -12,7 +12,6 @@ random models of `rtcache models init-tiny` are used (real widths 1024 + 1152, o
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -22,6 +21,9 @@ from pathlib import Path
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _report import print_result  # noqa: E402
 
 DATASETS = ("jaco_play", "taco_play", "austin_buds_dataset_converted_externally_to_rlds", "fractal20220817_data")
 
@@ -102,11 +104,7 @@ def main(argv=None) -> int:
         "pipeline_frames_per_s": round(len(frames) / pipeline_s, 1), "forward_frames_per_s": round(len(frames) / forward_s, 1),
         "ratio_pipeline_to_forward": round(pipeline_s / forward_s, 3), "target_ratio": 1.3,
     }
-    if a.json:
-        print(json.dumps(result))
-    else:
-        for k, val in result.items():
-            print(f"{k:>28}: {val}")
+    print_result(result, a.json)
     return 0
 
 

@@ -19,6 +19,9 @@ from pathlib import Path
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _report import print_result  # noqa: E402
 
 DATASETS = ("fractal20220817_data", "bridge", "taco_play", "jaco_play", "stanford_hydra_dataset_converted_externally_to_rlds",
             "austin_buds_dataset_converted_externally_to_rlds", "berkeley_cable_routing", "furniture_bench_dataset_converted_externally_to_rlds")
@@ -84,11 +87,7 @@ def main(argv=None) -> int:
         "ratio_cli_to_tfds": round(cli_s / tfds_s, 3), "ratio_flow_to_tfds": round(flow_s / tfds_s, 3),
         "target_ratio": 1.5,
     }
-    if a.json:
-        print(json.dumps(result))
-    else:
-        for k, v in result.items():
-            print(f"{k:>26}: {v}")
+    print_result(result, a.json)
     return 0
 
 

@@ -13,8 +13,6 @@ import os
 import sys
 from typing import Any, Optional, Sequence
 
-import numpy as np
-
 
 def _quiet_environment(verbose: bool) -> None:
     """Keep library chatter (Prefect, Beam, TensorFlow) off the user's terminal unless asked for."""
@@ -185,8 +183,7 @@ def cmd_search(args) -> int:
     version = args.version or published_version(args.root)
     memory = Memory(args.root, args.encoder, version)
     camera = None if args.any_camera else args.camera
-    if camera is not None:
-        memory.check_query(np.zeros(memory.dim, np.float32) + 1, camera)  # unknown camera: fail before embedding
+    memory.check_camera(camera)  # an unknown camera fails before the model loads
     t = time.perf_counter()
     encoder = Encoder(resolve_encoder(args.encoder, args.model_dir), args.device)
     load_ms = (time.perf_counter() - t) * 1e3

@@ -211,12 +211,15 @@ class Memory:
         return self._local[(ds, cam)]
 
     # --- search --------------------------------------------------------------------------------
+    def check_camera(self, camera: Optional[str]) -> None:
+        if camera is not None and camera not in self.cameras:
+            raise RTCacheError(f"unknown camera role {camera!r} (this memory has: {', '.join(self.cameras)})")
+
     def check_query(self, vector: np.ndarray, camera: Optional[str]) -> np.ndarray:
         v = np.asarray(vector, dtype=np.float32).reshape(-1)
         if v.shape[0] != self.dim:
             raise RTCacheError(f"query vector has {v.shape[0]} dimensions; encoder {self.encoder!r} gives {self.dim}")
-        if camera is not None and camera not in self.cameras:
-            raise RTCacheError(f"unknown camera role {camera!r} (this memory has: {', '.join(self.cameras)})")
+        self.check_camera(camera)
         return _unit(v)
 
     def top_datasets(self, q: np.ndarray, m: int, camera: Optional[str]) -> list[str]:

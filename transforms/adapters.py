@@ -107,9 +107,9 @@ def unify_episode(episode: DecodedEpisode, spec: DatasetSpec, ref: RecordRef) ->
     unified = unify_actions(
         spec.action.kind, translation, rotation, spec.action.rotation.repr, gripper, spec.hz
     )
-    language = as_text(episode.steps[spec.language][0]) if spec.language and spec.language in episode.steps else ""
     if spec.language and spec.language not in episode.steps:
         raise EpisodeError(f"missing key {spec.language!r} in steps (language)")
+    language = as_text(episode.steps[spec.language][0]) if spec.language else ""
     is_terminal_src = episode.steps.get("is_terminal")
     last_terminal = bool(is_terminal_src[-1]) if is_terminal_src else False
 

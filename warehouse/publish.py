@@ -79,20 +79,11 @@ def publish_qdrant(root: str, version: Version, target: QdrantTarget) -> dict[st
         store.close()
 
 
-def step_documents(root: str, version: Version, dataset: str) -> list[dict]:
-    import duckdb
-
-    from catalog.duck import connect
-
-    con, _ = connect(root, version.id)
-    try:
-        cams = [r[0] for r in con.execute("SELECT DISTINCT camera FROM frames WHERE dataset = ? ORDER BY 1", [dataset]).fetchall()]
-        rows = con.execute("""SELECT episode_id, step_id, t, action, language_instruction FROM steps
-                              WHERE dataset = ? ORDER BY episode_id, step_id""", [dataset]).fetchall()
-    except duckdb.Error:
-        raise
-    finally:
-        con.close()
+def step_documents(con, version: Version, dataset: str) -> list[dict]:
+    """Mongo documents of one dataset's steps, read through an open catalog connection."""
+    cams = [r[0] for r in con.execute("SELECT DISTINCT camera FROM frames WHERE dataset = ? ORDER BY 1", [dataset]).fetchall()]
+    rows = con.execute("""SELECT episode_id, step_id, t, action, language_instruction FROM steps
+                          WHERE dataset = ? ORDER BY episode_id, step_id""", [dataset]).fetchall()
     return [{
         "_id": step_doc_id(dataset, ep, st), "dataset": dataset, "episode_id": ep, "step_id": int(st), "t": float(t),
         "action": [float(x) for x in act], "language": lang, "lake_version": version.id,
@@ -101,18 +92,22 @@ def step_documents(root: str, version: Version, dataset: str) -> list[dict]:
 
 
 def publish_mongo(root: str, version: Version, uri: str, database: str, collection: str) -> dict[str, Any]:
+    from catalog.duck import connect
+
     store = MongoStore(uri, database, collection)
+    con, _ = connect(root, version.id)
     try:
         store.ensure_indexes()
         n = 0
         for dataset, d in version.datasets.items():
             if d.get("status") != "ingested":
                 continue
-            docs = step_documents(root, version, dataset)
+            docs = step_documents(con, version, dataset)
             store.upsert_steps(docs)
             n += len(docs)
         return {"endpoint": uri.split("@")[-1], "database": database, "collection": collection, "version": version.id, "documents": n}
     finally:
+        con.close()
         store.close()
 
 
