@@ -14,6 +14,37 @@ pull:
       directory: "{{ $RTCACHE_REPO }}"
 
 deployments:
+  - name: build-memory-weekly
+    description: Rebuild the memory from its sources (ingest, embed, index, publish); a no-op when nothing changed.
+    entrypoint: flows/build_memory.py:build_memory_flow
+    work_pool:
+      name: rtcache-process
+    schedules:
+      - cron: "0 3 * * 0"      # Sundays 03:00
+        timezone: UTC
+    parameters:
+      sources: []              # tfds builder directories, e.g. ["/data/oxe/bridge/0.1.0"]
+      specs: []
+      root: ".rtcache"
+      encoder: dinov2-siglip
+      model_dir: null          # else $RTCACHE_MODEL_DIR on the worker
+      sample_size: 5000
+      sampling: random
+      seed: 0
+      qdrant_url: null         # null: embedded Qdrant under ROOT
+      mongo_uri: null
+  - name: append-episodes
+    description: Append a lab's new episodes (a tfds RLDS directory) to the memory; run on demand.
+    entrypoint: flows/append_episodes.py:append_episodes_flow
+    work_pool:
+      name: rtcache-process
+    parameters:
+      source: ""               # required: the new episodes' builder directory
+      specs: []
+      root: ".rtcache"
+      model_dir: null
+      qdrant_url: null
+      mongo_uri: null
   - name: ingest
     description: Ingest RLDS builder directories into a new lake version (a no-op when nothing changed).
     entrypoint: flows/ingest.py:ingest_flow

@@ -235,3 +235,47 @@ def commit_version(root: str | Path, build: Callable[[Optional[Version]], Option
         kill_point("commit:before-manifest")
         _atomic_write(d / f"{seq:06d}.json", json.dumps(version.to_dict(), indent=1))
         return version, True
+
+
+def diff_versions(a: Version, b: Version) -> dict[str, Any]:
+    """What changed from version `a` to `b`: datasets (added, removed, counts that moved), inputs,
+    files per table, and derived artifacts (encoders, index parameters)."""
+    keys = ("status", "episodes_in", "episodes_ingested", "episodes_quarantined", "episodes_filtered", "steps", "frames", "input_hash")
+    changed = {}
+    for name in sorted(set(a.datasets) & set(b.datasets)):
+        da, db = a.datasets[name], b.datasets[name]
+        delta = {k: {"from": da.get(k), "to": db.get(k)} for k in keys if da.get(k) != db.get(k)}
+        if delta:
+            changed[name] = delta
+    tables = {}
+    for t in sorted(set(a.tables) | set(b.tables)):
+        fa = {e.path: e for e in a.files(t)}
+        fb = {e.path: e for e in b.files(t)}
+        added, removed = sorted(set(fb) - set(fa)), sorted(set(fa) - set(fb))
+        if added or removed:
+            tables[t] = {"files_added": len(added), "files_removed": len(removed),
+                         "rows_from": sum(e.rows for e in fa.values()), "rows_to": sum(e.rows for e in fb.values())}
+
+    def input_keys(v: Version) -> set[tuple]:
+        return {(i.get("dataset"), i.get("path"), tuple(s.get("sha256") for s in i.get("shards", []))) for i in v.inputs}
+
+    def artifact_view(v: Version) -> dict[str, Any]:
+        emb = {k: {"dim": x.get("dim"), "weights_hash": x.get("weights_hash"), "files": len(x.get("files", {}))}
+               for k, x in v.artifacts.get("embeddings", {}).items()}
+        idx = {k: {p: x.get(p) for p in ("sample_size", "sampling", "seed", "clusters")} | {"outputs": len(x.get("outputs", []))}
+               for k, x in v.artifacts.get("index", {}).items()}
+        return {"embeddings": emb, "index": idx}
+
+    ia, ib = input_keys(a), input_keys(b)
+    va, vb = artifact_view(a), artifact_view(b)
+    return {
+        "from": a.id, "to": b.id, "content_hash": {"from": a.content_hash, "to": b.content_hash},
+        "config_hash_changed": a.config_hash != b.config_hash,
+        "datasets_added": sorted(set(b.datasets) - set(a.datasets)),
+        "datasets_removed": sorted(set(a.datasets) - set(b.datasets)),
+        "datasets_changed": changed,
+        "inputs_added": [{"dataset": d, "path": p} for d, p, _ in sorted(ib - ia)],
+        "inputs_removed": [{"dataset": d, "path": p} for d, p, _ in sorted(ia - ib)],
+        "tables": tables,
+        "artifacts": {k: {"from": va[k], "to": vb[k]} for k in va if va[k] != vb[k]},
+    }

@@ -103,15 +103,68 @@ def cmd_query(args) -> int:
 
 
 def cmd_versions(args) -> int:
-    from catalog.versions import list_versions
+    from catalog.versions import diff_versions, get_version, list_versions
 
+    if args.diff:
+        d = diff_versions(get_version(args.root, args.diff[0]), get_version(args.root, args.diff[1]))
+        lines = [f"{d['from']} -> {d['to']}: content hash {d['content_hash']['from'][:16]} -> {d['content_hash']['to'][:16]}"]
+        lines += [f"  dataset added: {n}" for n in d["datasets_added"]] + [f"  dataset removed: {n}" for n in d["datasets_removed"]]
+        for n, delta in d["datasets_changed"].items():
+            lines.append(f"  dataset {n}: " + ", ".join(f"{k} {v['from']} -> {v['to']}" for k, v in delta.items() if k != "input_hash")
+                         + (" (inputs changed)" if "input_hash" in delta else ""))
+        lines += [f"  input added: {i['dataset']} {i['path']}" for i in d["inputs_added"]]
+        lines += [f"  input removed: {i['dataset']} {i['path']}" for i in d["inputs_removed"]]
+        lines += [f"  {t}: +{x['files_added']} / -{x['files_removed']} files, rows {x['rows_from']} -> {x['rows_to']}" for t, x in d["tables"].items()]
+        lines += [f"  artifact {k} changed" for k in d["artifacts"]]
+        _emit(args, d, "\n".join(lines))
+        return 0
     versions = [v.summary() for v in list_versions(args.root)]
     text = "\n".join(
-        f"{v['id']:>5}  parent {str(v['parent']):>5}  {v['created']}  {v['content_hash'][:16]}  {v['operation']}  "
-        + ", ".join(f"{k}={n}" for k, n in v["counts"].items())
+        f"{v['id']:>5}  parent {str(v['parent']):>5}  {v['created']}  {v['content_hash'][:16]}  config {v['config_hash'][:8]}  "
+        f"{v['operation']:<7} inputs {len(v['inputs'])}  " + ", ".join(f"{k}={n}" for k, n in v["counts"].items() if n)
         for v in versions
     ) or "(no versions)"
     _emit(args, versions, text)
+    return 0
+
+
+def cmd_build(args) -> int:
+    from flows.build_memory import build_memory_flow
+
+    url, path = _qdrant_args(args)
+    r = build_memory_flow(
+        sources=list(args.source), specs=list(args.spec or []), root=args.root, encoder=args.encoder,
+        model_dir=args.model_dir, sample_size=args.sample_size, sampling=args.sampling, seed=args.seed,
+        clusters=args.clusters, batch_size=args.batch_size, device=args.device, publish=not args.no_publish,
+        qdrant_url=url, qdrant_path=path, mongo_uri=args.mongo_uri or os.environ.get("RTCACHE_MONGO_URI"),
+        mongo_db=args.mongo_db, mongo_collection=args.mongo_collection, pipeline_args=_pipeline_args(args),
+    )
+    r.pop("report_markdown", None)
+    head = (f"version {r['version']} (parent {r['parent']}), content hash {r['content_hash'][:16]}"
+            + ("" if r["created"] else " [unchanged: nothing to rebuild]"))
+    stages = "stages (s): " + ", ".join(f"{k} {v:.2f}" for k, v in r["stages_s"].items())
+    _emit(args, r, head + "\n" + _table_text(r["datasets"]) + "\n" + stages)
+    return 0
+
+
+def cmd_append(args) -> int:
+    from flows.append_episodes import append_episodes_flow
+
+    url, path = _qdrant_args(args)
+    r = append_episodes_flow(
+        source=args.source, specs=list(args.spec or []), root=args.root, model_dir=args.model_dir,
+        qdrant_url=url, qdrant_path=path, mongo_uri=args.mongo_uri or os.environ.get("RTCACHE_MONGO_URI"),
+        mongo_db=args.mongo_db, mongo_collection=args.mongo_collection, publish=not args.no_publish,
+        device=args.device, batch_size=args.batch_size, pipeline_args=_pipeline_args(args),
+    )
+    if r["created"]:
+        text = (f"version {r['version']} (parent {r['parent']}): {r['new_episodes']} new episodes of {r['dataset']} appended, "
+                f"{r['quarantined']} quarantined, {r['already_present']} already present")
+    else:
+        text = f"version {r['version']} unchanged: all {r['already_present']} episodes of {r['source']} are already present"
+    for key, res in r["published"].items():
+        text += f"\npublished to {key}" + (" (incremental)" if res.get("incremental") else " (full catch-up)")
+    _emit(args, r, text)
     return 0
 
 
@@ -250,6 +303,13 @@ def build_parser() -> argparse.ArgumentParser:
     beam_opts.add_argument("--pipeline-option", action="append", metavar="KEY=VALUE",
                            help="any other Beam pipeline option, passed through (repeatable)")
 
+    stores = argparse.ArgumentParser(add_help=False)
+    stores.add_argument("--qdrant-url", default=None, help="Qdrant server URL (API key from $RTCACHE_QDRANT_API_KEY)")
+    stores.add_argument("--qdrant-path", default=None, help="embedded Qdrant directory (default ROOT/qdrant)")
+    stores.add_argument("--mongo-uri", default=None, help="MongoDB URI (default $RTCACHE_MONGO_URI; none: the lake)")
+    stores.add_argument("--mongo-db", default="rtcache")
+    stores.add_argument("--mongo-collection", default="steps")
+
     p = argparse.ArgumentParser(prog="rtcache", description="RT-Cache: robot experience as a retrievable memory.")
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -271,7 +331,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--version", default=None, help="pin a version (id, number or content-hash prefix)")
     q.set_defaults(func=cmd_query)
 
-    v = sub.add_parser("versions", parents=[common], help="list lake versions, oldest first")
+    v = sub.add_parser("versions", parents=[common], help="list lake versions (lineage), oldest first")
+    v.add_argument("--diff", nargs=2, metavar=("A", "B"), default=None, help="what changed from version A to B")
     v.set_defaults(func=cmd_versions)
 
     e = sub.add_parser("embed", parents=[common, beam_opts], help="embed lake frames (RunInference) into a new version")
@@ -290,12 +351,28 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--version", default=None, help="build from this version's embeddings (default: current)")
     x.set_defaults(func=cmd_index)
 
-    stores = argparse.ArgumentParser(add_help=False)
-    stores.add_argument("--qdrant-url", default=None, help="Qdrant server URL (API key from $RTCACHE_QDRANT_API_KEY)")
-    stores.add_argument("--qdrant-path", default=None, help="embedded Qdrant directory (default ROOT/qdrant)")
-    stores.add_argument("--mongo-uri", default=None, help="MongoDB URI (default $RTCACHE_MONGO_URI; none: the lake)")
-    stores.add_argument("--mongo-db", default="rtcache")
-    stores.add_argument("--mongo-collection", default="steps")
+    bd = sub.add_parser("build", parents=[common, beam_opts, stores], help="rebuild the memory: ingest, embed, index, publish")
+    bd.add_argument("--source", action="append", required=True, help="tfds builder directory (repeatable)")
+    bd.add_argument("--spec", action="append", help="dataset spec file, JSON or YAML (repeatable)")
+    bd.add_argument("--encoder", default="dinov2-siglip")
+    bd.add_argument("--model-dir", default=None)
+    bd.add_argument("--sample-size", type=int, default=5000)
+    bd.add_argument("--sampling", choices=["random", "cluster"], default="random")
+    bd.add_argument("--seed", type=int, default=0)
+    bd.add_argument("--clusters", type=int, default=16)
+    bd.add_argument("--batch-size", type=int, default=64)
+    bd.add_argument("--device", default="auto")
+    bd.add_argument("--no-publish", action="store_true", help="stop after the lake version (publish later)")
+    bd.set_defaults(func=cmd_build)
+
+    ap = sub.add_parser("append", parents=[common, beam_opts, stores], help="append new episodes (RLDS dir) to the memory")
+    ap.add_argument("--source", required=True, help="tfds builder directory of the new episodes")
+    ap.add_argument("--spec", action="append", help="spec file when the dataset is not in the registry")
+    ap.add_argument("--model-dir", default=None)
+    ap.add_argument("--batch-size", type=int, default=64)
+    ap.add_argument("--device", default="auto")
+    ap.add_argument("--no-publish", action="store_true", help="do not upsert into the published targets")
+    ap.set_defaults(func=cmd_append)
 
     pb = sub.add_parser("publish", parents=[common, stores], help="publish a version to Qdrant (and MongoDB)")
     pb.add_argument("--version", default=None)

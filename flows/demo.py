@@ -1,5 +1,6 @@
-"""`make demo`: the main job end to end on embedded defaults: fixtures -> ingest -> tiny random
-encoders -> embed -> centroids and local indexes -> a few queries.
+"""`make demo`: the main job end to end on embedded defaults: fixtures -> tiny random encoders ->
+`rtcache build` (ingest, embed, centroids and local indexes, publish to embedded Qdrant) -> `rtcache
+append` of new lab episodes (twice: the second is a no-op) -> lineage, a diff, a few queries.
 
 It drives the `rtcache` CLI itself, so the demo exercises exactly what users run."""
 
@@ -38,12 +39,19 @@ def run(out: str, episodes: int = 4, seed: int = 0) -> int:
     names = sorted(n for n in os.listdir(fixtures) if n in LAYOUTS)
     sources = [x for name in names for x in ("--source", os.path.join(fixtures, name))]
     models = os.path.join(out, "models")
-    _step(["ingest", *sources, "--root", root])
     if not os.path.isdir(models):
         _step(["models", "init-tiny", "--out", models])
-    _step(["embed", "--encoder", "dinov2-siglip", "--model-dir", models, "--root", root])
-    _step(["index", "--encoder", "dinov2-siglip", "--sample-size", "50", "--sampling", "random", "--seed", "0", "--root", root])
+    _step(["build", *sources, "--encoder", "dinov2-siglip", "--model-dir", models, "--sample-size", "50", "--root", root])
+    lab = os.path.join(out, "lab")
+    if not os.path.isdir(lab):
+        from transforms.fixtures import write_fixture
+
+        write_fixture(lab, "bridge", episodes=2, seed=seed + 100)
+    lab_source = os.path.join(lab, "bridge", "0.1.0")
+    _step(["append", "--source", lab_source, "--model-dir", models, "--root", root])
+    _step(["append", "--source", lab_source, "--model-dir", models, "--root", root])
     _step(["versions", "--root", root])
+    _step(["versions", "--root", root, "--diff", "v3", "v4"])
     for sql in QUERIES:
         _step(["query", sql, "--root", root])
     print(f"\nDemo lake at {root}. Try: .venv/bin/rtcache query \"SELECT * FROM datasets\" --root {root}")

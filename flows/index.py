@@ -38,6 +38,17 @@ def plan_index_task(root: str, params: IndexParams, version: Optional[str]) -> t
     return v, [EmbeddingsTask(e.dataset, str(lake / e.path)) for e in v.files("embeddings") if e.path in outputs]
 
 
+def index_up_to_date(version: Version, params: IndexParams) -> bool:
+    """Input key of the index: same parameters and built from exactly the current embeddings (appends
+    fold their frames in and extend `built_from`), so rebuilding would reproduce it."""
+    idx = version.artifacts.get("index", {}).get(params.encoder)
+    if not idx:
+        return False
+    same = (idx["sample_size"], idx["sampling"], idx["seed"], idx.get("clusters")) == (
+        params.sample_size, params.sampling, params.seed, params.clusters)
+    return same and sorted(idx.get("built_from", [])) == sorted(_embeddings_outputs(version, params.encoder))
+
+
 @task(name="run-index-pipeline", cache_policy=NO_CACHE)
 def index_pipeline_task(tasks: list[EmbeddingsTask], params: IndexParams, root: str, staging: str, pipeline_args: list[str]) -> list[FileEntry]:
     return run_index_pipeline(tasks, params, str(lake_dir(root)), staging, pipeline_args) if tasks else []
@@ -105,6 +116,14 @@ def index_flow(
     t0 = time.perf_counter()
     params = IndexParams(encoder, sample_size, sampling, seed, clusters)
     built_from, tasks = plan_index_task(root, params, version)
+    if version is None and index_up_to_date(built_from, params):
+        idx = built_from.artifacts["index"][encoder]
+        return {
+            "version": built_from.id, "parent": built_from.parent, "content_hash": built_from.content_hash, "created": False,
+            "encoder": encoder, "sample_size": sample_size, "sampling": sampling, "seed": seed, "built_from": built_from.id,
+            "datasets": idx.get("datasets", {}), "notes": ["index already up to date with these embeddings and parameters"],
+            "wall_s": round(time.perf_counter() - t0, 3),
+        }
     staging = f"staging/{time.time_ns()}-{os.getpid()}"
     try:
         files = index_pipeline_task(tasks, params, root, staging, pipeline_args or [])

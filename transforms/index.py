@@ -198,12 +198,16 @@ def write_mmap_sidecars(lake: str | Path, version_files: Sequence[FileEntry], pa
 
     lake = Path(lake)
     out: dict[str, Any] = {}
-    tables = [pq.read_table(lake / f.path) for f in version_files if f.table == "local_index"]
+    files = [f for f in version_files if f.table == "local_index"]
+    tables = [pq.read_table(lake / f.path) for f in files]
     if not tables:
         return out
     t = pa.concat_tables(tables)
-    tag = hashlib.sha1(params.key().encode()).hexdigest()[:12]
     for ds in sorted(set(t.column("dataset").to_pylist())):
+        # named by the sample's own files: a later build or append writes new sidecars, never
+        # rewriting those an older (pinned) version points at
+        mine = sorted(f.path for f in files if f.dataset == ds)
+        tag = hashlib.sha1((params.key() + "|" + "|".join(mine)).encode()).hexdigest()[:12]
         sub_ds = t.filter(pc.equal(t["dataset"], ds))
         for cam in sorted(set(sub_ds.column("camera").to_pylist())):
             sub = sub_ds.filter(pc.equal(sub_ds["camera"], cam)).sort_by([("priority", "ascending"), ("episode_id", "ascending"), ("step_id", "ascending")])

@@ -35,12 +35,26 @@ def read_state(root: str) -> dict[str, Any]:
 
 
 def record_state(root: str, key: str, value: dict[str, Any]) -> None:
-    state = read_state(root)
-    state[key] = value
-    p = Path(root) / STATE_FILE
-    tmp = p.with_suffix(f".tmp{os.getpid()}")
-    tmp.write_text(json.dumps(state, indent=1))
-    os.replace(tmp, p)
+    """Read-modify-write of the state file under its own lock (appends may publish concurrently)."""
+    import fcntl
+
+    Path(root).mkdir(parents=True, exist_ok=True)
+    with open(Path(root) / f".{STATE_FILE}.lock", "a+") as lock:
+        fcntl.flock(lock.fileno(), fcntl.LOCK_EX)
+        try:
+            state = read_state(root)
+            old = state.get(key)
+            # never move a target back: a slower concurrent publish of an older version loses
+            if isinstance(old, dict) and old.get("version") and value.get("version") and \
+                    int(old["version"].lstrip("v")) > int(value["version"].lstrip("v")):
+                return
+            state[key] = value
+            p = Path(root) / STATE_FILE
+            tmp = p.with_suffix(f".tmp{os.getpid()}")
+            tmp.write_text(json.dumps(state, indent=1))
+            os.replace(tmp, p)
+        finally:
+            fcntl.flock(lock.fileno(), fcntl.LOCK_UN)
 
 
 def published_version(root: str) -> Optional[str]:
@@ -50,10 +64,11 @@ def published_version(root: str) -> Optional[str]:
     return max(versions, key=lambda v: int(v.lstrip("v"))) if versions else None
 
 
-def _embedding_batches(root: str, version: Version, encoder: str, batch: int = 256) -> Iterator[tuple[list[dict], np.ndarray]]:
+def _embedding_batches(root: str, version: Version, encoder: str, batch: int = 256,
+                       only: Optional[set[str]] = None) -> Iterator[tuple[list[dict], np.ndarray]]:
     outputs = set(version.artifacts["embeddings"][encoder].get("outputs", []))
     for f in version.files("embeddings"):
-        if f.path not in outputs:
+        if f.path not in outputs or (only is not None and f.path not in only):
             continue
         pf = pq.ParquetFile(lake_dir(root) / f.path)
         for b in pf.iter_batches(batch_size=batch):
@@ -62,19 +77,21 @@ def _embedding_batches(root: str, version: Version, encoder: str, batch: int = 2
             yield rows, vec.values.to_numpy(zero_copy_only=False).reshape(len(rows), -1)
 
 
-def publish_qdrant(root: str, version: Version, target: QdrantTarget) -> dict[str, Any]:
+def publish_qdrant(root: str, version: Version, target: QdrantTarget, only: Optional[set[str]] = None) -> dict[str, Any]:
+    """Upsert the version's embeddings (or only those in the files `only` names: an append's)."""
     store = QdrantStore(target)
     try:
         out = {}
         for encoder, art in version.artifacts.get("embeddings", {}).items():
             name = store.ensure_collection(encoder, int(art["dim"]))
             n = 0
-            for rows, vectors in _embedding_batches(root, version, encoder):
+            for rows, vectors in _embedding_batches(root, version, encoder, only=only):
                 store.upsert(name, rows, vectors, version.id)
                 n += len(rows)
                 kill_point("publish:qdrant-batch")
             out[encoder] = {"collection": name, "points": n}
-        return {"endpoint": target.endpoint, "version": version.id, "collections": out}
+        return {"endpoint": target.endpoint, "version": version.id, "collections": out,
+                "incremental": only is not None}
     finally:
         store.close()
 
@@ -89,6 +106,49 @@ def step_documents(con, version: Version, dataset: str) -> list[dict]:
         "action": [float(x) for x in act], "language": lang, "lake_version": version.id,
         "frames": {c: point_id(dataset, ep, int(st), c) for c in cams},
     } for ep, st, t, act, lang in rows]
+
+
+def step_documents_from_files(root: str, version: Version, steps_files: list[str], cameras: dict[str, list[str]]) -> list[dict]:
+    """Mongo documents of the steps in some files (an append's), without reading the rest of the lake."""
+    docs = []
+    for rel in steps_files:
+        t = pq.read_table(lake_dir(root) / rel, columns=["dataset", "episode_id", "step_id", "t", "action", "language_instruction"])
+        for r in t.to_pylist():
+            ds, ep, st = r["dataset"], r["episode_id"], int(r["step_id"])
+            docs.append({"_id": step_doc_id(ds, ep, st), "dataset": ds, "episode_id": ep, "step_id": st, "t": float(r["t"]),
+                         "action": [float(x) for x in r["action"]], "language": r["language_instruction"],
+                         "lake_version": version.id, "frames": {c: point_id(ds, ep, st, c) for c in cameras.get(ds, [])}})
+    return docs
+
+
+def publish_mongo_files(root: str, version: Version, uri: str, database: str, collection: str,
+                        steps_files: list[str], cameras: dict[str, list[str]]) -> dict[str, Any]:
+    store = MongoStore(uri, database, collection)
+    try:
+        store.ensure_indexes()
+        docs = step_documents_from_files(root, version, steps_files, cameras)
+        store.upsert_steps(docs)
+        return {"endpoint": uri.split("@")[-1], "database": database, "collection": collection, "version": version.id,
+                "documents": len(docs), "incremental": True}
+    finally:
+        store.close()
+
+
+def qdrant_targets_from_state(root: str) -> list[tuple[QdrantTarget, Optional[str]]]:
+    """Qdrant targets this root was published to (an append keeps them in sync), with the version
+    each holds. MongoDB URIs are never stored (they may hold credentials): give them again."""
+    out = []
+    for key, value in sorted(read_state(root).items()):
+        if key.startswith("qdrant:") and isinstance(value, dict):
+            ep = value["endpoint"]
+            target = QdrantTarget(path=ep[len("local:"):]) if ep.startswith("local:") else QdrantTarget(url=ep)
+            out.append((target, value.get("version")))
+    return out
+
+
+def state_version(root: str, key: str) -> Optional[str]:
+    value = read_state(root).get(key)
+    return value.get("version") if isinstance(value, dict) else None
 
 
 def publish_mongo(root: str, version: Version, uri: str, database: str, collection: str) -> dict[str, Any]:

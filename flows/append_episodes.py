@@ -1,0 +1,382 @@
+"""The append flow: a lab's new episodes into the memory without rebuilding anything.
+
+    plan (validate the source and its spec) -> unify into staging (the ingest pipeline itself)
+    -> drop episodes already present -> embed only the new frames (RunInference)
+    -> commit one version (under the commit lock: re-check presence, fold centroids by running
+       mean and local indexes by seeded bottom-k, so each stays a uniform sample) -> upsert into the
+       published Qdrant / MongoDB targets (retried; `rtcache publish` catches a failed one up).
+
+Nothing here reads the rest of the memory: the cost is O(new frames + the dataset's episode keys +
+its local-index sample size), whatever the memory's size."""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import os
+import time
+from pathlib import Path
+from typing import Any, Optional
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+from prefect import flow, task
+from prefect.cache_policies import NO_CACHE
+
+from catalog.drafts import dataset_record
+from catalog.faults import kill_point
+from catalog.versions import Version, VersionDraft, commit_version, current_version, get_version
+from schemas.errors import RTCacheError, SourceError
+from schemas.spec import load_spec_file
+from transforms.embed import FramesTask, run_embed_pipeline
+from transforms.encoders import EncoderInfo, resolve_encoder
+from transforms.fold import drop_episodes, fold_centroids, fold_local_index
+from transforms.index import IndexParams, write_mmap_sidecars
+from transforms.ingest import run_ingest_pipeline
+from transforms.plan import DatasetPlan, plan_ingest
+from transforms.registry import resolve_specs
+from warehouse.lake import FileEntry, lake_dir, publish_staged, remove_staging, write_partition_file
+
+EPISODE_TABLES = ("episodes", "steps", "frames", "embeddings")
+
+
+# --- pure-ish helpers (lake reads of one dataset only) -------------------------------------------
+
+def existing_episode_ids(root: str, version: Optional[Version], dataset: str) -> set[str]:
+    """Episode keys (source identities) of one dataset in a version: only its episodes files are read."""
+    if version is None:
+        return set()
+    ids: set[str] = set()
+    for e in version.files("episodes"):
+        if e.dataset == dataset:
+            ids.update(pq.read_table(lake_dir(root) / e.path, columns=["episode_id"]).column("episode_id").to_pylist())
+    return ids
+
+
+def staged_episode_ids(root: str, files: list[FileEntry]) -> set[str]:
+    ids: set[str] = set()
+    for e in files:
+        if e.table == "episodes":
+            ids.update(pq.read_table(lake_dir(root) / e.path, columns=["episode_id"]).column("episode_id").to_pylist())
+    return ids
+
+
+def without_episodes(root: str, files: list[FileEntry], drop: set[str], staging: str) -> list[FileEntry]:
+    """Staged files with the rows of `drop` episodes removed (rewritten under a new name, or gone)."""
+    if not drop:
+        return files
+    lake = lake_dir(root)
+    out = []
+    for e in files:
+        if e.table not in EPISODE_TABLES:
+            out.append(e)
+            continue
+        t = pq.read_table(lake / e.path)
+        kept = drop_episodes(t, drop)
+        if kept.num_rows == t.num_rows:
+            out.append(e)
+        elif kept.num_rows:
+            key = e.path + "|without|" + hashlib.sha1("|".join(sorted(drop)).encode()).hexdigest()
+            out.append(write_partition_file(lake, staging, e.table, e.dataset, kept.to_pydict(), key))
+    return out
+
+
+def _final_path(entry: FileEntry, staging: str) -> str:
+    return entry.path[len(staging) + 1:] if entry.path.startswith(staging + "/") else entry.path
+
+
+def _rows(files: list[FileEntry], table: str) -> int:
+    return sum(e.rows for e in files if e.table == table)
+
+
+def _read(root: str, paths: list[str]) -> Optional[pa.Table]:
+    tables = [pq.read_table(lake_dir(root) / p) for p in paths]
+    return pa.concat_tables(tables) if tables else None
+
+
+def appended_record(parent: Optional[Version], plan: DatasetPlan, new: list[FileEntry], already: int) -> dict[str, Any]:
+    """The dataset's manifest line after the append: counts grow by what this source added, so
+    episodes_in = ingested + quarantined + filtered still holds; the input hash chains the sources."""
+    fresh = dataset_record(
+        hz=plan.spec.hz, kind=plan.spec.action.kind, status="ingested", reason=None, source=plan.source.path,
+        input_hash=plan.input_hash, spec_hash=plan.spec.config_hash(),
+        episodes_in=plan.source.expected_episodes - already, files=new,
+    )
+    prev = (parent.datasets.get(plan.name) if parent else None)
+    if not prev:
+        fresh["appended_inputs"] = [plan.input_hash]
+        return fresh
+    rec = copy.deepcopy(prev)
+    for k in ("episodes_in", "episodes_ingested", "episodes_quarantined", "steps", "frames"):
+        rec[k] = int(rec.get(k, 0)) + int(fresh[k])
+    rec["input_hash"] = hashlib.sha256(f"{prev['input_hash']}|{plan.input_hash}".encode()).hexdigest()
+    rec["appended_inputs"] = list(prev.get("appended_inputs", [])) + [plan.input_hash]
+    return rec
+
+
+def _index_stats(centroids: pa.Table, sample: pa.Table, params: dict[str, Any], sidecars: dict[str, Any], dataset: str) -> dict[str, Any]:
+    counts = {r["camera"]: int(r["count"]) for r in centroids.to_pylist()}
+    out: dict[str, Any] = {}
+    for cam, info in sidecars.get(dataset, {}).items():
+        total = counts.get(cam, info["rows"])
+        rec = {**info, "frames": total, "fraction": round(info["rows"] / total, 6) if total else 0.0}
+        if params["sample_size"] >= total:
+            rec["note"] = f"sample size {params['sample_size']} >= the {total} frames of {dataset}/{cam}: whole dataset taken"
+        out[cam] = rec
+    total = counts.get(None, sum(c["frames"] for c in out.values()))
+    rows = sum(c["rows"] for c in out.values())
+    out["_dataset"] = {"frames": total, "rows": rows, "fraction": round(rows / total, 6) if total else 0.0}
+    return out
+
+
+def fold_index(root: str, parent: Version, encoder: str, dataset: str, new_embeddings: list[str], staging: str
+               ) -> Optional[tuple[list[FileEntry], set[str], dict[str, Any]]]:
+    """Fold new embeddings into one encoder's centroids and local index of one dataset.
+    Returns (staged files, the dataset's old index files, the index params) or None (no index)."""
+    idx = parent.artifacts.get("index", {}).get(encoder)
+    if not idx:
+        return None
+    outputs = set(idx.get("outputs", []))
+    old_c = [e.path for e in parent.files("centroids") if e.dataset == dataset and e.path in outputs]
+    old_l = [e.path for e in parent.files("local_index") if e.dataset == dataset and e.path in outputs]
+    new = _read(root, new_embeddings)
+    if new is None:
+        return None
+    from schemas.lake import CENTROIDS, LOCAL_INDEX
+
+    cent = fold_centroids(_read(root, old_c) or CENTROIDS.empty_table(), new, dataset, encoder)
+    sample = fold_local_index(_read(root, old_l) or LOCAL_INDEX.empty_table(), new, dataset, encoder,
+                              int(idx["sample_size"]), int(idx["seed"]))
+    lake = lake_dir(root)
+    key = "|".join(sorted(old_c + old_l + new_embeddings))
+    files = [write_partition_file(lake, staging, "centroids", dataset, cent.to_pydict(), "fold|" + key),
+             write_partition_file(lake, staging, "local_index", dataset, sample.to_pydict(), "fold|" + key)]
+    return files, set(old_c + old_l), idx
+
+
+# --- tasks ----------------------------------------------------------------------------------------
+
+@task(name="plan-append", cache_policy=NO_CACHE)
+def plan_append_task(source: str, spec_files: list[str]) -> DatasetPlan:
+    specs = resolve_specs(load_spec_file(f) for f in spec_files)
+    (plan,) = plan_ingest([source], specs)
+    if plan.filter_reason:
+        raise SourceError(plan.source.path, f"dataset {plan.name!r} is filtered out of the memory ({plan.filter_reason})")
+    return plan
+
+
+@task(name="resolve-encoders", cache_policy=NO_CACHE)
+def resolve_encoders_task(root: str, model_dir: Optional[str]) -> list[EncoderInfo]:
+    """Every encoder the memory holds embeddings of, with the same weights (else refuse: a memory
+    never mixes weights under one encoder name)."""
+    parent = current_version(root)
+    infos = []
+    for name, art in sorted((parent.artifacts.get("embeddings", {}) if parent else {}).items()):
+        info = resolve_encoder(name, model_dir)
+        if info.weights_hash != art["weights_hash"] or info.dim != int(art["dim"]):
+            raise RTCacheError(
+                f"encoder {name!r} at {model_dir or 'the default model location'} has weights {info.weights_hash[:12]} "
+                f"({info.dim}-d) but the memory's embeddings were made with {art['weights_hash'][:12]} ({art['dim']}-d); "
+                f"pass the same --model-dir, or re-embed with `rtcache embed`")
+        infos.append(info)
+    return infos
+
+
+@task(name="unify-new-episodes", cache_policy=NO_CACHE)
+def unify_task(plan: DatasetPlan, root: str, staging: str, pipeline_args: list[str]) -> tuple[list[FileEntry], int]:
+    """Unify the source exactly as ingest does; drop the episodes the dataset already holds."""
+    files = run_ingest_pipeline(plan.tasks(), {plan.name: plan.spec}, str(lake_dir(root)), staging, pipeline_args)
+    present = existing_episode_ids(root, current_version(root), plan.name) & staged_episode_ids(root, files)
+    return without_episodes(root, files, present, staging), len(present)
+
+
+@task(name="embed-new-frames", cache_policy=NO_CACHE)
+def embed_new_task(root: str, files: list[FileEntry], ingest_staging: str, info: EncoderInfo, staging: str,
+                   device: str, batch_size: int, pipeline_args: list[str]) -> list[FileEntry]:
+    lake = lake_dir(root)
+    tasks = [FramesTask(e.dataset, str(lake / e.path), _final_path(e, ingest_staging)) for e in files if e.table == "frames"]
+    return run_embed_pipeline(tasks, info, str(lake), staging, device, batch_size, pipeline_args) if tasks else []
+
+
+@task(name="commit-append", cache_policy=NO_CACHE)
+def commit_append_task(root: str, plan: DatasetPlan, staged: dict[str, list[FileEntry]], infos: list[EncoderInfo],
+                       already_at_plan: int) -> tuple[Version, bool, dict[str, Any]]:
+    lake = lake_dir(root)
+    report: dict[str, Any] = {}
+    kill_point("append:staged")
+
+    def build(parent: Optional[Version]) -> Optional[VersionDraft]:
+        ds = plan.name
+        prev = parent.datasets.get(ds) if parent else None
+        if prev and prev.get("status") == "filtered":
+            raise RTCacheError(f"{plan.source.path}: dataset {ds!r} is filtered in the current version")
+        if prev and plan.input_hash in prev.get("appended_inputs", []) + [prev.get("input_hash")]:
+            report.update(already_present=plan.source.expected_episodes, new_episodes=0, reason="this source was already appended")
+            return None
+        # re-check under the lock: a concurrent append may have landed some of these episodes
+        all_staged = [e for files in staged.values() for e in files]
+        race = existing_episode_ids(root, parent, ds) & staged_episode_ids(root, all_staged)
+        kept = {k: without_episodes(root, v, race, k) for k, v in staged.items()}
+        ingest_key = next(iter(kept))
+        new_lake = kept[ingest_key]
+        already = already_at_plan + len(race)
+        report.update(already_present=already, new_episodes=_rows(new_lake, "episodes"),
+                      quarantined=_rows(new_lake, "quarantine"))
+        if not any(e.rows for e in new_lake):
+            return None
+        by_stage = {k: publish_staged(lake, v, k) for k, v in kept.items()}
+        published = [f for v in by_stage.values() for f in v]
+        artifacts = copy.deepcopy(parent.artifacts) if parent else {}
+        drop: set[str] = set()
+        frames_final = [e.path for e in published if e.table == "frames"]
+        fold_staging = f"staging/fold-{time.time_ns()}-{os.getpid()}"
+        for info in infos:
+            new_emb = [e.path for e in by_stage.get(embed_stage(ingest_key, info), []) if e.table == "embeddings"]
+            art = artifacts["embeddings"][info.name]
+            art["files"] = dict(sorted({**art.get("files", {}), **{p: ds for p in frames_final}}.items()))
+            art["outputs"] = sorted(set(art.get("outputs", [])) | set(new_emb))
+            folded = fold_index(root, parent, info.name, ds, new_emb, fold_staging)
+            if folded is None:
+                continue
+            fold_files, old_files, idx = folded
+            fold_pub = publish_staged(lake, fold_files, fold_staging)
+            published += fold_pub
+            drop |= old_files
+            p = IndexParams(info.name, int(idx["sample_size"]), idx["sampling"], int(idx["seed"]), int(idx.get("clusters", 16)))
+            sidecars = write_mmap_sidecars(lake, fold_pub, p)
+            cent = pq.read_table(lake / next(e.path for e in fold_pub if e.table == "centroids"))
+            sample = pq.read_table(lake / next(e.path for e in fold_pub if e.table == "local_index"))
+            new_idx = artifacts["index"][info.name]
+            new_idx["outputs"] = sorted((set(new_idx["outputs"]) - old_files) | {e.path for e in fold_pub})
+            new_idx["built_from"] = sorted(set(new_idx.get("built_from", [])) | set(new_emb))
+            new_idx.setdefault("datasets", {})[ds] = _index_stats(cent, sample, idx, sidecars, ds)
+            new_idx["folded_appends"] = int(new_idx.get("folded_appends", 0)) + 1
+        remove_staging(lake, fold_staging)
+        tables: dict[str, list[FileEntry]] = {t: [e for e in entries if e.path not in drop] for t, entries in (parent.tables.items() if parent else [])}
+        for e in published:
+            tables.setdefault(e.table, []).append(e)
+        datasets = dict(parent.datasets) if parent else {}
+        datasets[ds] = appended_record(parent, plan, by_stage[ingest_key], already)
+        inputs = list(parent.inputs if parent else []) + [{**plan.input_record(), "operation": "append",
+                                                            "episodes_new": report["new_episodes"]}]
+        from catalog.drafts import config_hash
+
+        report["new_files"] = {"steps": [e.path for e in published if e.table == "steps"],
+                               "embeddings": [e.path for e in published if e.table == "embeddings"]}
+        report["cameras"] = sorted({c for e in published if e.table == "frames"
+                                    for c in pq.read_table(lake / e.path, columns=["camera"]).column("camera").unique().to_pylist()})
+        kill_point("append:before-commit")
+        return VersionDraft("append", datasets, tables, inputs, config_hash(datasets), artifacts)
+
+    version, created = commit_version(root, build)
+    return version, created, report
+
+
+def embed_stage(ingest_staging: str, info: EncoderInfo) -> str:
+    """The staging directory of one encoder's embeddings in an append."""
+    return ingest_staging.removesuffix("-ingest") + "-embed-" + info.name.replace(":", "_")
+
+
+@task(name="publish-append-qdrant", retries=2, retry_delay_seconds=[1, 3], cache_policy=NO_CACHE)
+def publish_qdrant_increment_task(root: str, version_id: str, parent_id: Optional[str], target, new_embeddings: list[str]) -> dict[str, Any]:
+    """Upsert only the appended points when the target holds the parent version; else catch it up."""
+    from warehouse.publish import publish_qdrant, record_state, state_version
+
+    key = "qdrant:" + target.endpoint
+    held = state_version(root, key)
+    version = get_version(root, version_id)
+    only = set(new_embeddings) if held is not None and held == parent_id else None
+    result = publish_qdrant(root, version, target, only)
+    record_state(root, key, result)
+    return result
+
+
+@task(name="publish-append-mongodb", retries=2, retry_delay_seconds=[1, 3], cache_policy=NO_CACHE)
+def publish_mongo_increment_task(root: str, version_id: str, parent_id: Optional[str], uri: str, database: str,
+                                 collection: str, steps_files: list[str], cameras: dict[str, list[str]]) -> dict[str, Any]:
+    from warehouse.publish import publish_mongo, publish_mongo_files, record_state, state_version
+
+    endpoint = uri.split("@")[-1]
+    key = f"mongodb:{endpoint}/{database}/{collection}"
+    version = get_version(root, version_id)
+    if state_version(root, key) == parent_id and parent_id is not None:
+        result = publish_mongo_files(root, version, uri, database, collection, steps_files, cameras)
+    else:
+        result = publish_mongo(root, version, uri, database, collection)
+    record_state(root, key, result)
+    return result
+
+
+@flow(name="append_episodes")
+def append_episodes_flow(
+    source: str,
+    specs: Optional[list[str]] = None,
+    root: str = ".rtcache",
+    model_dir: Optional[str] = None,
+    qdrant_url: Optional[str] = None,
+    qdrant_path: Optional[str] = None,
+    mongo_uri: Optional[str] = None,
+    mongo_db: str = "rtcache",
+    mongo_collection: str = "steps",
+    publish: bool = True,
+    device: str = "auto",
+    batch_size: int = 64,
+    pipeline_args: Optional[list[str]] = None,
+) -> dict[str, Any]:
+    """Append a tfds RLDS directory's episodes to the memory as one new version (idempotent)."""
+    from warehouse.publish import qdrant_target, qdrant_targets_from_state
+
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+
+    def lap(name: str, since: float) -> float:
+        now = time.perf_counter()
+        timings[name] = round(now - since, 3)
+        return now
+
+    plan = plan_append_task(source, specs or [])
+    infos = resolve_encoders_task(root, model_dir or os.environ.get("RTCACHE_MODEL_DIR"))
+    parent = current_version(root)
+    t = lap("plan", t0)
+    stamp = f"staging/{time.time_ns()}-{os.getpid()}"
+    stagings = [f"{stamp}-ingest"] + [embed_stage(f"{stamp}-ingest", i) for i in infos]
+    try:
+        if parent and plan.input_hash in parent.datasets.get(plan.name, {}).get("appended_inputs", []) + [parent.datasets.get(plan.name, {}).get("input_hash")]:
+            version, created = parent, False
+            report = {"already_present": plan.source.expected_episodes, "new_episodes": 0, "reason": "this source was already appended"}
+        else:
+            lake_files, already = unify_task(plan, root, stagings[0], pipeline_args or [])
+            t = lap("unify", t)
+            staged = {stagings[0]: lake_files}
+            for info, st in zip(infos, stagings[1:]):
+                staged[st] = embed_new_task(root, lake_files, stagings[0], info, st, device, batch_size, pipeline_args or [])
+            t = lap("embed", t)
+            version, created, report = commit_append_task(root, plan, staged, infos, already)
+            t = lap("commit", t)
+    finally:
+        for st in stagings:
+            remove_staging(lake_dir(root), st)
+    published: dict[str, Any] = {}
+    if created and publish:
+        targets = {tg.endpoint: tg for tg, _ in qdrant_targets_from_state(root)}
+        if qdrant_url or qdrant_path:
+            tg = qdrant_target(root, qdrant_url, qdrant_path)
+            targets[tg.endpoint] = tg
+        for tg in targets.values():
+            published["qdrant:" + tg.endpoint] = publish_qdrant_increment_task(
+                root, version.id, version.parent, tg, report["new_files"]["embeddings"])
+        if mongo_uri:
+            published["mongodb"] = publish_mongo_increment_task(
+                root, version.id, version.parent, mongo_uri, mongo_db, mongo_collection,
+                report["new_files"]["steps"], {plan.name: report["cameras"]})
+        lap("publish", t)
+    rec = version.datasets.get(plan.name, {})
+    return {
+        "version": version.id, "parent": version.parent, "content_hash": version.content_hash, "created": created,
+        "dataset": plan.name, "source": plan.source.path, "source_episodes": plan.source.expected_episodes,
+        "new_episodes": report.get("new_episodes", 0), "already_present": report.get("already_present", 0),
+        "quarantined": report.get("quarantined", 0),
+        "dataset_totals": {k: rec.get(k) for k in ("episodes_in", "episodes_ingested", "episodes_quarantined", "steps", "frames")},
+        "encoders": [i.name for i in infos], "published": published, "timings_s": timings,
+        "wall_s": round(time.perf_counter() - t0, 3),
+    }
