@@ -54,3 +54,15 @@ deployments:
       sources: []
       specs: []
       root: ".rtcache"
+  - name: evaluate-sim
+    description: RT-Cache vs VINN on the simulated Panda (few-shot protocol); builds the memory it needs on an empty root.
+    entrypoint: flows/evaluate.py:evaluate_flow
+    work_pool:
+      name: rtcache-process
+    parameters:
+      root: ".rtcache-sim"
+      out: "eval-report"
+      protocol: few-shot
+      trials: 3
+      seed: 0
+      encoder: dinov2-siglip

@@ -280,6 +280,79 @@ def cmd_verify(args) -> int:
     return 0 if r["ok"] else 1
 
 
+def _eval_config(args, **over):
+    from runtime.evaluate import EvalConfig
+
+    def names(v):
+        return [x.strip() for x in v.split(",") if x.strip()]
+
+    return EvalConfig(
+        protocol=over.get("protocol", getattr(args, "protocol", "few-shot")),
+        views=over.get("views") or names(args.views), objects=over.get("objects") or names(args.objects),
+        trials=over.get("trials", getattr(args, "trials", 1)),
+        controllers=over.get("controllers") or names(args.controllers),
+        horizons=over.get("horizons") or [int(h) for h in names(args.horizons)],
+        seed=args.seed, encoder=args.encoder, model_dir=args.model_dir, mode=args.mode, m=args.m, k=args.k,
+        vinn_k=args.vinn_k, choice=args.choice, image_size=args.image_size,
+    )
+
+
+def cmd_sim(args) -> int:
+    from runtime.control import RTCacheController, VINNController
+    from runtime.demos import DEMO_DATASET
+    from runtime.evaluate import default_model_dir, load_runtime, run_episode, trial_conditions
+    from runtime.evaluate import CONTROLLERS as CONTROLLERS_ALL
+    from runtime.sim import PandaScene, check_choice, OBJECTS, VIEWS
+
+    check_choice("view", args.view, VIEWS)
+    check_choice("object", args.object, OBJECTS)
+    check_choice("controller", args.controller, CONTROLLERS_ALL)
+    if args.record and not args.record.lower().endswith(".gif"):
+        from schemas.errors import RTCacheError
+        raise RTCacheError(f"{args.record}: --record writes .gif (no video encoder is installed offline)")
+    cfg = _eval_config(args, views=[args.view], objects=[args.object], controllers=[args.controller],
+                       horizons=[args.horizon], trials=1)
+    cfg.model_dir = default_model_dir(args.root, cfg.encoder, cfg.model_dir)
+    memory, records, encoder = load_runtime(args.root, cfg, args.version)
+    memory.check_camera(args.view)
+    if args.controller == "rtcache":
+        ctrl = RTCacheController(memory, records, encoder, args.view, args.horizon, args.mode, args.m, args.k, args.choice)
+    else:
+        ctrl = VINNController(args.root, memory.version.id, encoder, cfg.encoder, args.view, DEMO_DATASET, args.vinn_k)
+    scene = PandaScene(args.image_size)
+    frames: list = []
+    try:
+        ep = run_episode(scene, ctrl, trial_conditions(args.seed, args.view, args.object, args.trial), args.view,
+                         frames_out=frames)
+    finally:
+        scene.close()
+    if args.record:
+        from PIL import Image
+
+        imgs = [Image.fromarray(f) for f in frames]
+        imgs[0].save(args.record, save_all=True, append_images=imgs[1:], duration=int(1000 / 10 * max(1, args.horizon)), loop=0)
+    payload = {k: getattr(ep, k) for k in ("controller", "horizon", "view", "obj", "outcome", "steps", "decisions",
+                                           "sim_time_s", "completion_time_s", "compute_ms", "path_length_m", "deviation_m", "timing_ms")}
+    payload["final_ee"], payload["goal"], payload["version"], payload["record"] = ep.path[-1], ep.goal, memory.version.id, args.record
+    _emit(args, payload, f"{ep.controller} N={ep.horizon} {ep.view}/{ep.obj}: {ep.outcome} after {ep.steps} actions, "
+          f"{ep.decisions} decisions, {ep.compute_ms:.1f} ms decision compute" + (f"; recorded {args.record}" if args.record else ""))
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from flows.evaluate import evaluate_flow
+
+    cfg = _eval_config(args)
+    cfg.check()
+    doc = evaluate_flow(root=args.root, out=args.out, **{k: getattr(cfg, k) for k in (
+        "protocol", "views", "objects", "trials", "controllers", "horizons", "seed", "encoder", "model_dir", "mode",
+        "m", "k", "vinn_k", "choice", "image_size")})
+    rows = [{k: r[k] for k in ("controller", "horizon", "view", "object", "trials", "success_rate", "median_time_s")}
+            for r in doc["rows"] if r["object"] == "all"]
+    _emit(args, doc, _table_text(rows) + (f"\nreport: {doc['report']['report']}" if doc.get("report") else ""))
+    return 0
+
+
 def _pipeline_args(args) -> list[str]:
     out = []
     if args.runner:
@@ -397,6 +470,37 @@ def build_parser() -> argparse.ArgumentParser:
     vf = sub.add_parser("verify", parents=[common, stores], help="cross-check counts and ids: lake vs Qdrant vs MongoDB")
     vf.add_argument("--version", default=None)
     vf.set_defaults(func=cmd_verify)
+
+    ctl = argparse.ArgumentParser(add_help=False)
+    ctl.add_argument("--encoder", default="dinov2-siglip", help="dinov2-siglip (tiny random models unless --model-dir), clip, pixels")
+    ctl.add_argument("--model-dir", default=None)
+    ctl.add_argument("--mode", choices=["hierarchical", "filtered", "exact"], default="hierarchical")
+    ctl.add_argument("--m", type=int, default=3)
+    ctl.add_argument("--k", type=int, default=16)
+    ctl.add_argument("--vinn-k", type=int, default=5)
+    ctl.add_argument("--choice", choices=["best", "mean"], default="best")
+    ctl.add_argument("--seed", type=int, default=0)
+    ctl.add_argument("--image-size", type=int, default=128)
+
+    sm = sub.add_parser("sim", parents=[common, ctl], help="run one simulated Panda episode with a controller")
+    sm.add_argument("--view", default="wrist")
+    sm.add_argument("--object", default="mug")
+    sm.add_argument("--controller", default="rtcache")
+    sm.add_argument("--horizon", type=int, default=3)
+    sm.add_argument("--trial", type=int, default=0, help="which seeded test condition")
+    sm.add_argument("--version", default=None)
+    sm.add_argument("--record", default=None, help="write the active view as an animated .gif")
+    sm.set_defaults(func=cmd_sim)
+
+    ev = sub.add_parser("eval", parents=[common, ctl], help="the paper's evaluation protocol in simulation")
+    ev.add_argument("--protocol", choices=["few-shot", "zero-shot"], default="few-shot")
+    ev.add_argument("--views", default="wrist,side,front")
+    ev.add_argument("--objects", default="bottle,mug,bowl")
+    ev.add_argument("--trials", type=int, default=3)
+    ev.add_argument("--controllers", default="rtcache,vinn")
+    ev.add_argument("--horizons", default="1,3,5")
+    ev.add_argument("--out", default=None, help="report directory (plots, report.md, eval.json)")
+    ev.set_defaults(func=cmd_eval)
 
     m = sub.add_parser("models", help="model utilities")
     msub = m.add_subparsers(dest="models_command", required=True)

@@ -210,6 +210,17 @@ class Memory:
                                            np.asarray(ids.column("step_id").to_pylist()), _unit(vec))
         return self._local[(ds, cam)]
 
+    def exclude_datasets(self, datasets: set[str]) -> None:
+        """Hide datasets from every search mode (a zero-shot evaluation removes the in-domain data)."""
+        keep = [i for i, (d, _) in enumerate(self._cent_keys) if d not in datasets]
+        self._cent_keys = [self._cent_keys[i] for i in keep]
+        self._cent = self._cent[keep]
+        self._full = {k: b for k, b in self._full.items() if k[0] not in datasets}
+        self._local = {k: b for k, b in self._local.items() if k[0] not in datasets}
+        self.cameras = sorted({c for _, c in self._cent_keys if c is not None})
+        if not self._cent_keys:
+            raise RTCacheError(f"memory {self.version.id} holds nothing but {', '.join(sorted(datasets))}")
+
     # --- search --------------------------------------------------------------------------------
     def check_camera(self, camera: Optional[str]) -> None:
         if camera is not None and camera not in self.cameras:

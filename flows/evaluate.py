@@ -1,0 +1,49 @@
+"""The evaluation flow: prepare the memory (build + append of the expert demos, reused when present),
+run the simulated grid, and publish the report as Prefect artifacts."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Optional
+
+from prefect import flow, task
+from prefect.artifacts import create_markdown_artifact, create_table_artifact
+from prefect.cache_policies import NO_CACHE
+
+from runtime.evaluate import EvalConfig, evaluate
+
+
+@task(name="evaluate-grid", cache_policy=NO_CACHE)
+def evaluate_task(root: str, cfg: EvalConfig, out: Optional[str]) -> dict[str, Any]:
+    return evaluate(root, cfg, out)
+
+
+@flow(name="evaluate")
+def evaluate_flow(
+    root: str = ".rtcache",
+    out: Optional[str] = None,
+    protocol: str = "few-shot",
+    views: list[str] = ("wrist", "side", "front"),
+    objects: list[str] = ("bottle", "mug", "bowl"),
+    trials: int = 3,
+    controllers: list[str] = ("rtcache", "vinn"),
+    horizons: list[int] = (1, 3, 5),
+    seed: int = 0,
+    encoder: str = "dinov2-siglip",
+    model_dir: Optional[str] = None,
+    mode: str = "hierarchical",
+    m: int = 3,
+    k: int = 16,
+    vinn_k: int = 5,
+    choice: str = "best",
+    image_size: int = 128,
+) -> dict[str, Any]:
+    """RT-Cache vs VINN on the simulated Panda: the JSON document of `rtcache eval --json`."""
+    cfg = EvalConfig(protocol, list(views), list(objects), trials, list(controllers), [int(h) for h in horizons], seed,
+                     encoder, model_dir, mode, m, k, vinn_k, choice, image_size)
+    doc = evaluate_task(root, cfg, out)
+    table = [{kk: (str(v) if isinstance(v, dict) else v) for kk, v in r.items()} for r in doc["rows"]]
+    create_table_artifact(table, key="rtcache-eval-rows", description=f"{protocol} evaluation, encoder {encoder}")
+    md = Path(doc["report"]["report"]).read_text() if doc.get("report") else f"rows: {len(doc['rows'])}"
+    create_markdown_artifact(md, key="rtcache-eval-report", description=f"{protocol} evaluation report")
+    return doc

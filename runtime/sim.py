@@ -1,0 +1,284 @@
+"""A simulated Franka Panda reaching task in PyBullet (DIRECT mode, CPU TinyRenderer).
+
+The scene: the Panda from `pybullet_data` with a low-poly visual (its collision meshes, ~4x cheaper
+to render than the stock visual meshes), a table, one object (bottle: primitives; mug:
+`objects/mug.urdf`; bowl: a mesh of revolution written on first use), three cameras (`wrist` on the
+hand, `side` and `front` third-person), 128 px by default. Control is 10 Hz: an action is a 3-D
+end-effector translation applied through inverse kinematics (orientation held, pointing down).
+Kinematic control (joints set to the IK solution) keeps runs fast and bit-reproducible by seed."""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from schemas.errors import RTCacheError
+
+VIEWS = ("wrist", "side", "front")
+OBJECTS = ("bottle", "mug", "bowl")
+HZ = 10.0
+MAX_ACTIONS = 30
+TABLE_Z = 0.625
+START_EE = np.array([0.40, 0.0, TABLE_Z + 0.33])
+# where objects are placed (test placements are uniform in it; demos use a 3x3 grid inside it)
+PLACE_LOW, PLACE_HIGH = np.array([0.48, -0.14]), np.array([0.66, 0.14])
+# the allowed end-effector box: leaving it stops the controller (the command is not executed)
+WORK_LOW, WORK_HIGH = np.array([0.25, -0.35, TABLE_Z + 0.02]), np.array([0.85, 0.35, TABLE_Z + 0.50])
+MAX_STEP_M = 0.04  # the expert's (and any replayed) per-step translation is clipped to this
+
+
+@dataclass(frozen=True)
+class ObjectSpec:
+    name: str
+    rgba: tuple[float, float, float, float]
+    grasp_height: float  # grasp point above the table, m
+    radius: float  # graspable region radius around the grasp point, m
+
+
+OBJECT_SPECS = {
+    "bottle": ObjectSpec("bottle", (0.15, 0.65, 0.2, 1.0), 0.22, 0.035),
+    "mug": ObjectSpec("mug", (0.85, 0.15, 0.1, 1.0), 0.13, 0.035),
+    "bowl": ObjectSpec("bowl", (0.15, 0.3, 0.9, 1.0), 0.10, 0.035),
+}
+
+
+def check_choice(kind: str, value: str, allowed: tuple[str, ...]) -> str:
+    if value not in allowed:
+        raise RTCacheError(f"unknown {kind} {value!r} (choose from: {', '.join(allowed)})")
+    return value
+
+
+@dataclass
+class Conditions:
+    """One trial's conditions: where the object stands, its yaw, and camera jitter (m)."""
+
+    obj: str
+    xy: tuple[float, float]
+    yaw: float = 0.0
+    jitter: dict[str, tuple[float, ...]] = field(default_factory=dict)
+
+    @staticmethod
+    def demo_grid(obj: str) -> list["Conditions"]:
+        """The demonstrations' 3x3 placement grid (no yaw, no jitter)."""
+        xs = np.linspace(PLACE_LOW[0] + 0.02, PLACE_HIGH[0] - 0.02, 3)
+        ys = np.linspace(PLACE_LOW[1] + 0.02, PLACE_HIGH[1] - 0.02, 3)
+        return [Conditions(obj, (float(x), float(y))) for x in xs for y in ys]
+
+    @staticmethod
+    def test_draw(obj: str, rng: np.random.Generator, jitter_m: float = 0.015) -> "Conditions":
+        """Test conditions: uniform placement, random yaw, small random camera pose jitter."""
+        xy = rng.uniform(PLACE_LOW, PLACE_HIGH)
+        yaw = float(rng.uniform(-math.pi, math.pi))
+        jitter = {v: tuple(float(x) for x in rng.uniform(-jitter_m, jitter_m, 6)) for v in VIEWS}
+        return Conditions(obj, (float(xy[0]), float(xy[1])), yaw, jitter)
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """pybullet's C code prints its build time and argv on stdout: keep `--json` output clean."""
+    import sys
+
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
+def _asset_dir() -> Path:
+    d = Path(os.environ.get("RTCACHE_SIM_ASSETS") or Path(tempfile.gettempdir()) / "rtcache-sim-assets-v1")
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def low_poly_panda_urdf() -> str:
+    """The stock Panda URDF with its collision meshes as the visual meshes (absolute paths)."""
+    import pybullet_data
+
+    data = Path(pybullet_data.getDataPath()) / "franka_panda"
+    out = _asset_dir() / "panda_lowpoly.urdf"
+    if not out.exists():
+        text = (data / "panda.urdf").read_text()
+        text = text.replace("package://meshes/visual/", f"{data}/meshes/collision/")
+        text = text.replace("package://meshes/collision/", f"{data}/meshes/collision/")
+        tmp = out.with_suffix(f".tmp{os.getpid()}")
+        tmp.write_text(text)
+        os.replace(tmp, out)
+    return str(out)
+
+
+def bowl_mesh() -> str:
+    """A bowl as a mesh of revolution (outer wall, rim, inner wall), written as OBJ once."""
+    out = _asset_dir() / "bowl.obj"
+    if out.exists():
+        return str(out)
+    profile = [(0.035, 0.0), (0.06, 0.02), (0.075, 0.05), (0.078, 0.055), (0.07, 0.055), (0.055, 0.025), (0.03, 0.008), (0.0, 0.008)]
+    seg = 24
+    verts, faces = [], []
+    for r, z in profile:
+        for k in range(seg):
+            a = 2 * math.pi * k / seg
+            verts.append((r * math.cos(a), r * math.sin(a), z))
+    verts.append((0.0, 0.0, 0.0))
+    for i in range(len(profile) - 1):
+        for k in range(seg):
+            a, b = i * seg + k, i * seg + (k + 1) % seg
+            c, d = a + seg, b + seg
+            faces += [(a, b, d), (a, d, c)]
+    bottom = len(verts) - 1
+    faces += [(bottom, (k + 1) % seg, k) for k in range(seg)]
+    lines = [f"v {x:.5f} {y:.5f} {z:.5f}" for x, y, z in verts] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
+    tmp = out.with_suffix(f".tmp{os.getpid()}")
+    tmp.write_text("\n".join(lines) + "\n")
+    os.replace(tmp, out)
+    return str(out)
+
+
+class PandaScene:
+    """One PyBullet world: Panda, table, one object, three cameras."""
+
+    EE_LINK = 11  # panda_grasptarget
+    ARM_JOINTS = 7
+
+    def __init__(self, image_size: int = 128):
+        with _quiet_stdout():
+            import pybullet as p
+            import pybullet_data
+
+            self.cid = p.connect(p.DIRECT)
+        self.p = p
+        self.size = image_size
+        p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self.cid)
+        p.setGravity(0, 0, -9.81, physicsClientId=self.cid)
+        p.loadURDF("plane.urdf", physicsClientId=self.cid)
+        self.table = p.loadURDF("table/table.urdf", [0.55, 0, 0], physicsClientId=self.cid)
+        self.robot = p.loadURDF(low_poly_panda_urdf(), [0, 0, TABLE_Z], useFixedBase=True, physicsClientId=self.cid)
+        for link in range(-1, p.getNumJoints(self.robot, physicsClientId=self.cid)):
+            shade = 0.92 if link % 2 else 0.75
+            p.changeVisualShape(self.robot, link, rgbaColor=[shade, shade, shade, 1], physicsClientId=self.cid)
+        self.down = p.getQuaternionFromEuler([math.pi, 0, 0])
+        self.obj_id: Optional[int] = None
+        self.cond: Optional[Conditions] = None
+        self.proj = p.computeProjectionMatrixFOV(60, 1.0, 0.02, 3.0)
+        self.rest = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.79]
+        self.ee = START_EE.copy()
+
+    def close(self) -> None:
+        if self.cid is not None:
+            self.p.disconnect(self.cid)
+            self.cid = None
+
+    # --- episode ----------------------------------------------------------------------------
+    def reset(self, cond: Conditions) -> np.ndarray:
+        p = self.p
+        check_choice("object", cond.obj, OBJECTS)
+        if self.obj_id is not None:
+            p.removeBody(self.obj_id, physicsClientId=self.cid)
+        spec = OBJECT_SPECS[cond.obj]
+        pos = [cond.xy[0], cond.xy[1], TABLE_Z]
+        orn = p.getQuaternionFromEuler([0, 0, cond.yaw])
+        if cond.obj == "mug":
+            self.obj_id = p.loadURDF("objects/mug.urdf", [pos[0], pos[1], TABLE_Z + 0.0], orn, useFixedBase=True,
+                                     globalScaling=1.4, physicsClientId=self.cid)
+            p.changeVisualShape(self.obj_id, -1, rgbaColor=list(spec.rgba), physicsClientId=self.cid)
+        elif cond.obj == "bottle":
+            vis = p.createVisualShapeArray(
+                shapeTypes=[p.GEOM_CYLINDER, p.GEOM_CYLINDER, p.GEOM_BOX],
+                radii=[0.032, 0.013, 0], lengths=[0.15, 0.06, 0], halfExtents=[[0, 0, 0], [0, 0, 0], [0.034, 0.006, 0.02]],
+                visualFramePositions=[[0, 0, 0.075], [0, 0, 0.18], [0, 0.03, 0.08]],
+                rgbaColors=[list(spec.rgba), list(spec.rgba), [0.95, 0.95, 0.95, 1]], physicsClientId=self.cid)
+            self.obj_id = p.createMultiBody(0, -1, vis, pos, orn, physicsClientId=self.cid)
+        else:
+            vis = p.createVisualShape(p.GEOM_MESH, fileName=bowl_mesh(), meshScale=[1.2, 1.2, 1.2],
+                                      rgbaColor=list(spec.rgba), physicsClientId=self.cid)
+            self.obj_id = p.createMultiBody(0, -1, vis, pos, orn, physicsClientId=self.cid)
+        self.cond = cond
+        for j, q in enumerate(self.rest):
+            p.resetJointState(self.robot, j, q, physicsClientId=self.cid)
+        self.ee = START_EE.copy()
+        self._move_to(self.ee)
+        return self.ee.copy()
+
+    def goal(self) -> np.ndarray:
+        spec = OBJECT_SPECS[self.cond.obj]
+        return np.array([self.cond.xy[0], self.cond.xy[1], TABLE_Z + spec.grasp_height])
+
+    def _move_to(self, target: np.ndarray) -> None:
+        p = self.p
+        q = p.calculateInverseKinematics(self.robot, self.EE_LINK, target.tolist(), self.down, maxNumIterations=60,
+                                         residualThreshold=1e-5, physicsClientId=self.cid)
+        for j in range(self.ARM_JOINTS):
+            p.resetJointState(self.robot, j, q[j], physicsClientId=self.cid)
+        state = p.getLinkState(self.robot, self.EE_LINK, computeForwardKinematics=True, physicsClientId=self.cid)
+        self.ee = np.array(state[4])
+
+    def step(self, delta: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Apply one 3-D translation (clipped to MAX_STEP_M); returns (ee, stopped). A command that
+        would leave the workspace box is not executed: the controller is stopped."""
+        delta = np.asarray(delta, np.float64)[:3]
+        n = np.linalg.norm(delta)
+        if n > MAX_STEP_M:
+            delta = delta * (MAX_STEP_M / n)
+        target = self.ee + delta
+        if np.any(target < WORK_LOW) or np.any(target > WORK_HIGH):
+            return self.ee.copy(), True
+        self._move_to(target)
+        return self.ee.copy(), False
+
+    # --- cameras ----------------------------------------------------------------------------
+    def camera_pose(self, view: str) -> tuple[list, list, list]:
+        check_choice("view", view, VIEWS)
+        j = np.asarray(self.cond.jitter.get(view, (0,) * 6) if self.cond else (0,) * 6)
+        if view == "wrist":
+            eye = self.ee + np.array([0.06, 0.0, 0.03]) + j[:3] * 0.3
+            target = eye + np.array([0.10, 0.0, -0.30]) + j[3:] * 0.3
+            up = [1, 0, 0]
+        elif view == "side":
+            eye = np.array([0.58, -0.75, TABLE_Z + 0.45]) + j[:3]
+            target = np.array([0.56, 0.0, TABLE_Z + 0.08]) + j[3:]
+            up = [0, 0, 1]
+        else:
+            eye = np.array([1.25, 0.0, TABLE_Z + 0.55]) + j[:3]
+            target = np.array([0.52, 0.0, TABLE_Z + 0.06]) + j[3:]
+            up = [0, 0, 1]
+        return eye.tolist(), target.tolist(), up
+
+    def render(self, view: str) -> np.ndarray:
+        p = self.p
+        eye, target, up = self.camera_pose(view)
+        vm = p.computeViewMatrix(eye, target, up)
+        _, _, rgba, _, _ = p.getCameraImage(self.size, self.size, vm, self.proj, renderer=p.ER_TINY_RENDERER,
+                                            physicsClientId=self.cid)
+        return np.asarray(rgba, np.uint8).reshape(self.size, self.size, 4)[..., :3].copy()
+
+
+def expert_action(ee: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """The scripted expert: straight toward the grasp point, at most MAX_STEP_M a step."""
+    d = goal - ee
+    n = np.linalg.norm(d)
+    return d if n <= MAX_STEP_M else d * (MAX_STEP_M / n)
+
+
+def classify(ee: np.ndarray, goal: np.ndarray, radius: float, stopped_out: bool) -> str:
+    """success (inside the graspable region), near_miss (within twice its radius), wrong_turn,
+    or out_of_workspace (the controller was stopped for leaving the allowed box)."""
+    if stopped_out:
+        return "out_of_workspace"
+    d = float(np.linalg.norm(np.asarray(ee) - np.asarray(goal)))
+    if d <= radius:
+        return "success"
+    if d <= 2 * radius:
+        return "near_miss"
+    return "wrong_turn"

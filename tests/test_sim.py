@@ -1,0 +1,136 @@
+"""The simulated Panda: scene, expert, demos through append, controllers, the evaluation protocol."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from runtime.sim import OBJECT_SPECS, OBJECTS, VIEWS, Conditions, PandaScene, classify, expert_action
+from schemas.errors import RTCacheError
+
+
+@pytest.fixture(scope="module")
+def scene():
+    s = PandaScene(64)
+    yield s
+    s.close()
+
+
+def test_expert_reaches_every_object_at_every_demo_placement(scene):
+    for obj in OBJECTS:
+        for cond in Conditions.demo_grid(obj):
+            ee = scene.reset(cond)
+            goal = scene.goal()
+            for _ in range(30):
+                ee, stopped = scene.step(expert_action(ee, goal))
+                assert not stopped
+            assert classify(ee, goal, OBJECT_SPECS[obj].radius, False) == "success", (obj, cond.xy)
+
+
+def test_a_trial_is_reproducible_by_seed(scene):
+    from runtime.evaluate import trial_conditions
+
+    a, b = trial_conditions(3, "side", "mug", 1), trial_conditions(3, "side", "mug", 1)
+    assert a == b and trial_conditions(4, "side", "mug", 1) != a
+    imgs = []
+    for cond in (a, b):
+        scene.reset(cond)
+        imgs.append([scene.render(v) for v in VIEWS])
+    assert all(np.array_equal(x, y) for x, y in zip(*imgs))
+    # test conditions differ from the demo grid
+    grid = {c.xy for c in Conditions.demo_grid("mug")}
+    assert a.xy not in grid and a.yaw != 0.0
+
+
+def test_outcome_classification_on_crafted_end_states():
+    goal, r = np.array([0.5, 0.0, 0.8]), 0.035
+    assert classify(goal + [0.01, 0, 0], goal, r, False) == "success"
+    assert classify(goal + [0.05, 0, 0], goal, r, False) == "near_miss"
+    assert classify(goal + [0.2, 0, 0], goal, r, False) == "wrong_turn"
+    assert classify(goal, goal, r, True) == "out_of_workspace"
+
+
+def test_out_of_workspace_command_is_stopped_not_executed(scene):
+    ee = scene.reset(Conditions("mug", (0.55, 0.0)))
+    for _ in range(20):
+        new, stopped = scene.step(np.array([0.0, 0.0, 0.04]))
+        if stopped:
+            break
+        ee = new
+    assert stopped and np.allclose(new, ee)
+
+
+def test_bad_choices_are_clear_errors(tmp_path):
+    from runtime.evaluate import EvalConfig
+
+    for kw, word in (({"views": ["top"]}, "view"), ({"objects": ["cup"]}, "object"), ({"controllers": ["bc"]}, "controller")):
+        with pytest.raises(RTCacheError, match=f"unknown {word}"):
+            EvalConfig(**kw).check()
+
+
+@pytest.fixture(scope="module")
+def sim_root(tmp_path_factory, prefect_harness):
+    """A memory prepared by the evaluation itself: background fixtures (build), demos (append)."""
+    from runtime.evaluate import prepare_memory
+
+    root = str(tmp_path_factory.mktemp("sim") / "root")
+    prep = prepare_memory(root, "pixels", None, image_size=64, background_episodes=1)
+    return root, prep
+
+
+def test_demos_round_trip_through_append_into_search(sim_root):
+    from catalog.duck import query
+    from runtime.demos import DEMO_DATASET
+    from runtime.memory import Memory
+
+    root, prep = sim_root
+    assert prep["steps"][-1].startswith("recorded the expert demos")
+    d = query(root, f"SELECT count(*) AS episodes FROM episodes WHERE dataset = '{DEMO_DATASET}'").to_pylist()[0]
+    assert d["episodes"] == 27
+    cams = query(root, f"SELECT DISTINCT camera FROM frames WHERE dataset = '{DEMO_DATASET}' ORDER BY 1").to_pylist()
+    assert [c["camera"] for c in cams] == sorted(VIEWS)
+    row = query(root, f"""SELECT episode_id, step_id, vector FROM embeddings WHERE dataset = '{DEMO_DATASET}'
+                          AND camera = 'side' ORDER BY episode_id, step_id LIMIT 1""").to_pylist()[0]
+    hits, _ = Memory(root, "pixels").search(np.asarray(row["vector"], np.float32), k=3, m=2, camera="side")
+    assert hits[0].dataset == DEMO_DATASET and hits[0].score > 0.999
+
+
+def test_tiny_protocol_runs_and_its_json_has_every_key(sim_root, tmp_path, capsys):
+    from flows.cli import main as rtcache
+
+    root, _ = sim_root
+    out = tmp_path / "report"
+    argv = ["eval", "--root", root, "--encoder", "pixels", "--views", "front", "--objects", "mug", "--trials", "2",
+            "--horizons", "3", "--image-size", "64", "--out", str(out), "--json"]
+    assert rtcache(argv) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert {"protocol", "seed", "encoder", "rows"} <= set(doc) and doc["protocol"] == "few-shot"
+    keys = {"controller", "horizon", "view", "object", "trials", "success_rate", "median_time_s", "outcomes"}
+    for r in doc["rows"]:
+        assert keys <= set(r) and set(r["outcomes"]) == {"success", "near_miss", "wrong_turn", "out_of_workspace"}
+        assert sum(r["outcomes"].values()) == r["trials"]
+    assert {(r["controller"], r["horizon"]) for r in doc["rows"]} == {("rtcache", 3), ("vinn", 1)}
+    assert {(r["view"], r["object"]) for r in doc["rows"]} >= {("front", "mug"), ("all", "all")}
+    for f in ("outcome_matrix.png", "completion_times.png", "paths_3d.png", "retrieved_front.png", "report.md"):
+        assert (out / f).stat().st_size > 0, f
+    # zero-shot hides the demos: RT-Cache must act from background data alone
+    assert rtcache([*argv[:-3], "--protocol", "zero-shot", "--controllers", "rtcache", "--json"]) == 0
+    zero = json.loads(capsys.readouterr().out)
+    assert all(r["controller"] == "rtcache" for r in zero["rows"])
+
+
+def test_sim_command_records_and_reports(sim_root, tmp_path, capsys):
+    from flows.cli import main as rtcache
+
+    root, _ = sim_root
+    gif = tmp_path / "ep.gif"
+    assert rtcache(["sim", "--root", root, "--encoder", "pixels", "--view", "wrist", "--object", "bowl",
+                    "--image-size", "64", "--record", str(gif), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["outcome"] in {"success", "near_miss", "wrong_turn", "out_of_workspace"} and gif.stat().st_size > 0
+    assert rtcache(["sim", "--root", root, "--encoder", "pixels", "--view", "top"]) == 2
+    assert "unknown view 'top'" in capsys.readouterr().err
+    assert rtcache(["sim", "--root", str(tmp_path / "empty"), "--encoder", "pixels"]) == 2
+    assert "no lake version yet" in capsys.readouterr().err
