@@ -15,7 +15,6 @@ import copy
 import hashlib
 import os
 import time
-from pathlib import Path
 from typing import Any, Optional
 
 import pyarrow as pa
@@ -31,6 +30,7 @@ from schemas.spec import load_spec_file
 from transforms.embed import FramesTask, run_embed_pipeline
 from transforms.encoders import EncoderInfo, resolve_encoder
 from transforms.fold import drop_episodes, fold_centroids, fold_local_index
+from flows.index import index_stats
 from transforms.index import IndexParams, write_mmap_sidecars
 from transforms.ingest import run_ingest_pipeline
 from transforms.plan import DatasetPlan, plan_ingest
@@ -81,6 +81,12 @@ def without_episodes(root: str, files: list[FileEntry], drop: set[str], staging:
     return out
 
 
+def already_appended(version: Optional[Version], plan: DatasetPlan) -> bool:
+    """Whether this exact source (by input hash) was already ingested or appended into its dataset."""
+    rec = version.datasets.get(plan.name) if version else None
+    return bool(rec) and plan.input_hash in [*rec.get("appended_inputs", []), rec.get("input_hash")]
+
+
 def _final_path(entry: FileEntry, staging: str) -> str:
     return entry.path[len(staging) + 1:] if entry.path.startswith(staging + "/") else entry.path
 
@@ -112,21 +118,6 @@ def appended_record(parent: Optional[Version], plan: DatasetPlan, new: list[File
     rec["input_hash"] = hashlib.sha256(f"{prev['input_hash']}|{plan.input_hash}".encode()).hexdigest()
     rec["appended_inputs"] = list(prev.get("appended_inputs", [])) + [plan.input_hash]
     return rec
-
-
-def _index_stats(centroids: pa.Table, sample: pa.Table, params: dict[str, Any], sidecars: dict[str, Any], dataset: str) -> dict[str, Any]:
-    counts = {r["camera"]: int(r["count"]) for r in centroids.to_pylist()}
-    out: dict[str, Any] = {}
-    for cam, info in sidecars.get(dataset, {}).items():
-        total = counts.get(cam, info["rows"])
-        rec = {**info, "frames": total, "fraction": round(info["rows"] / total, 6) if total else 0.0}
-        if params["sample_size"] >= total:
-            rec["note"] = f"sample size {params['sample_size']} >= the {total} frames of {dataset}/{cam}: whole dataset taken"
-        out[cam] = rec
-    total = counts.get(None, sum(c["frames"] for c in out.values()))
-    rows = sum(c["rows"] for c in out.values())
-    out["_dataset"] = {"frames": total, "rows": rows, "fraction": round(rows / total, 6) if total else 0.0}
-    return out
 
 
 def fold_index(root: str, parent: Version, encoder: str, dataset: str, new_embeddings: list[str], staging: str
@@ -210,7 +201,7 @@ def commit_append_task(root: str, plan: DatasetPlan, staged: dict[str, list[File
         prev = parent.datasets.get(ds) if parent else None
         if prev and prev.get("status") == "filtered":
             raise RTCacheError(f"{plan.source.path}: dataset {ds!r} is filtered in the current version")
-        if prev and plan.input_hash in prev.get("appended_inputs", []) + [prev.get("input_hash")]:
+        if already_appended(parent, plan):
             report.update(already_present=plan.source.expected_episodes, new_episodes=0, reason="this source was already appended")
             return None
         # re-check under the lock: a concurrent append may have landed some of these episodes
@@ -244,12 +235,10 @@ def commit_append_task(root: str, plan: DatasetPlan, staged: dict[str, list[File
             drop |= old_files
             p = IndexParams(info.name, int(idx["sample_size"]), idx["sampling"], int(idx["seed"]), int(idx.get("clusters", 16)))
             sidecars = write_mmap_sidecars(lake, fold_pub, p)
-            cent = pq.read_table(lake / next(e.path for e in fold_pub if e.table == "centroids"))
-            sample = pq.read_table(lake / next(e.path for e in fold_pub if e.table == "local_index"))
             new_idx = artifacts["index"][info.name]
             new_idx["outputs"] = sorted((set(new_idx["outputs"]) - old_files) | {e.path for e in fold_pub})
             new_idx["built_from"] = sorted(set(new_idx.get("built_from", [])) | set(new_emb))
-            new_idx.setdefault("datasets", {})[ds] = _index_stats(cent, sample, idx, sidecars, ds)
+            new_idx.setdefault("datasets", {})[ds] = index_stats(lake, fold_pub, sidecars, p)[ds]
             new_idx["folded_appends"] = int(new_idx.get("folded_appends", 0)) + 1
         remove_staging(lake, fold_staging)
         tables: dict[str, list[FileEntry]] = {t: [e for e in entries if e.path not in drop] for t, entries in (parent.tables.items() if parent else [])}
@@ -278,33 +267,18 @@ def embed_stage(ingest_staging: str, info: EncoderInfo) -> str:
 
 
 @task(name="publish-append-qdrant", retries=2, retry_delay_seconds=[1, 3], cache_policy=NO_CACHE)
-def publish_qdrant_increment_task(root: str, version_id: str, parent_id: Optional[str], target, new_embeddings: list[str]) -> dict[str, Any]:
-    """Upsert only the appended points when the target holds the parent version; else catch it up."""
-    from warehouse.publish import publish_qdrant, record_state, state_version
+def publish_qdrant_increment_task(root: str, version_id: str, target, new_embeddings: list[str]) -> dict[str, Any]:
+    from warehouse.publish import sync_qdrant
 
-    key = "qdrant:" + target.endpoint
-    held = state_version(root, key)
-    version = get_version(root, version_id)
-    only = set(new_embeddings) if held is not None and held == parent_id else None
-    result = publish_qdrant(root, version, target, only)
-    record_state(root, key, result)
-    return result
+    return sync_qdrant(root, get_version(root, version_id), target, new_embeddings)
 
 
 @task(name="publish-append-mongodb", retries=2, retry_delay_seconds=[1, 3], cache_policy=NO_CACHE)
-def publish_mongo_increment_task(root: str, version_id: str, parent_id: Optional[str], uri: str, database: str,
-                                 collection: str, steps_files: list[str], cameras: dict[str, list[str]]) -> dict[str, Any]:
-    from warehouse.publish import publish_mongo, publish_mongo_files, record_state, state_version
+def publish_mongo_increment_task(root: str, version_id: str, uri: str, database: str, collection: str,
+                                 steps_files: list[str], cameras: dict[str, list[str]]) -> dict[str, Any]:
+    from warehouse.publish import sync_mongo
 
-    endpoint = uri.split("@")[-1]
-    key = f"mongodb:{endpoint}/{database}/{collection}"
-    version = get_version(root, version_id)
-    if state_version(root, key) == parent_id and parent_id is not None:
-        result = publish_mongo_files(root, version, uri, database, collection, steps_files, cameras)
-    else:
-        result = publish_mongo(root, version, uri, database, collection)
-    record_state(root, key, result)
-    return result
+    return sync_mongo(root, get_version(root, version_id), uri, database, collection, steps_files, cameras)
 
 
 @flow(name="append_episodes")
@@ -341,7 +315,7 @@ def append_episodes_flow(
     stamp = f"staging/{time.time_ns()}-{os.getpid()}"
     stagings = [f"{stamp}-ingest"] + [embed_stage(f"{stamp}-ingest", i) for i in infos]
     try:
-        if parent and plan.input_hash in parent.datasets.get(plan.name, {}).get("appended_inputs", []) + [parent.datasets.get(plan.name, {}).get("input_hash")]:
+        if already_appended(parent, plan):
             version, created = parent, False
             report = {"already_present": plan.source.expected_episodes, "new_episodes": 0, "reason": "this source was already appended"}
         else:
@@ -358,16 +332,16 @@ def append_episodes_flow(
             remove_staging(lake_dir(root), st)
     published: dict[str, Any] = {}
     if created and publish:
-        targets = {tg.endpoint: tg for tg, _ in qdrant_targets_from_state(root)}
+        targets = {tg.endpoint: tg for tg in qdrant_targets_from_state(root)}
         if qdrant_url or qdrant_path:
             tg = qdrant_target(root, qdrant_url, qdrant_path)
             targets[tg.endpoint] = tg
         for tg in targets.values():
             published["qdrant:" + tg.endpoint] = publish_qdrant_increment_task(
-                root, version.id, version.parent, tg, report["new_files"]["embeddings"])
+                root, version.id, tg, report["new_files"]["embeddings"])
         if mongo_uri:
             published["mongodb"] = publish_mongo_increment_task(
-                root, version.id, version.parent, mongo_uri, mongo_db, mongo_collection,
+                root, version.id, mongo_uri, mongo_db, mongo_collection,
                 report["new_files"]["steps"], {plan.name: report["cameras"]})
         lap("publish", t)
     rec = version.datasets.get(plan.name, {})

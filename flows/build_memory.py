@@ -46,27 +46,16 @@ def index_stage(root: str, encoder: str, sample_size: int, sampling: str, seed: 
 
 @task(name="publish-qdrant-stage", retries=2, retry_delay_seconds=[1, 4], cache_policy=NO_CACHE)
 def publish_qdrant_stage(root: str, version_id: str, url: Optional[str], path: Optional[str]) -> dict[str, Any]:
-    from warehouse.publish import publish_qdrant, qdrant_target, record_state, state_version
+    from warehouse.publish import qdrant_target, sync_qdrant
 
-    target = qdrant_target(root, url, path)
-    key = "qdrant:" + target.endpoint
-    if state_version(root, key) == version_id:
-        return {"endpoint": target.endpoint, "version": version_id, "skipped": "already holds this version"}
-    result = publish_qdrant(root, get_version(root, version_id), target)
-    record_state(root, key, result)
-    return result
+    return sync_qdrant(root, get_version(root, version_id), qdrant_target(root, url, path))
 
 
 @task(name="publish-mongodb-stage", retries=2, retry_delay_seconds=[1, 4], cache_policy=NO_CACHE)
 def publish_mongo_stage(root: str, version_id: str, uri: str, database: str, collection: str) -> dict[str, Any]:
-    from warehouse.publish import publish_mongo, record_state, state_version
+    from warehouse.publish import sync_mongo
 
-    key = f"mongodb:{uri.split('@')[-1]}/{database}/{collection}"
-    if state_version(root, key) == version_id:
-        return {"endpoint": uri.split("@")[-1], "version": version_id, "skipped": "already holds this version"}
-    result = publish_mongo(root, get_version(root, version_id), uri, database, collection)
-    record_state(root, key, result)
-    return result
+    return sync_mongo(root, get_version(root, version_id), uri, database, collection)
 
 
 def build_summary(root: str, version_id: str, stages: dict[str, float]) -> tuple[list[dict[str, Any]], str]:

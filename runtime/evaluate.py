@@ -7,7 +7,6 @@ excluded from retrieval (no in-domain frames at all)."""
 
 from __future__ import annotations
 
-import json
 import os
 import statistics
 import time

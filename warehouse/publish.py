@@ -134,15 +134,14 @@ def publish_mongo_files(root: str, version: Version, uri: str, database: str, co
         store.close()
 
 
-def qdrant_targets_from_state(root: str) -> list[tuple[QdrantTarget, Optional[str]]]:
-    """Qdrant targets this root was published to (an append keeps them in sync), with the version
-    each holds. MongoDB URIs are never stored (they may hold credentials): give them again."""
+def qdrant_targets_from_state(root: str) -> list[QdrantTarget]:
+    """Qdrant targets this root was published to (an append keeps them in sync). MongoDB URIs are
+    never stored (they may hold credentials): give them again."""
     out = []
     for key, value in sorted(read_state(root).items()):
         if key.startswith("qdrant:") and isinstance(value, dict):
             ep = value["endpoint"]
-            target = QdrantTarget(path=ep[len("local:"):]) if ep.startswith("local:") else QdrantTarget(url=ep)
-            out.append((target, value.get("version")))
+            out.append(QdrantTarget(path=ep[len("local:"):]) if ep.startswith("local:") else QdrantTarget(url=ep))
     return out
 
 
@@ -221,3 +220,35 @@ def verify(root: str, version: Version, target: Optional[QdrantTarget], mongo: O
             m.close()
     con.close()
     return {"version": version.id, "ok": ok, "checks": checks}
+
+
+def _incremental(held: Optional[str], version: Version, appended) -> bool:
+    return appended is not None and held is not None and held == version.parent
+
+
+def sync_qdrant(root: str, version: Version, target: QdrantTarget, appended: Optional[list[str]] = None) -> dict[str, Any]:
+    """Bring one Qdrant target to `version`: nothing when it already holds it, only the `appended`
+    embeddings files when it holds the parent, everything otherwise (a catch-up)."""
+    key = "qdrant:" + target.endpoint
+    held = state_version(root, key)
+    if held == version.id:
+        return {"endpoint": target.endpoint, "version": version.id, "skipped": "already holds this version"}
+    result = publish_qdrant(root, version, target, set(appended) if _incremental(held, version, appended) else None)
+    record_state(root, key, result)
+    return result
+
+
+def sync_mongo(root: str, version: Version, uri: str, database: str, collection: str,
+               appended_steps: Optional[list[str]] = None, cameras: Optional[dict[str, list[str]]] = None) -> dict[str, Any]:
+    """The same rule for a MongoDB collection (the appended steps files when it holds the parent)."""
+    endpoint = uri.split("@")[-1]
+    key = f"mongodb:{endpoint}/{database}/{collection}"
+    held = state_version(root, key)
+    if held == version.id:
+        return {"endpoint": endpoint, "version": version.id, "skipped": "already holds this version"}
+    if _incremental(held, version, appended_steps):
+        result = publish_mongo_files(root, version, uri, database, collection, appended_steps, cameras or {})
+    else:
+        result = publish_mongo(root, version, uri, database, collection)
+    record_state(root, key, result)
+    return result
