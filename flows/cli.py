@@ -353,6 +353,21 @@ def cmd_eval(args) -> int:
     return 0
 
 
+def cmd_anchor(args) -> int:
+    from runtime.evaluate import default_model_dir
+    from runtime.push import anchoring
+    from runtime.sim import VIEWS, check_choice
+
+    cfg = _eval_config(args, objects=["mug"], controllers=["rtcache"], horizons=[args.horizon], trials=args.trials)
+    for v in cfg.views:
+        check_choice("view", v, VIEWS)
+    cfg.model_dir = default_model_dir(args.root, cfg.encoder, cfg.model_dir)
+    r = anchoring(args.root, cfg, list(cfg.views), args.trials)
+    _emit(args, r, f"push task, RT-Cache N={r['horizon']}, encoder {r['encoder']}; block starts {r['start_distance_m']} m from the target\n"
+          + _table_text(r["summary"]))
+    return 0
+
+
 def _pipeline_args(args) -> list[str]:
     out = []
     if args.runner:
@@ -501,6 +516,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--horizons", default="1,3,5")
     ev.add_argument("--out", default=None, help="report directory (plots, report.md, eval.json)")
     ev.set_defaults(func=cmd_eval)
+
+    an = sub.add_parser("anchor", parents=[common, ctl], help="single-episode anchoring: a push task before/after one appended demo")
+    an.add_argument("--views", default="wrist,side,front")
+    an.add_argument("--trials", type=int, default=3)
+    an.add_argument("--horizon", type=int, default=3)
+    an.set_defaults(func=cmd_anchor)
 
     m = sub.add_parser("models", help="model utilities")
     msub = m.add_subparsers(dest="models_command", required=True)

@@ -57,6 +57,8 @@ def expert_episode(scene: PandaScene, cond: Conditions) -> dict:
 def _features(size: int):
     import tensorflow_datasets as tfds
 
+    tfds.disable_progress_bar()
+
     f = tfds.features
     return f.FeaturesDict({
         "steps": f.Dataset({

@@ -167,51 +167,66 @@ def path_metrics(path: np.ndarray, reference: np.ndarray) -> tuple[float, float]
     return length, float(d.mean())
 
 
-def run_episode(scene: PandaScene, controller, cond: Conditions, view: str, reference: Optional[np.ndarray] = None,
-                keep_strip: int = 0, frames_out: Optional[list] = None) -> Episode:
-    ee = scene.reset(cond)
-    goal = scene.goal()
-    radius = OBJECT_SPECS[cond.obj].radius
-    path, compute, timing = [ee], 0.0, {"render": 0.0, "embed": 0.0, "retrieve": 0.0, "fetch_snippet": 0.0}
-    steps = decisions = 0
-    stopped = False
-    first_success: Optional[tuple[int, float]] = None
-    strip: list[tuple] = []
-    while steps < MAX_ACTIONS:
+@dataclass
+class Rollout:
+    """What a controller did in one episode, whatever the task."""
+
+    path: list
+    steps: int
+    decisions: int
+    stopped: bool
+    compute_ms: float
+    timing_ms: dict[str, float]
+    strip: list
+    first_hit: Optional[tuple[int, float]]  # (steps, compute ms) when `hit` first held
+
+
+def rollout(scene: PandaScene, controller, view: str, hit=None, keep_strip: int = 0,
+            frames_out: Optional[list] = None) -> Rollout:
+    """Render -> decide -> replay the decision's actions, until 30 actions, a hold-still decision
+    (the demos end holding still) or a stop for leaving the workspace. `hit(ee)` marks success time."""
+    ee = scene.ee.copy()
+    r = Rollout([ee], 0, 0, False, 0.0, {"render": 0.0, "embed": 0.0, "retrieve": 0.0, "fetch_snippet": 0.0}, [], None)
+    while r.steps < MAX_ACTIONS and not r.stopped:
         t = time.perf_counter()
         img = scene.render(view)
-        timing["render"] += (time.perf_counter() - t) * 1e3
+        r.timing_ms["render"] += (time.perf_counter() - t) * 1e3
         if frames_out is not None:
             frames_out.append(img)
         dec = controller.decide(img)
-        decisions += 1
+        r.decisions += 1
         for k in ("embed", "retrieve", "fetch_snippet"):
-            timing[k] += dec.timing_ms[k]
-        compute += dec.timing_ms["embed"] + dec.timing_ms["retrieve"] + dec.timing_ms["fetch_snippet"]
-        if len(strip) < keep_strip:
-            strip.append((img, dec.neighbours))
+            r.timing_ms[k] += dec.timing_ms[k]
+            r.compute_ms += dec.timing_ms[k]
+        if len(r.strip) < keep_strip:
+            r.strip.append((img, dec.neighbours))
         if len(dec.actions) == 0 or np.all(np.linalg.norm(dec.actions, axis=1) < 1e-3):
-            break  # the memory says: stay (the demos end holding still at the goal)
-        for a in dec.actions:
-            if steps >= MAX_ACTIONS:
-                break
-            ee, stopped = scene.step(a)
-            if stopped:
-                break
-            steps += 1
-            path.append(ee)
-            if first_success is None and np.linalg.norm(ee - goal) <= radius:
-                first_success = (steps, compute)
-        if stopped:
             break
-    outcome = classify(ee, goal, radius, stopped)
-    p = np.asarray(path)
+        for a in dec.actions[: MAX_ACTIONS - r.steps]:
+            ee, r.stopped = scene.step(a)
+            if r.stopped:
+                break
+            r.steps += 1
+            r.path.append(ee)
+            if r.first_hit is None and hit is not None and hit(ee):
+                r.first_hit = (r.steps, r.compute_ms)
+    return r
+
+
+def run_episode(scene: PandaScene, controller, cond: Conditions, view: str, reference: Optional[np.ndarray] = None,
+                keep_strip: int = 0, frames_out: Optional[list] = None) -> Episode:
+    scene.reset(cond)
+    goal = scene.goal()
+    radius = OBJECT_SPECS[cond.obj].radius
+    r = rollout(scene, controller, view, lambda ee: np.linalg.norm(ee - goal) <= radius, keep_strip, frames_out)
+    outcome = classify(np.asarray(r.path[-1]), goal, radius, r.stopped)
+    p = np.asarray(r.path)
     ref = reference if reference is not None else expert_path(scene, cond)
     length, dev = path_metrics(p, ref)
-    sim_t = first_success[0] / HZ if (outcome == "success" and first_success) else None
-    done_t = sim_t + first_success[1] / 1e3 if sim_t is not None else None
+    sim_t = r.first_hit[0] / HZ if (outcome == "success" and r.first_hit) else None
+    done_t = sim_t + r.first_hit[1] / 1e3 if sim_t is not None else None
     return Episode(getattr(controller, "name", "?"), getattr(controller, "horizon", 1), view, cond.obj, 0, outcome,
-                   steps, decisions, sim_t, done_t, compute, p.tolist(), goal.tolist(), length, dev, timing, strip)
+                   r.steps, r.decisions, sim_t, done_t, r.compute_ms, p.tolist(), goal.tolist(), length, dev, r.timing_ms, r.strip)
 
 
 def trial_conditions(seed: int, view: str, obj: str, trial: int) -> Conditions:

@@ -242,8 +242,9 @@ class PandaScene:
         check_choice("view", view, VIEWS)
         j = np.asarray(self.cond.jitter.get(view, (0,) * 6) if self.cond else (0,) * 6)
         if view == "wrist":
-            eye = self.ee + np.array([0.06, 0.0, 0.03]) + j[:3] * 0.3
-            target = eye + np.array([0.10, 0.0, -0.30]) + j[3:] * 0.3
+            # on the hand, in front of the fingers, looking down: the object stays in view to the end
+            eye = self.ee + np.array([0.065, 0.0, 0.09]) + j[:3] * 0.3
+            target = self.ee + np.array([0.03, 0.0, -0.20]) + j[3:] * 0.3
             up = [1, 0, 0]
         elif view == "side":
             eye = np.array([0.58, -0.75, TABLE_Z + 0.45]) + j[:3]

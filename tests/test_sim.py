@@ -134,3 +134,26 @@ def test_sim_command_records_and_reports(sim_root, tmp_path, capsys):
     assert "unknown view 'top'" in capsys.readouterr().err
     assert rtcache(["sim", "--root", str(tmp_path / "empty"), "--encoder", "pixels"]) == 2
     assert "no lake version yet" in capsys.readouterr().err
+
+
+def test_expert_push_is_reproducible_and_reaches_the_target():
+    from runtime.push import PushConditions, _fresh, expert_push_actions
+
+    runs = [_fresh(64, lambda s: (expert_push_actions(s, PushConditions())[2][-1], s.block_xy())) for _ in range(2)]
+    assert np.array_equal(runs[0][0], runs[1][0]) and np.array_equal(runs[0][1], runs[1][1])
+    assert np.linalg.norm(runs[0][1] - np.asarray(PushConditions().target_xy)) < 0.01
+
+
+def test_single_episode_anchoring_moves_the_block_after_the_append(sim_root, capsys):
+    from flows.cli import main as rtcache
+
+    root, _ = sim_root
+    assert rtcache(["anchor", "--root", root, "--encoder", "pixels", "--views", "front", "--trials", "1",
+                    "--image-size", "64", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    by = {s["phase"]: s for s in r["summary"] if s["view"] == "all"}
+    assert set(by) == {"before", "after"} and all(s["trials"] == 1 for s in by.values())
+    assert by["after"]["median_block_to_target_m"] < by["before"]["median_block_to_target_m"]
+    from catalog.duck import query
+
+    assert query(root, "SELECT count(*) AS n FROM episodes WHERE dataset = 'sim_panda_push'").to_pylist() == [{"n": 1}]
