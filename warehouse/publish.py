@@ -96,16 +96,18 @@ def publish_qdrant(root: str, version: Version, target: QdrantTarget, only: Opti
         store.close()
 
 
+def _step_doc(version: Version, ds: str, ep: str, st: int, t: float, action, language, cams) -> dict:
+    return {"_id": step_doc_id(ds, ep, st), "dataset": ds, "episode_id": ep, "step_id": int(st), "t": float(t),
+            "action": [float(x) for x in action], "language": language, "lake_version": version.id,
+            "frames": {c: point_id(ds, ep, int(st), c) for c in cams}}
+
+
 def step_documents(con, version: Version, dataset: str) -> list[dict]:
     """Mongo documents of one dataset's steps, read through an open catalog connection."""
     cams = [r[0] for r in con.execute("SELECT DISTINCT camera FROM frames WHERE dataset = ? ORDER BY 1", [dataset]).fetchall()]
     rows = con.execute("""SELECT episode_id, step_id, t, action, language_instruction FROM steps
                           WHERE dataset = ? ORDER BY episode_id, step_id""", [dataset]).fetchall()
-    return [{
-        "_id": step_doc_id(dataset, ep, st), "dataset": dataset, "episode_id": ep, "step_id": int(st), "t": float(t),
-        "action": [float(x) for x in act], "language": lang, "lake_version": version.id,
-        "frames": {c: point_id(dataset, ep, int(st), c) for c in cams},
-    } for ep, st, t, act, lang in rows]
+    return [_step_doc(version, dataset, ep, st, t, act, lang, cams) for ep, st, t, act, lang in rows]
 
 
 def step_documents_from_files(root: str, version: Version, steps_files: list[str], cameras: dict[str, list[str]]) -> list[dict]:
@@ -113,11 +115,8 @@ def step_documents_from_files(root: str, version: Version, steps_files: list[str
     docs = []
     for rel in steps_files:
         t = pq.read_table(lake_dir(root) / rel, columns=["dataset", "episode_id", "step_id", "t", "action", "language_instruction"])
-        for r in t.to_pylist():
-            ds, ep, st = r["dataset"], r["episode_id"], int(r["step_id"])
-            docs.append({"_id": step_doc_id(ds, ep, st), "dataset": ds, "episode_id": ep, "step_id": st, "t": float(r["t"]),
-                         "action": [float(x) for x in r["action"]], "language": r["language_instruction"],
-                         "lake_version": version.id, "frames": {c: point_id(ds, ep, st, c) for c in cameras.get(ds, [])}})
+        docs += [_step_doc(version, r["dataset"], r["episode_id"], r["step_id"], r["t"], r["action"], r["language_instruction"],
+                           cameras.get(r["dataset"], [])) for r in t.to_pylist()]
     return docs
 
 
