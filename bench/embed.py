@@ -1,6 +1,6 @@
 """Embedding throughput: the whole embed pipeline against the bare model forward pass.
 
-    .venv/bin/python bench/embed.py [--episodes 16] [--image-size 128] [--batch-size 64] [--model-dir DIR] [--json]
+    .venv/bin/python bench/embed.py [--episodes 16] [--image-size 128] [--batch-size 64] [--model-dir DIR] [--full-size] [--json]
 
 Both sides run on the same device over the same frames in the same batches, in one run; they
 alternate --repeats times and the best run of each is kept (these machines are noisy). The
@@ -28,6 +28,35 @@ from _report import print_result  # noqa: E402
 DATASETS = ("jaco_play", "taco_play", "austin_buds_dataset_converted_externally_to_rlds", "fractal20220817_data")
 
 
+def write_full_size_random_models(out: Path) -> None:
+    """DINOv2 ViT-L/14 and SigLIP so400m/14-384 with their published configs and image processors,
+    randomly initialised (no hub here): the forward pass costs what the real one costs."""
+    import json
+
+    import torch
+    import transformers
+
+    from transforms.encoders import DINOV2, SIGLIP
+
+    specs = [
+        (DINOV2, transformers.Dinov2Config(hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, mlp_ratio=4,
+                                           patch_size=14, image_size=518),
+         {"image_processor_type": "BitImageProcessor", "do_resize": True, "size": {"shortest_edge": 256}, "resample": 3,
+          "do_center_crop": True, "crop_size": {"height": 224, "width": 224}, "do_rescale": True, "rescale_factor": 1 / 255,
+          "do_normalize": True, "image_mean": [0.485, 0.456, 0.406], "image_std": [0.229, 0.224, 0.225]}),
+        (SIGLIP, transformers.SiglipVisionConfig(hidden_size=1152, intermediate_size=4304, num_hidden_layers=27,
+                                                 num_attention_heads=16, patch_size=14, image_size=384),
+         {"image_processor_type": "SiglipImageProcessor", "do_resize": True, "size": {"height": 384, "width": 384},
+          "resample": 3, "do_rescale": True, "rescale_factor": 1 / 255, "do_normalize": True,
+          "image_mean": [0.5, 0.5, 0.5], "image_std": [0.5, 0.5, 0.5]}),
+    ]
+    for spec, config, pre in specs:
+        torch.manual_seed(0)
+        d = Path(out) / spec.dirname
+        getattr(transformers, spec.model_class)(config).save_pretrained(d)
+        (d / "preprocessor_config.json").write_text(json.dumps(pre, indent=1))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--episodes", type=int, default=16)
@@ -36,7 +65,11 @@ def main(argv=None) -> int:
     p.add_argument("--encoder", default="dinov2-siglip")
     p.add_argument("--model-dir", default=None)
     p.add_argument("--device", default="auto")
-    p.add_argument("--repeats", type=int, default=3, help="alternating runs of each side; the best of each is kept")
+    p.add_argument("--repeats", type=int, default=4, help="alternating runs of each side; the best of each is kept")
+    p.add_argument("--full-size", action="store_true",
+                   help="randomly initialised models of the real architectures (ViT-L/14 at 224 px, so400m at 384 px): "
+                        "real compute, meaningless vectors; use few --episodes, CPU forward is seconds a frame")
+    p.add_argument("--datasets", type=int, default=len(DATASETS), help="how many of the fixture datasets to use")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
 
@@ -54,9 +87,11 @@ def main(argv=None) -> int:
 
     work = Path(tempfile.mkdtemp(prefix="rtcache-bench-embed-"))
     model_dir = a.model_dir or str(work / "models")
-    if not a.model_dir:
+    if a.full_size and not a.model_dir:
+        write_full_size_random_models(model_dir)
+    elif not a.model_dir:
         write_tiny_models(model_dir)
-    dirs = write_fixtures(work / "src", DATASETS, episodes=a.episodes, seed=0, image_size=a.image_size)
+    dirs = write_fixtures(work / "src", DATASETS[: a.datasets], episodes=a.episodes, seed=0, image_size=a.image_size)
     root = work / "root"
     ingest_flow(sources=[str(d) for d in dirs], root=str(root))
     v = current_version(root)
@@ -88,20 +123,33 @@ def main(argv=None) -> int:
         assert sum(f.rows for f in files if f.table == "embeddings") == len(frames)
         return elapsed
 
+    # the pipeline's fixed cost (graph construction, runner start, staging manifest): one frame
+    one = work / "one-frame.parquet"
+    pq.write_table(pq.read_table(tasks[0].path).slice(0, 1), one)
+    one_task = [FramesTask(tasks[0].dataset, str(one), tasks[0].rel_path)]
+
+    def fixed(rep: int) -> float:
+        t0 = time.perf_counter()
+        run_embed_pipeline(one_task, info, str(lake_dir(root)), f"bench/one{rep}", a.device, a.batch_size)
+        return time.perf_counter() - t0
+
     # alternate the two, a.repeats times each, and keep each one's best (the least disturbed) run
-    forward_runs, pipeline_runs = [], []
+    forward_runs, pipeline_runs, fixed_runs = [], [], []
     for rep in range(a.repeats):
         forward_runs.append(bare())
         pipeline_runs.append(pipeline(rep))
+        fixed_runs.append(fixed(rep))
     forward_s, pipeline_s = min(forward_runs), min(pipeline_runs)
 
     result = {
-        "encoder": info.name, "dim": info.dim, "tiny_random_weights": info.tiny, "device": enc.device,
+        "encoder": info.name, "dim": info.dim, "tiny_random_weights": info.tiny, "full_size_random_weights": a.full_size,
+        "device": enc.device,
         "frames": len(frames), "batch_size": a.batch_size, "image_size": a.image_size,
         "repeats": a.repeats, "pipeline_runs_s": [round(x, 3) for x in pipeline_runs],
         "forward_runs_s": [round(x, 3) for x in forward_runs],
         "pipeline_s": round(pipeline_s, 3), "forward_s": round(forward_s, 3),
         "pipeline_frames_per_s": round(len(frames) / pipeline_s, 1), "forward_frames_per_s": round(len(frames) / forward_s, 1),
+        "pipeline_fixed_s": round(min(fixed_runs), 3),
         "ratio_pipeline_to_forward": round(pipeline_s / forward_s, 3), "target_ratio": 1.3,
     }
     print_result(result, a.json)

@@ -78,6 +78,34 @@ def test_batched_preprocessing_matches_the_models_own_image_processor(models, mo
     assert np.abs(ours - theirs).mean() < 0.05  # PIL vs torch bicubic: same transform, small rounding differences
 
 
+def test_overlapped_preprocessing_and_read_ahead_change_nothing(embedded, models):
+    """The speed-ups (decode one record batch ahead, preprocess the next model's input during the
+    previous forward pass) must give the same frames in the same order and the same vectors."""
+    from catalog.versions import current_version
+    from transforms.embed import FramesTask, ReadFramesFn
+    from transforms.encoders import Encoder, resolve_encoder
+    from warehouse.lake import lake_dir
+
+    root, _ = embedded
+    entry = current_version(root).files("frames")[0]
+    task = FramesTask(entry.dataset, str(lake_dir(root) / entry.path), entry.path)
+    streams = []
+    for read_ahead in (False, True):
+        fn = ReadFramesFn(batch_rows=7, read_ahead=read_ahead)
+        fn.setup()
+        streams.append(list(fn.process(task)))
+        fn.teardown()
+    plain, ahead = streams
+    assert [k for k, _ in plain] == [k for k, _ in ahead] and len(plain) > 7
+    assert all(np.array_equal(a, b) for (_, a), (_, b) in zip(plain, ahead))
+    enc = Encoder(resolve_encoder("dinov2-siglip", str(models)), "cpu")
+    imgs = [v for _, v in plain[:12]]
+    enc.overlap = False
+    sequential = enc.embed(imgs)
+    enc.overlap = True
+    np.testing.assert_array_equal(enc.embed(imgs), sequential)
+
+
 def test_missing_weights_fail_before_any_work(tmp_path):
     from transforms.encoders import resolve_encoder
 

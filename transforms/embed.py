@@ -54,29 +54,64 @@ def decode_jpeg(data: bytes) -> np.ndarray:
     from PIL import Image
 
     with Image.open(io.BytesIO(data)) as img:
-        return np.asarray(img.convert("RGB"))
+        img.load()
+        return np.asarray(img if img.mode == "RGB" else img.convert("RGB"))
+
+
+def _decode_record_batch(task: FramesTask, batch) -> list[tuple[FrameKey, Any]]:
+    """One record batch of a frames file -> (key, decoded frame or DecodeFailure), in file order."""
+    d = batch.to_pydict()
+    out: list[tuple[FrameKey, Any]] = []
+    for ds, ep, st, cam, jpeg in zip(d["dataset"], d["episode_id"], d["step_id"], d["camera"], d["jpeg"]):
+        key = FrameKey(ds, ep, int(st), cam, task.rel_path)
+        try:
+            value: Any = decode_jpeg(jpeg)
+        except Exception as exc:  # any decoder failure is the frame's problem, not the run's
+            value = DecodeFailure(f"frame does not decode: {type(exc).__name__}: {exc}".splitlines()[0][:200])
+        out.append((key, value))
+    return out
 
 
 class ReadFramesFn(beam.DoFn):
-    """Stream a frames Parquet file in record batches; decode each JPEG (failures travel as values)."""
+    """Stream a frames Parquet file in record batches and decode each JPEG (failures travel as
+    values). Decoding reads one record batch ahead on a worker thread: the frames of batch i go
+    through the forward pass (fused downstream, same thread) while batch i+1 decodes; PIL and torch
+    both release the GIL, and a CPU forward pass leaves part of the second core idle. Order, and so
+    the batches the model sees, are unchanged."""
 
-    def __init__(self, batch_rows: int = 256):
+    def __init__(self, batch_rows: int = 128, read_ahead: bool = True):
         self._batch_rows = batch_rows
+        self._read_ahead = read_ahead
+        self._pool = None
+
+    def setup(self):
+        from concurrent.futures import ThreadPoolExecutor
+
+        if self._read_ahead:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rtcache-decode")
+
+    def teardown(self):
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
 
     def process(self, task: FramesTask):
         import pyarrow.parquet as pq
 
-        pf = pq.ParquetFile(task.path)
         cols = ["dataset", "episode_id", "step_id", "camera", "jpeg"]
-        for batch in pf.iter_batches(batch_size=self._batch_rows, columns=cols):
-            d = batch.to_pydict()
-            for ds, ep, st, cam, jpeg in zip(d["dataset"], d["episode_id"], d["step_id"], d["camera"], d["jpeg"]):
-                key = FrameKey(ds, ep, int(st), cam, task.rel_path)
-                try:
-                    value: Any = decode_jpeg(jpeg)
-                except Exception as exc:  # any decoder failure is the frame's problem, not the run's
-                    value = DecodeFailure(f"frame does not decode: {type(exc).__name__}: {exc}".splitlines()[0][:200])
-                yield key, value
+        batches = pq.ParquetFile(task.path).iter_batches(batch_size=self._batch_rows, columns=cols)
+        if self._pool is None:
+            for batch in batches:
+                yield from _decode_record_batch(task, batch)
+            return
+        pending = None
+        for batch in batches:
+            ahead = self._pool.submit(_decode_record_batch, task, batch)
+            if pending is not None:
+                yield from pending.result()
+            pending = ahead
+        if pending is not None:
+            yield from pending.result()
 
 
 _LOADED: dict[tuple[str, str, str], Encoder] = {}

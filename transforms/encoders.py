@@ -152,13 +152,21 @@ class _Part:
         self.pooled = spec.pooled
         self.device = device
 
-    def __call__(self, images: Sequence[np.ndarray]) -> np.ndarray:
+    def prepare(self, images):
+        """uint8 images (a list, or one [B, H, W, 3] array) -> the model's input tensor on its device."""
         import torch
 
         with torch.inference_mode():
-            pixels = self.pre(images).to(self.device, self.dtype)
-            out = getattr(self.model(pixel_values=pixels), self.pooled)
-            return out.float().cpu().numpy()
+            return self.pre(images).to(self.device, self.dtype)
+
+    def forward(self, pixels) -> np.ndarray:
+        import torch
+
+        with torch.inference_mode():
+            return getattr(self.model(pixel_values=pixels), self.pooled).float().cpu().numpy()
+
+    def __call__(self, images: Sequence[np.ndarray]) -> np.ndarray:
+        return self.forward(self.prepare(images))
 
 
 PIXELS_SIDE = 16
@@ -175,6 +183,8 @@ class Encoder:
         self.device = pick_device(device)
         parts = () if info.name == "pixels" else encoder_parts(info.name)
         self._parts = [_Part(spec, path, self.device) for spec, path in zip(parts, info.part_dirs)]
+        self.overlap = True  # preprocess part i+1 while part i runs (same results either way)
+        self._pool = None
 
     def forward_preprocessed(self, pixel_batches):
         """The bare model forward pass (for benchmarks): preprocessed tensors in, raw pooled out."""
@@ -183,12 +193,32 @@ class Encoder:
         with torch.inference_mode():
             return [getattr(p.model(pixel_values=x), p.pooled) for p, x in zip(self._parts, pixel_batches)]
 
+    def _prepare_ahead(self, index: int, batch):
+        """Start preprocessing part `index`'s input on a worker thread (overlaps the previous part's
+        forward pass, which leaves CPU idle between its kernels); None when there is no such part."""
+        if index >= len(self._parts):
+            return None
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rtcache-prepare")
+        return self._pool.submit(self._parts[index].prepare, batch)
+
     def embed(self, images: Sequence[np.ndarray]) -> np.ndarray:
         if len(images) == 0:
             return np.zeros((0, self.dim), np.float32)
         if self.name == "pixels":
             return pixel_embed(images)
-        e = np.concatenate([part(images) for part in self._parts], axis=1).astype(np.float32)
+        shapes = {img.shape for img in images}
+        batch = np.stack(images) if len(shapes) == 1 and not isinstance(images, np.ndarray) else images
+        outputs = []
+        pixels = self._parts[0].prepare(batch)
+        for i, part in enumerate(self._parts):
+            ahead = self._prepare_ahead(i + 1, batch) if self.overlap else None
+            outputs.append(part.forward(pixels))
+            if i + 1 < len(self._parts):
+                pixels = ahead.result() if ahead is not None else self._parts[i + 1].prepare(batch)
+        e = np.concatenate(outputs, axis=1).astype(np.float32)
         return e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)
 
 

@@ -72,18 +72,21 @@ class Preprocessor:
             if (h, w) != tuple(x.shape[2:]):
                 kwargs = {"antialias": True} if self.resample in ("bilinear", "bicubic") else {}
                 x = F.interpolate(x, size=(h, w), mode=self.resample, align_corners=False if self.resample != "nearest" else None, **kwargs)
-        x = x.float()
-        if self.do_center_crop and self.crop_hw:
+        if self.do_center_crop and self.crop_hw:  # crop the uint8 view first: convert only what is kept
             ch, cw = self.crop_hw
             top = max(0, (x.shape[2] - ch) // 2)
             left = max(0, (x.shape[3] - cw) // 2)
             x = x[:, :, top : top + ch, left : left + cw]
-        if self.rescale is not None:
-            x = x * self.rescale
+        x = x.float()
+        # one fused pass in place: (x * rescale - mean) / std == x * (rescale / std) - mean / std
+        scale = torch.full((1, 3, 1, 1), self.rescale if self.rescale is not None else 1.0)
+        shift = torch.zeros((1, 3, 1, 1))
         if self.mean is not None and self.std is not None:
-            mean = torch.tensor(self.mean).view(1, 3, 1, 1)
             std = torch.tensor(self.std).view(1, 3, 1, 1)
-            x = (x - mean) / std
+            scale = scale / std
+            shift = torch.tensor(self.mean).view(1, 3, 1, 1) / std
+        if self.rescale is not None or self.mean is not None:
+            x.mul_(scale).sub_(shift)
         return x
 
     def __call__(self, images: Sequence[np.ndarray]):

@@ -59,9 +59,12 @@ def write_partition_file(
     path = Path(lake) / rel
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp{os.getpid()}")
-    # JPEG bytes and float16 vectors do not compress: spend no CPU on them; zstd for everything else
+    # JPEG bytes and float16 vectors neither compress nor repeat, and their min/max say nothing:
+    # spend no CPU on compression, dictionaries or statistics for them; zstd for everything else
     compression = {f.name: ("none" if f.name in INCOMPRESSIBLE else "zstd") for f in schema}
-    pq.write_table(arrow, tmp, compression=compression, row_group_size=4096 if table == "frames" else 65536)
+    plain = [f.name for f in schema if f.name not in INCOMPRESSIBLE]
+    pq.write_table(arrow, tmp, compression=compression, use_dictionary=plain, write_statistics=plain,
+                   row_group_size=4096 if table == "frames" else 65536)
     os.replace(tmp, path)
     return FileEntry(table, dataset, rel, arrow.num_rows, path.stat().st_size)
 
