@@ -114,7 +114,7 @@ def add_synthetic_background(root: str, frames: int, datasets: int, seed: int = 
         idx["built_from"] = sorted(idx["built_from"] + emb_paths)
         for ds, cams in sidecars.items():
             n = records[ds]["frames"]
-            idx["datasets"][ds] = {c: {**x, "frames": n, "fraction": x["rows"] / n} for c, x in cams.items()}
+            idx["datasets"][ds] = {c: {**x, "frames": n, "fraction": x["rows"] / n} for c, x in cams.items() if c != "_dataset"}
         tables = {t: list(es) for t, es in parent.tables.items()}
         for e in files:
             tables.setdefault(e.table, []).append(e)

@@ -86,11 +86,11 @@ def main(argv=None) -> int:
     mem.build_ivf()
     ivf_build_s = time.perf_counter() - t0
 
-    def run(mode):
+    def run(mode, router="calibrated"):
         lat, res = [], []
         for q in queries:
             t = time.perf_counter()
-            got, _ = mem.search(q, k=50, m=a.m, mode=mode, camera="front")
+            got, _ = mem.search(q, k=50, m=a.m, mode=mode, camera="front", router=router)
             lat.append((time.perf_counter() - t) * 1e3)
             res.append([(n.dataset, n.episode_id, n.step_id) for n in got])
         return np.asarray(lat), res
@@ -98,8 +98,11 @@ def main(argv=None) -> int:
     out = {"n": int(sum(s for _, s, _ in spec)), "datasets": len(spec), "queries": a.queries, "m": a.m,
            "sample_size": a.sample_size, "modes": {}}
     exact_lat, truth = run("exact")
-    for mode in ("exact", "filtered", "hierarchical"):
-        lat, res = (exact_lat, truth) if mode == "exact" else run(mode)
+    # routed modes with the calibrated router (the default) and the paper's plain centroid cosine
+    for mode, router in (("exact", None), ("filtered", "calibrated"), ("hierarchical", "calibrated"),
+                         ("filtered", "centroid"), ("hierarchical", "centroid")):
+        lat, res = (exact_lat, truth) if mode == "exact" else run(mode, router)
+        mode = mode if router in (None, "calibrated") else f"{mode}/centroid"
         r10 = np.mean([len(set(r[:10]) & set(t[:10])) / 10 for r, t in zip(res, truth)])
         r50 = np.mean([len(set(r[:50]) & set(t[:50])) / 50 for r, t in zip(res, truth)])
         out["modes"][mode] = {"p50_ms": round(float(np.percentile(lat, 50)), 3), "p99_ms": round(float(np.percentile(lat, 99)), 3),

@@ -256,7 +256,7 @@ def cmd_search(args) -> int:
         from warehouse.qdrant import QdrantStore, collection_name
 
         qdrant = (QdrantStore(qdrant_target(args.root, url, path)), collection_name(args.encoder))
-    params = SearchParams(args.k, args.m, args.n, args.mode, camera, args.choice, args.weighted)
+    params = SearchParams(args.k, args.m, args.n, args.mode, camera, args.choice, args.weighted, args.router)
     result = search_vector(memory, records, vector, params, qdrant)
     result["timing_ms"] = {"model_load": round(load_ms, 3), "embed": round(embed_ms, 3), **result["timing_ms"]}
     rows = [{k: nb[k] for k in ("score", "dataset", "episode_id", "step_id", "camera", "short")} for nb in result["neighbours"][:10]]
@@ -293,7 +293,7 @@ def _eval_config(args, **over):
         controllers=over.get("controllers") or names(args.controllers),
         horizons=over.get("horizons") or [int(h) for h in names(args.horizons)],
         seed=args.seed, encoder=args.encoder, model_dir=args.model_dir, mode=args.mode, m=args.m, k=args.k,
-        vinn_k=args.vinn_k, choice=args.choice, image_size=args.image_size,
+        vinn_k=args.vinn_k, choice=args.choice, router=args.router, image_size=args.image_size,
     )
 
 
@@ -316,7 +316,7 @@ def cmd_sim(args) -> int:
     memory, records, encoder = load_runtime(args.root, cfg, args.version)
     memory.check_camera(args.view)
     if args.controller == "rtcache":
-        ctrl = RTCacheController(memory, records, encoder, args.view, args.horizon, args.mode, args.m, args.k, args.choice)
+        ctrl = RTCacheController(memory, records, encoder, args.view, args.horizon, args.mode, args.m, args.k, args.choice, args.router)
     else:
         ctrl = VINNController(args.root, memory.version.id, encoder, cfg.encoder, args.view, DEMO_DATASET, args.vinn_k)
     scene = PandaScene(args.image_size)
@@ -474,6 +474,7 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("--m", type=int, default=3)
     se.add_argument("--n", type=int, default=3)
     se.add_argument("--mode", choices=["hierarchical", "filtered", "exact"], default="hierarchical")
+    se.add_argument("--router", choices=["calibrated", "centroid"], default="calibrated", help="first stage: calibrated (each dataset scored by (cos - mean) / spread of its own frames) or centroid (plain cosine, the paper)")
     se.add_argument("--choice", choices=["best", "mean"], default="best")
     se.add_argument("--weighted", action="store_true", help="similarity-weighted mean")
     se.add_argument("--encoder", default="dinov2-siglip")
@@ -491,6 +492,7 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.add_argument("--model-dir", default=None)
     ctl.add_argument("--mode", choices=["hierarchical", "filtered", "exact"], default="hierarchical")
     ctl.add_argument("--m", type=int, default=3)
+    ctl.add_argument("--router", choices=["calibrated", "centroid"], default="calibrated", help="first stage: calibrated (each dataset scored by (cos - mean) / spread of its own frames) or centroid (plain cosine, the paper)")
     ctl.add_argument("--k", type=int, default=16)
     ctl.add_argument("--vinn-k", type=int, default=5)
     ctl.add_argument("--choice", choices=["best", "mean"], default="best")

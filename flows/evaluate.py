@@ -37,10 +37,11 @@ def evaluate_flow(
     vinn_k: int = 5,
     choice: str = "best",
     image_size: int = 128,
+    router: str = "calibrated",
 ) -> dict[str, Any]:
     """RT-Cache vs VINN on the simulated Panda: the JSON document of `rtcache eval --json`."""
     cfg = EvalConfig(protocol, list(views), list(objects), trials, list(controllers), [int(h) for h in horizons], seed,
-                     encoder, model_dir, mode, m, k, vinn_k, choice, image_size)
+                     encoder, model_dir, mode, m, k, vinn_k, choice, router, image_size)
     doc = evaluate_task(root, cfg, out)
     table = [{kk: (str(v) if isinstance(v, dict) else v) for kk, v in r.items()} for r in doc["rows"]]
     create_table_artifact(table, key="rtcache-eval-rows", description=f"{protocol} evaluation, encoder {encoder}")

@@ -65,6 +65,8 @@ def index_stats(lake, files: list[FileEntry], sidecars: dict[str, Any], params: 
     out: dict[str, Any] = {}
     for ds, cams in sidecars.items():
         for cam, info in cams.items():
+            if cam == "_dataset":
+                continue
             total = totals.get((ds, cam), info["rows"])
             rec = {**info, "frames": total, "fraction": round(info["rows"] / total, 6) if total else 0.0}
             if params.sample_size >= total:
@@ -72,7 +74,8 @@ def index_stats(lake, files: list[FileEntry], sidecars: dict[str, Any], params: 
             out.setdefault(ds, {})[cam] = rec
         ds_total = totals.get((ds, None), sum(c["frames"] for c in out[ds].values()))
         out[ds]["_dataset"] = {"frames": ds_total, "rows": sum(c["rows"] for k, c in out[ds].items() if k != "_dataset"),
-                               "fraction": round(sum(c["rows"] for k, c in out[ds].items() if k != "_dataset") / ds_total, 6) if ds_total else 0.0}
+                               "fraction": round(sum(c["rows"] for k, c in out[ds].items() if k != "_dataset") / ds_total, 6) if ds_total else 0.0,
+                               **cams.get("_dataset", {})}
     return out
 
 

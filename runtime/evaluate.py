@@ -42,6 +42,7 @@ class EvalConfig:
     k: int = 16
     vinn_k: int = 5
     choice: str = "best"
+    router: str = "calibrated"
     image_size: int = 128
 
     def check(self) -> None:
@@ -52,6 +53,7 @@ class EvalConfig:
             check_choice("object", o, OBJECTS)
         for c in self.controllers:
             check_choice("controller", c, CONTROLLERS)
+        check_choice("router", self.router, ("calibrated", "centroid"))
         if self.trials < 1 or any(h < 1 for h in self.horizons):
             raise RTCacheError("--trials and every horizon must be at least 1")
 
@@ -250,7 +252,7 @@ def run_grid(root: str, cfg: EvalConfig, version: Optional[str] = None) -> tuple
             ctrls = []
             for c in cfg.controllers:
                 if c == "rtcache":
-                    ctrls += [RTCacheController(memory, records, encoder, view, h, cfg.mode, cfg.m, cfg.k, cfg.choice)
+                    ctrls += [RTCacheController(memory, records, encoder, view, h, cfg.mode, cfg.m, cfg.k, cfg.choice, cfg.router)
                               for h in cfg.horizons]
                 elif cfg.protocol == "few-shot":
                     ctrls.append(VINNController(root, memory.version.id, encoder, cfg.encoder, view, DEMO_DATASET, cfg.vinn_k))

@@ -1,12 +1,18 @@
 """The memory as the runtime sees it: centroids, sampled local indexes and all embeddings of one
 encoder in one lake version, searched three ways.
 
-- `hierarchical` (the paper's Stage 2-3): cosine to per-dataset centroids -> top m datasets -> k-NN in
+- `hierarchical` (the paper's Stage 2-3): route to the top m datasets by their centroids -> k-NN in
   each one's sampled local index -> pool -> top K.
 - `filtered`: top m datasets by centroid, then k-NN over all their frames (here, or Qdrant with a
   dataset filter), so no recall is lost to sampling.
 - `exact`: brute force over everything; the ground truth.
-Camera-consistent by default: only frames (and centroids) of the query's camera role."""
+Camera-consistent by default: only frames (and centroids) of the query's camera role.
+
+Routing (the first stage of `hierarchical` and `filtered`): `centroid` ranks datasets by cos(q, c), the
+paper's eq. 3; `calibrated` (the default) by (cos(q, c) - mean) / spread, where mean and spread are
+those of the dataset's own frames' cosine to c, measured on its sample when the index is built. A
+diverse dataset's centroid is short and resembles none of its frames: by plain cosine a query that
+is one of its frames can rank it below tighter, unrelated datasets."""
 
 from __future__ import annotations
 
@@ -19,6 +25,8 @@ import numpy as np
 from schemas.errors import RTCacheError
 
 MODES = ("hierarchical", "filtered", "exact")
+ROUTERS = ("calibrated", "centroid")
+ROUTE_MIN_STD = 1e-3  # a dataset of identical frames: typical only of itself, not infinitely so
 
 
 @dataclass(frozen=True)
@@ -114,6 +122,7 @@ class Memory:
         self._full: dict[tuple[str, str], Block] = {}
         self._local: dict[tuple[str, str], Block] = {}
         self._ivf: dict[tuple[str, str], IVF] = {}
+        self._route: dict[tuple[str, Optional[str]], tuple[float, float]] = {}
         self._load_centroids()
 
     @classmethod
@@ -130,6 +139,7 @@ class Memory:
         self._all_loaded = True
         self._local = {(b.dataset, b.camera): b for b in local}
         self._ivf = {}
+        self._route = {}
         rows = []
         for ds in sorted({b.dataset for b in full}):
             blocks = [b for b in full if b.dataset == ds]
@@ -233,9 +243,33 @@ class Memory:
         self.check_camera(camera)
         return _unit(v)
 
-    def top_datasets(self, q: np.ndarray, m: int, camera: Optional[str]) -> list[str]:
+    def route_stats(self, i: int) -> tuple[float, float]:
+        """(mean, spread) of centroid `i`'s own frames' cosine to it: from the index artifact, else
+        measured now on the dataset's sample (or on all its frames when it has no local index)."""
+        key = self._cent_keys[i]
+        if key not in self._route:
+            ds, cam = key
+            info = (self._index or {}).get("datasets", {}).get(ds, {}).get(cam if cam is not None else "_dataset", {})
+            if "route_std" in info:
+                self._route[key] = (float(info["route_mean"]), float(info["route_std"]))
+            else:
+                cams = [cam] if cam is not None else [c for d, c in self._cent_keys if d == ds and c is not None]
+                blocks = [b for b in (self._local_block(ds, c) for c in cams) if b is not None]
+                if not blocks:
+                    full = self._all_full_blocks()
+                    blocks = [full[(ds, c)] for c in cams if (ds, c) in full]
+                s = np.concatenate([b.vectors for b in blocks]) @ self._cent[i] if blocks else np.zeros(1)
+                self._route[key] = (float(s.mean()), float(s.std()))
+        return self._route[key]
+
+    def top_datasets(self, q: np.ndarray, m: int, camera: Optional[str], router: str = "calibrated") -> list[str]:
+        if router not in ROUTERS:
+            raise RTCacheError(f"unknown router {router!r} ({', '.join(ROUTERS)})")
         idx = [i for i, (_, c) in enumerate(self._cent_keys) if c == camera]
         scores = self._cent[idx] @ q
+        if router == "calibrated":
+            stats = np.asarray([self.route_stats(i) for i in idx], np.float64).reshape(-1, 2)
+            scores = (scores - stats[:, 0]) / np.maximum(stats[:, 1], ROUTE_MIN_STD)
         order = np.argsort(-scores, kind="stable")[:m]
         return [self._cent_keys[idx[i]][0] for i in order]
 
@@ -274,7 +308,7 @@ class Memory:
         return [Neighbour(sc, b.dataset, b.episodes[i], int(b.steps[i]), b.camera) for sc, b, i in cands[:k]]
 
     def search(self, vector: np.ndarray, k: int = 50, m: int = 3, mode: str = "hierarchical",
-               camera: Optional[str] = None, qdrant=None) -> tuple[list[Neighbour], dict[str, float]]:
+               camera: Optional[str] = None, qdrant=None, router: str = "calibrated") -> tuple[list[Neighbour], dict[str, float]]:
         if mode not in MODES:
             raise RTCacheError(f"unknown mode {mode!r} ({', '.join(MODES)})")
         q = self.check_query(vector, camera)
@@ -282,7 +316,7 @@ class Memory:
         t = time.perf_counter()
         datasets = None
         if mode in ("hierarchical", "filtered"):
-            datasets = self.top_datasets(q, m, camera)
+            datasets = self.top_datasets(q, m, camera, router)
             timing["centroids"] = (time.perf_counter() - t) * 1e3
             t = time.perf_counter()
         if mode == "hierarchical":

@@ -190,7 +190,7 @@ def anchoring(root: str, cfg, views: Sequence[str], trials: int = 3) -> dict:
         if phase == "before":
             memory.exclude_datasets({PUSH_DATASET})
         for view in views:
-            ctrl = RTCacheController(memory, records, encoder, view, cfg.horizons[0], cfg.mode, cfg.m, cfg.k, cfg.choice)
+            ctrl = RTCacheController(memory, records, encoder, view, cfg.horizons[0], cfg.mode, cfg.m, cfg.k, cfg.choice, cfg.router)
             for t in range(trials):
                 cond = PushConditions.test_draw(np.random.default_rng([cfg.seed, VIEWS.index(view), t, 7]))
                 r = _fresh(cfg.image_size, lambda s: run_push(s, ctrl, cond, view, ref))

@@ -22,6 +22,7 @@ class SearchParams:
     camera: Optional[str] = None  # None: any camera
     choice: str = "best"  # best | mean
     weighted: bool = False
+    router: str = "calibrated"  # calibrated | centroid (the paper's eq. 3)
 
 
 def load_query_image(path: str) -> np.ndarray:
@@ -42,7 +43,7 @@ def search_vector(memory: Memory, records: RecordStore, vector: np.ndarray, p: S
         raise RTCacheError("--k, --m and --n must be at least 1")
     if p.choice not in ("best", "mean"):
         raise RTCacheError(f"unknown action choice {p.choice!r} (best or mean)")
-    neighbours, timing = memory.search(vector, p.k, p.m, p.mode, p.camera, qdrant)
+    neighbours, timing = memory.search(vector, p.k, p.m, p.mode, p.camera, qdrant, p.router)
     if not neighbours:
         raise RTCacheError(f"no stored frames match (mode {p.mode}, camera {p.camera or 'any'})")
     t = time.perf_counter()

@@ -29,30 +29,81 @@ def memory_root(fixtures_dir, prefect_harness, tmp_path_factory):
     return root
 
 
+def test_calibrated_router_finds_a_diverse_dataset_that_the_centroid_cosine_misses():
+    """A query that is a frame of a diverse dataset (short centroid) ranks it below a tight,
+    unrelated dataset by plain cosine; measured against each dataset's own spread it ranks first."""
+    from runtime.memory import Block, Memory
+
+    rng = np.random.default_rng(0)
+    dim = 32
+
+    def unit(x):
+        return (x / np.linalg.norm(x, axis=-1, keepdims=True)).astype(np.float32)
+
+    diverse = unit(np.eye(dim)[:8] + rng.normal(0, 0.05, (8, dim)))  # 8 unrelated scenes
+    tight_dir = unit(np.eye(dim)[0] + np.eye(dim)[8] + np.eye(dim)[9])
+    tight = unit(tight_dir + rng.normal(0, 0.02, (40, dim)))
+    blocks = [Block("diverse", "front", [f"d{i}" for i in range(8)], np.arange(8), diverse),
+              Block("tight", "front", [f"t{i}" for i in range(40)], np.arange(40), tight)]
+    mem = Memory.from_blocks("synthetic", blocks, blocks)
+    q = diverse[0]
+    assert mem.top_datasets(q, 1, "front", "centroid") == ["tight"]
+    assert mem.top_datasets(q, 1, "front", "calibrated") == ["diverse"]
+    got, _ = mem.search(q, k=1, m=1, mode="hierarchical", camera="front")
+    assert (got[0].dataset, got[0].episode_id) == ("diverse", "d0") and got[0].score > 0.99
+    with pytest.raises(RTCacheError, match="unknown router"):
+        mem.top_datasets(q, 1, "front", "nearest")
+
+
+def test_index_artifact_records_each_samples_routing_statistics(memory_root):
+    from catalog.versions import current_version
+    from runtime.memory import Memory
+
+    stats = current_version(memory_root).artifacts["index"]["pixels"]["datasets"]
+    mem = Memory(str(memory_root), "pixels")
+    for ds, cams in stats.items():
+        for cam, st in cams.items():
+            assert 0.0 < st["route_mean"] <= 1.0 and st["route_std"] >= 0.0, (ds, cam)
+            if cam == "_dataset":
+                continue
+            i = mem._cent_keys.index((ds, cam))
+            own = mem._local_block(ds, cam).vectors @ mem._cent[i]
+            assert abs(own.mean() - st["route_mean"]) < 1e-3 and abs(own.std() - st["route_std"]) < 1e-3
+
+
 def _vectors(root, where=""):
     rows = query(root, f"SELECT dataset, episode_id, step_id, camera, vector FROM embeddings {where}").to_pylist()
     v = np.asarray([r["vector"] for r in rows], dtype=np.float32)
     return rows, v / np.linalg.norm(v, axis=1, keepdims=True)
 
 
-def test_hierarchical_matches_a_brute_force_reimplementation(memory_root):
+@pytest.mark.parametrize("router", ["centroid", "calibrated"])
+def test_hierarchical_matches_a_brute_force_reimplementation(memory_root, router):
     from runtime.memory import Memory
 
     mem = Memory(str(memory_root), "pixels")
-    cents = query(memory_root, "SELECT dataset, camera, vector FROM centroids WHERE camera = 'front'").to_pylist()
+    cents = query(memory_root, "SELECT dataset, camera, vector FROM centroids WHERE camera = 'front' ORDER BY dataset").to_pylist()
     local = query(memory_root, "SELECT dataset, camera, episode_id, step_id, vector FROM local_index WHERE camera = 'front'").to_pylist()
     rows, vecs = _vectors(memory_root, "WHERE camera = 'front'")
+    c = np.asarray([r["vector"] for r in cents])
+    c = c / np.linalg.norm(c, axis=1, keepdims=True)
+    # calibrated: each dataset's own sampled frames' cosine to its centroid, mean and spread
+    spread = []
+    for r, ci in zip(cents, c):
+        own = np.asarray([x["vector"] for x in local if x["dataset"] == r["dataset"]], np.float64)
+        own_cos = (own / np.linalg.norm(own, axis=1, keepdims=True)) @ ci
+        spread.append((own_cos.mean(), max(own_cos.std(), 1e-3)))
     for qi in (0, 17, 40):
         q = vecs[qi]
-        c = np.asarray([r["vector"] for r in cents])
-        c = c / np.linalg.norm(c, axis=1, keepdims=True)
-        top = [cents[i]["dataset"] for i in np.argsort(-(c @ q), kind="stable")[:2]]
+        score = c @ q if router == "centroid" else np.asarray([(s - mu) / sd for s, (mu, sd) in zip(c @ q, spread)])
+        top = [cents[i]["dataset"] for i in np.argsort(-score, kind="stable")[:2]]
         pool = [r for r in local if r["dataset"] in top]
         pv = np.asarray([r["vector"] for r in pool], dtype=np.float32)
         s = (pv / np.linalg.norm(pv, axis=1, keepdims=True)) @ q
         expected = sorted(((float(s[i]), pool[i]["dataset"], pool[i]["episode_id"], pool[i]["step_id"]) for i in range(len(pool))),
                           key=lambda x: -x[0])[:7]
-        got, timing = mem.search(q, k=7, m=2, mode="hierarchical", camera="front")
+        assert mem.top_datasets(q, 2, "front", router) == top
+        got, timing = mem.search(q, k=7, m=2, mode="hierarchical", camera="front", router=router)
         assert [(n.dataset, n.episode_id, n.step_id) for n in got] == [e[1:] for e in expected]
         np.testing.assert_allclose([n.score for n in got], [e[0] for e in expected], atol=1e-5)
         assert {"centroids", "local_knn"} <= set(timing)

@@ -177,6 +177,13 @@ def test_centroids_and_local_index_after_appends_equal_a_rebuild(memory, lab_sou
     (copy / "lake" / "versions" / f"{v.seq:06d}.json").write_text(json.dumps(v.to_dict()))
     index_flow(root=str(copy), encoder=ENCODER, sample_size=S)
     assert query(copy, "SELECT dataset, camera, episode_id, step_id FROM local_index ORDER BY ALL").to_pylist() == sample
+    # and so are the router's statistics (the folded sample against the folded centroid)
+    folded = current_version(memory).artifacts["index"][ENCODER]["datasets"]
+    rebuilt = current_version(copy).artifacts["index"][ENCODER]["datasets"]
+    for ds, cams in rebuilt.items():
+        for cam, st in cams.items():
+            assert abs(folded[ds][cam]["route_mean"] - st["route_mean"]) < 1e-5, (ds, cam)
+            assert abs(folded[ds][cam]["route_std"] - st["route_std"]) < 1e-5, (ds, cam)
 
 
 def test_bad_episodes_in_an_append_are_quarantined_and_the_good_land(memory, lab_sources, tmp_path):

@@ -189,9 +189,27 @@ def run_index_pipeline(
                           pipeline_args, pipeline)
 
 
+def routing_stats(sample: np.ndarray, centroid: np.ndarray) -> dict[str, float]:
+    """The mean and spread of a dataset's own frames' cosine to its centroid (measured on its sample).
+
+    The runtime's calibrated router scores a dataset by how typical the query is of it,
+    (cos(q, c) - mean) / spread, instead of cos(q, c) alone: a diverse dataset (many scenes, objects,
+    distances) has a short mean vector that no single frame resembles, so the plain centroid cosine
+    ranks it below tighter, unrelated datasets even for a query that is one of its own frames."""
+    x = np.asarray(sample, np.float64)
+    x = x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+    c = np.asarray(centroid, np.float64)
+    c = c / max(float(np.linalg.norm(c)), 1e-12)
+    s = x @ c
+    return {"route_mean": round(float(s.mean()), 6) if len(s) else 0.0, "route_std": round(float(s.std()), 6) if len(s) else 0.0}
+
+
 def write_mmap_sidecars(lake: str | Path, version_files: Sequence[FileEntry], params: IndexParams) -> dict[str, Any]:
     """Per (dataset, camera) sample: a float16 .npy of vectors (memory-mappable by the runtime) and its
-    ids beside it, ordered by priority. Returns {dataset: {camera: {vectors, ids, rows, dim}}}."""
+    ids beside it, ordered by priority, plus the routing statistics of the sample against the
+    centroid when the files hold it. Returns {dataset: {camera: {vectors, ids, rows, dim, route_*}}};
+    the dataset-wide routing statistics (all cameras' samples against the dataset centroid) are
+    under the key "_dataset"."""
     import pyarrow as pa
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
@@ -203,6 +221,11 @@ def write_mmap_sidecars(lake: str | Path, version_files: Sequence[FileEntry], pa
     if not tables:
         return out
     t = pa.concat_tables(tables)
+    centroids: dict[tuple[str, Optional[str]], np.ndarray] = {}
+    for f in version_files:
+        if f.table == "centroids":
+            for r in pq.read_table(lake / f.path, columns=["dataset", "camera", "vector"]).to_pylist():
+                centroids[(r["dataset"], r["camera"])] = np.asarray(r["vector"], np.float64)
     for ds in sorted(set(t.column("dataset").to_pylist())):
         # named by the sample's own files: a later build or append writes new sidecars, never
         # rewriting those an older (pinned) version points at
@@ -218,6 +241,11 @@ def write_mmap_sidecars(lake: str | Path, version_files: Sequence[FileEntry], pa
             (lake / base).parent.mkdir(parents=True, exist_ok=True)
             np.save(lake / f"{base}.npy", arr)
             pq.write_table(sub.select(["episode_id", "step_id"]), lake / f"{base}.ids.parquet")
-            out.setdefault(ds, {})[cam] = {
-                "vectors": f"{base}.npy", "ids": f"{base}.ids.parquet", "rows": int(arr.shape[0]), "dim": dim}
+            info = {"vectors": f"{base}.npy", "ids": f"{base}.ids.parquet", "rows": int(arr.shape[0]), "dim": dim}
+            if (ds, cam) in centroids:
+                info.update(routing_stats(arr, centroids[(ds, cam)]))
+            out.setdefault(ds, {})[cam] = info
+        if (ds, None) in centroids:
+            allv = np.concatenate([np.load(lake / c["vectors"]) for c in out[ds].values()])
+            out[ds]["_dataset"] = routing_stats(allv, centroids[(ds, None)])
     return out
