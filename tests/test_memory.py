@@ -255,6 +255,12 @@ def test_search_command_end_to_end(memory_root, tmp_path, capsys):
     assert code == 0 and len(out["neighbours"]) == 5 and len(out["snippet"]) == 3
     assert all(len(a) == 7 for a in out["snippet"]) and {"embed", "centroids", "local_knn", "snippets"} <= set(out["timing_ms"])
     assert set(out["neighbours"][0]) >= {"score", "dataset", "episode_id", "step_id", "camera", "actions"}
+    # the query is a taco_play frame: both routers keep its dataset in the top 2 and find the frame itself
+    for router in ("centroid", "calibrated"):
+        assert rtcache(["search", "--image", str(img), "--camera", "wrist", "--k", "1", "--m", "2", "--router", router,
+                        "--encoder", "pixels", "--root", str(memory_root), "--json"]) == 0
+        top = json.loads(capsys.readouterr().out)["neighbours"][0]
+        assert top["dataset"] == "taco_play" and top["score"] > 0.99, router
     (tmp_path / "bad.png").write_bytes(b"not an image")
     assert rtcache(["search", "--image", str(tmp_path / "bad.png"), "--encoder", "pixels", "--root", str(memory_root)]) == 2
     assert "not a readable image" in capsys.readouterr().err
