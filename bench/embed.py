@@ -103,8 +103,12 @@ def main(argv=None) -> int:
     frames = [decode_jpeg(j) for t in tasks for j in pq.read_table(t.path, columns=["jpeg"])["jpeg"].to_pylist()]
     batches = [frames[i : i + a.batch_size] for i in range(0, len(frames), a.batch_size)]
     pre = [[part.pre(b).to(part.device, part.dtype) for part in enc._parts] for b in batches]
+    # the pipeline's fixed cost (graph construction, runner start, staging manifest): one frame
+    one = work / "one-frame.parquet"
+    pq.write_table(pq.read_table(tasks[0].path).slice(0, 1), one)
+    one_task = [FramesTask(tasks[0].dataset, str(one), tasks[0].rel_path)]
     enc.forward_preprocessed(pre[0])  # warm-up
-    run_embed_pipeline(tasks[:1], info, str(lake_dir(root)), "bench/warm", a.device, a.batch_size)  # warm-up
+    run_embed_pipeline(one_task, info, str(lake_dir(root)), "bench/warm", a.device, a.batch_size)  # warm-up
 
     def bare() -> float:
         t0 = time.perf_counter()
@@ -122,11 +126,6 @@ def main(argv=None) -> int:
         elapsed = time.perf_counter() - t0
         assert sum(f.rows for f in files if f.table == "embeddings") == len(frames)
         return elapsed
-
-    # the pipeline's fixed cost (graph construction, runner start, staging manifest): one frame
-    one = work / "one-frame.parquet"
-    pq.write_table(pq.read_table(tasks[0].path).slice(0, 1), one)
-    one_task = [FramesTask(tasks[0].dataset, str(one), tasks[0].rel_path)]
 
     def fixed(rep: int) -> float:
         t0 = time.perf_counter()

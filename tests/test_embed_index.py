@@ -78,9 +78,9 @@ def test_batched_preprocessing_matches_the_models_own_image_processor(models, mo
     assert np.abs(ours - theirs).mean() < 0.05  # PIL vs torch bicubic: same transform, small rounding differences
 
 
-def test_overlapped_preprocessing_and_read_ahead_change_nothing(embedded, models):
-    """The speed-ups (decode one record batch ahead, preprocess the next model's input during the
-    previous forward pass) must give the same frames in the same order and the same vectors."""
+def test_read_ahead_and_stacked_batches_change_nothing(embedded, models):
+    """Decoding one record batch ahead must give the same frames in the same order, and the
+    stacked-batch embed path the same vectors."""
     from catalog.versions import current_version
     from transforms.embed import FramesTask, ReadFramesFn
     from transforms.encoders import Encoder, resolve_encoder
@@ -98,12 +98,11 @@ def test_overlapped_preprocessing_and_read_ahead_change_nothing(embedded, models
     plain, ahead = streams
     assert [k for k, _ in plain] == [k for k, _ in ahead] and len(plain) > 7
     assert all(np.array_equal(a, b) for (_, a), (_, b) in zip(plain, ahead))
+    # a stacked batch gives what the per-part path gives on the list
     enc = Encoder(resolve_encoder("dinov2-siglip", str(models)), "cpu")
     imgs = [v for _, v in plain[:12]]
-    enc.overlap = False
-    sequential = enc.embed(imgs)
-    enc.overlap = True
-    np.testing.assert_array_equal(enc.embed(imgs), sequential)
+    cat = np.concatenate([part(imgs) for part in enc._parts], axis=1)
+    np.testing.assert_allclose(enc.embed(imgs), cat / np.linalg.norm(cat, axis=1, keepdims=True), rtol=0, atol=1e-6)
 
 
 def test_missing_weights_fail_before_any_work(tmp_path):

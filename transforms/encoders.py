@@ -183,8 +183,6 @@ class Encoder:
         self.device = pick_device(device)
         parts = () if info.name == "pixels" else encoder_parts(info.name)
         self._parts = [_Part(spec, path, self.device) for spec, path in zip(parts, info.part_dirs)]
-        self.overlap = True  # preprocess part i+1 while part i runs (same results either way)
-        self._pool = None
 
     def forward_preprocessed(self, pixel_batches):
         """The bare model forward pass (for benchmarks): preprocessed tensors in, raw pooled out."""
@@ -193,31 +191,15 @@ class Encoder:
         with torch.inference_mode():
             return [getattr(p.model(pixel_values=x), p.pooled) for p, x in zip(self._parts, pixel_batches)]
 
-    def _prepare_ahead(self, index: int, batch):
-        """Start preprocessing part `index`'s input on a worker thread (overlaps the previous part's
-        forward pass, which leaves CPU idle between its kernels); None when there is no such part."""
-        if index >= len(self._parts):
-            return None
-        if self._pool is None:
-            from concurrent.futures import ThreadPoolExecutor
-
-            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rtcache-prepare")
-        return self._pool.submit(self._parts[index].prepare, batch)
-
     def embed(self, images: Sequence[np.ndarray]) -> np.ndarray:
         if len(images) == 0:
             return np.zeros((0, self.dim), np.float32)
         if self.name == "pixels":
             return pixel_embed(images)
+        # one stacked uint8 batch shared by every part (each part's preprocessing reads it)
         shapes = {img.shape for img in images}
         batch = np.stack(images) if len(shapes) == 1 and not isinstance(images, np.ndarray) else images
-        outputs = []
-        pixels = self._parts[0].prepare(batch)
-        for i, part in enumerate(self._parts):
-            ahead = self._prepare_ahead(i + 1, batch) if self.overlap else None
-            outputs.append(part.forward(pixels))
-            if i + 1 < len(self._parts):
-                pixels = ahead.result() if ahead is not None else self._parts[i + 1].prepare(batch)
+        outputs = [part.forward(part.prepare(batch)) for part in self._parts]
         e = np.concatenate(outputs, axis=1).astype(np.float32)
         return e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)
 
