@@ -31,12 +31,9 @@ DATASETS = ("jaco_play", "taco_play", "austin_buds_dataset_converted_externally_
 def write_full_size_random_models(out: Path) -> None:
     """DINOv2 ViT-L/14 and SigLIP so400m/14-384 with their published configs and image processors,
     randomly initialised (no hub here): the forward pass costs what the real one costs."""
-    import json
-
-    import torch
     import transformers
 
-    from transforms.encoders import DINOV2, SIGLIP
+    from transforms.encoders import DINOV2, SIGLIP, write_random_models
 
     specs = [
         (DINOV2, transformers.Dinov2Config(hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, mlp_ratio=4,
@@ -50,11 +47,7 @@ def write_full_size_random_models(out: Path) -> None:
           "resample": 3, "do_rescale": True, "rescale_factor": 1 / 255, "do_normalize": True,
           "image_mean": [0.5, 0.5, 0.5], "image_std": [0.5, 0.5, 0.5]}),
     ]
-    for spec, config, pre in specs:
-        torch.manual_seed(0)
-        d = Path(out) / spec.dirname
-        getattr(transformers, spec.model_class)(config).save_pretrained(d)
-        (d / "preprocessor_config.json").write_text(json.dumps(pre, indent=1))
+    write_random_models(out, specs)
 
 
 def main(argv=None) -> int:
@@ -102,7 +95,7 @@ def main(argv=None) -> int:
     enc = Encoder(info, a.device)
     frames = [decode_jpeg(j) for t in tasks for j in pq.read_table(t.path, columns=["jpeg"])["jpeg"].to_pylist()]
     batches = [frames[i : i + a.batch_size] for i in range(0, len(frames), a.batch_size)]
-    pre = [[part.pre(b).to(part.device, part.dtype) for part in enc._parts] for b in batches]
+    pre = [[part.prepare(b) for part in enc._parts] for b in batches]
     # the pipeline's fixed cost (graph construction, runner start, staging manifest): one frame
     one = work / "one-frame.parquet"
     pq.write_table(pq.read_table(tasks[0].path).slice(0, 1), one)

@@ -76,8 +76,9 @@ class ReadFramesFn(beam.DoFn):
     """Stream a frames Parquet file in record batches and decode each JPEG (failures travel as
     values). Decoding reads one record batch ahead on a worker thread: the frames of batch i go
     through the forward pass (fused downstream, same thread) while batch i+1 decodes; PIL and torch
-    both release the GIL, and a CPU forward pass leaves part of the second core idle. Order, and so
-    the batches the model sees, are unchanged."""
+    both release the GIL. On 2 cores the gain is within noise; it is for machines with cores to
+    spare. Only PIL runs on that thread: torch ops on a second thread slowed later forward passes.
+    Order, and so the batches the model sees, are unchanged."""
 
     def __init__(self, batch_rows: int = 128, read_ahead: bool = True):
         self._batch_rows = batch_rows

@@ -199,8 +199,7 @@ class Encoder:
         # one stacked uint8 batch shared by every part (each part's preprocessing reads it)
         shapes = {img.shape for img in images}
         batch = np.stack(images) if len(shapes) == 1 and not isinstance(images, np.ndarray) else images
-        outputs = [part.forward(part.prepare(batch)) for part in self._parts]
-        e = np.concatenate(outputs, axis=1).astype(np.float32)
+        e = np.concatenate([part(batch) for part in self._parts], axis=1).astype(np.float32)
         return e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)
 
 
@@ -224,11 +223,8 @@ TINY_IMAGE = 56
 def write_tiny_models(out: str | Path, seed: int = 0) -> dict[str, str]:
     """Tiny randomly initialised DINOv2, SigLIP and CLIP models from transformers configs, with the
     real embedding widths (1024, 1152, 512) but one layer and 56 px inputs, in the --model-dir layout."""
-    import torch
     import transformers
 
-    out = Path(out)
-    written = {}
     specs = [
         (DINOV2, transformers.Dinov2Config(hidden_size=1024, num_hidden_layers=1, num_attention_heads=4, mlp_ratio=1,
                                            patch_size=14, image_size=TINY_IMAGE),
@@ -248,12 +244,22 @@ def write_tiny_models(out: str | Path, seed: int = 0) -> dict[str, str]:
           "rescale_factor": 1 / 255, "do_normalize": True, "image_mean": [0.48145466, 0.4578275, 0.40821073],
           "image_std": [0.26862954, 0.26130258, 0.27577711], "do_convert_rgb": True}),
     ]
+    return write_random_models(out, specs, seed, tiny_marker=True)
+
+
+def write_random_models(out: str | Path, specs, seed: int = 0, tiny_marker: bool = False) -> dict[str, str]:
+    """Randomly initialise each (PartSpec, transformers config, preprocessor config) and save it in
+    the --model-dir layout; `tiny_marker` flags the directories as test models (EncoderInfo.tiny)."""
+    import torch
+    import transformers
+
+    written = {}
     for spec, config, pre in specs:
         torch.manual_seed(seed)
-        model = getattr(transformers, spec.model_class)(config)
-        d = out / spec.dirname
-        model.save_pretrained(d)
+        d = Path(out) / spec.dirname
+        getattr(transformers, spec.model_class)(config).save_pretrained(d)
         (d / "preprocessor_config.json").write_text(json.dumps(pre, indent=1))
-        (d / "RTCACHE_TINY").write_text("Randomly initialised by `rtcache models init-tiny`: a weak key, for tests only.\n")
+        if tiny_marker:
+            (d / "RTCACHE_TINY").write_text("Randomly initialised by `rtcache models init-tiny`: a weak key, for tests only.\n")
         written[spec.repo] = str(d)
     return written

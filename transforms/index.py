@@ -232,6 +232,7 @@ def write_mmap_sidecars(lake: str | Path, version_files: Sequence[FileEntry], pa
         mine = sorted(f.path for f in files if f.dataset == ds)
         tag = hashlib.sha1((params.key() + "|" + "|".join(mine)).encode()).hexdigest()[:12]
         sub_ds = t.filter(pc.equal(t["dataset"], ds))
+        samples = []
         for cam in sorted(set(sub_ds.column("camera").to_pylist())):
             sub = sub_ds.filter(pc.equal(sub_ds["camera"], cam)).sort_by([("priority", "ascending"), ("episode_id", "ascending"), ("step_id", "ascending")])
             vec = sub.column("vector").combine_chunks()
@@ -245,7 +246,7 @@ def write_mmap_sidecars(lake: str | Path, version_files: Sequence[FileEntry], pa
             if (ds, cam) in centroids:
                 info.update(routing_stats(arr, centroids[(ds, cam)]))
             out.setdefault(ds, {})[cam] = info
+            samples.append(arr)
         if (ds, None) in centroids:
-            allv = np.concatenate([np.load(lake / c["vectors"]) for c in out[ds].values()])
-            out[ds]["_dataset"] = routing_stats(allv, centroids[(ds, None)])
+            out[ds]["_dataset"] = routing_stats(np.concatenate(samples), centroids[(ds, None)])
     return out
