@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -72,10 +73,10 @@ def main(argv=None) -> int:
     import pyarrow.parquet as pq
 
     from catalog.versions import current_version
-    from flows.ingest import ingest_flow
-    from transforms.embed import FramesTask, decode_jpeg, run_embed_pipeline
-    from transforms.encoders import Encoder, resolve_encoder, write_tiny_models
+    from transforms.embed import FramesTask, load_encoder, run_embed_pipeline
+    from transforms.encoders import resolve_encoder, write_tiny_models
     from transforms.fixtures import write_fixtures
+    from transforms.images import decode_rgb
     from warehouse.lake import lake_dir
 
     work = Path(tempfile.mkdtemp(prefix="rtcache-bench-embed-"))
@@ -86,14 +87,18 @@ def main(argv=None) -> int:
         write_tiny_models(model_dir)
     dirs = write_fixtures(work / "src", DATASETS[: a.datasets], episodes=a.episodes, seed=0, image_size=a.image_size)
     root = work / "root"
-    ingest_flow(sources=[str(d) for d in dirs], root=str(root))
+    # ingest in a child process: a Prefect flow run in this process would leave its temporary API
+    # server (a uvicorn subprocess, a few % of a core) running through both measurements
+    ingest = [sys.executable, "-m", "flows.cli", "ingest", "--root", str(root)] + [f"--source={d}" for d in dirs]
+    subprocess.run(ingest, check=True, stdout=subprocess.DEVNULL)
     v = current_version(root)
     tasks = [FramesTask(e.dataset, str(lake_dir(root) / e.path), e.path) for e in v.files("frames")]
     info = resolve_encoder(a.encoder, model_dir)
 
-    # bare forward pass: the same frames, preprocessed ahead of time, in the same batch size
-    enc = Encoder(info, a.device)
-    frames = [decode_jpeg(j) for t in tasks for j in pq.read_table(t.path, columns=["jpeg"])["jpeg"].to_pylist()]
+    # bare forward pass: the same loaded model the pipeline runs, the same frames preprocessed ahead
+    # of time, in the same batch size
+    enc = load_encoder(info, a.device)
+    frames = [decode_rgb(j) for t in tasks for j in pq.read_table(t.path, columns=["jpeg"])["jpeg"].to_pylist()]
     batches = [frames[i : i + a.batch_size] for i in range(0, len(frames), a.batch_size)]
     pre = [[part.prepare(b) for part in enc._parts] for b in batches]
     # the pipeline's fixed cost (graph construction, runner start, staging manifest): one frame

@@ -158,6 +158,44 @@ def test_other_dimension_under_the_same_name_is_refused(embedded):
         check_dimension(current_version(embedded[0]), EncoderInfo("dinov2-siglip", 512, "x", (), True))
 
 
+@pytest.mark.parametrize("kind", ["420", "444", "progressive", "grey", "cmyk", "png"])
+def test_frame_decoder_gives_pils_pixels(kind):
+    """The fast JPEG path (simplejpeg) must be bit-identical to PIL, and hand PIL what it skips."""
+    import io
+
+    from PIL import Image
+
+    from transforms.images import decode_rgb
+
+    rgb = _images(1, seed=3, shape=(40, 56, 3))[0]
+    img = Image.fromarray(rgb[:, :, 0]) if kind == "grey" else Image.fromarray(rgb)
+    buf = io.BytesIO()
+    if kind == "png":
+        img.save(buf, format="PNG")
+    else:
+        img = img.convert("CMYK") if kind == "cmyk" else img
+        img.save(buf, format="JPEG", quality=90, progressive=kind == "progressive", subsampling=0 if kind == "444" else -1)
+    data = buf.getvalue()
+    ours = decode_rgb(data)
+    theirs = np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+    assert ours.dtype == np.uint8 and ours.shape == (40, 56, 3)
+    np.testing.assert_array_equal(ours, theirs)
+
+
+def test_frame_decoder_refuses_truncated_and_garbage_jpeg():
+    import io
+
+    from PIL import Image
+
+    from transforms.images import decode_rgb
+
+    buf = io.BytesIO()
+    Image.fromarray(_images(1)[0]).save(buf, format="JPEG")
+    for bad in (buf.getvalue()[: len(buf.getvalue()) // 2], b"\xff\xd8\xff\xe0 not a jpeg body \xff\xd9"):
+        with pytest.raises(Exception):
+            decode_rgb(bad)
+
+
 def test_undecodable_frame_is_quarantined_and_the_rest_embedded(fixtures_dir, prefect_harness, models, tmp_path):
     import pyarrow.parquet as pq
 

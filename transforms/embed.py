@@ -9,7 +9,6 @@ encoder, its weights hash and the frames file, so incremental runs embed only ne
 
 from __future__ import annotations
 
-import io
 import threading
 from dataclasses import dataclass
 from typing import Any, Iterable, Optional, Sequence
@@ -19,6 +18,7 @@ import numpy as np
 from apache_beam.ml.inference.base import KeyedModelHandler, ModelHandler, PredictionResult, RunInference
 
 from transforms.encoders import Encoder, EncoderInfo
+from transforms.images import decode_rgb
 from transforms.lakeio import TableRows, WriteLakePartitionsFn, run_to_staging
 from warehouse.lake import FileEntry
 
@@ -50,14 +50,6 @@ class DecodeFailure:
     reason: str
 
 
-def decode_jpeg(data: bytes) -> np.ndarray:
-    from PIL import Image
-
-    with Image.open(io.BytesIO(data)) as img:
-        img.load()
-        return np.asarray(img if img.mode == "RGB" else img.convert("RGB"))
-
-
 def _decode_record_batch(task: FramesTask, batch) -> list[tuple[FrameKey, Any]]:
     """One record batch of a frames file -> (key, decoded frame or DecodeFailure), in file order."""
     d = batch.to_pydict()
@@ -65,7 +57,7 @@ def _decode_record_batch(task: FramesTask, batch) -> list[tuple[FrameKey, Any]]:
     for ds, ep, st, cam, jpeg in zip(d["dataset"], d["episode_id"], d["step_id"], d["camera"], d["jpeg"]):
         key = FrameKey(ds, ep, int(st), cam, task.rel_path)
         try:
-            value: Any = decode_jpeg(jpeg)
+            value: Any = decode_rgb(jpeg)
         except Exception as exc:  # any decoder failure is the frame's problem, not the run's
             value = DecodeFailure(f"frame does not decode: {type(exc).__name__}: {exc}".splitlines()[0][:200])
         out.append((key, value))

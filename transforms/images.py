@@ -19,6 +19,28 @@ def _decode(data: bytes):
     return img.convert("RGB")
 
 
+def decode_rgb(data: bytes):
+    """Stored frame bytes -> uint8 HxWx3. JPEG in YCbCr or greyscale goes through simplejpeg
+    (libjpeg-turbo straight into a numpy array: ~2.5x faster than PIL on 128 px frames, the same
+    pixels bit for bit, strict about truncated data); anything else, and anything simplejpeg
+    refuses, goes through PIL, whose error is the one a bad frame reports."""
+    import numpy as np
+
+    if data[:3] == _JPEG_SOI:
+        import simplejpeg
+
+        try:
+            if simplejpeg.decode_jpeg_header(data)[2] in ("YCbCr", "Gray"):
+                return simplejpeg.decode_jpeg(data, colorspace="RGB", strict=True)
+        except ValueError:
+            pass  # let PIL decode it or say why not
+    from PIL import Image
+
+    with Image.open(io.BytesIO(data)) as img:
+        img.load()
+        return np.asarray(img if img.mode == "RGB" else img.convert("RGB"))
+
+
 def encode_jpeg(rgb, quality: int = JPEG_QUALITY) -> bytes:
     """uint8 HxWx3 array or PIL image -> JPEG bytes."""
     from PIL import Image
