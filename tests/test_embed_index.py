@@ -278,8 +278,6 @@ def test_sample_larger_than_dataset_takes_it_whole_and_says_so(embedded, tmp_pat
 
 
 def test_cluster_sampling_touches_every_cluster():
-    from scipy.cluster.vq import kmeans2
-
     from transforms.index import cluster_sample
 
     rng = np.random.default_rng(0)
