@@ -3,8 +3,8 @@
     .venv/bin/python bench/embed.py [--episodes 16] [--image-size 128] [--batch-size 64] [--model-dir DIR] [--full-size] [--json]
 
 Both sides run on the same device over the same frames in the same batches, in one run; they
-alternate --repeats times and the best run of each is kept (these machines are noisy). The
-pipeline figure covers reading frames from the lake, JPEG decode, batched preprocessing, the
+alternate --repeats times and the best run of each is kept (these machines are noisy); the median
+of the per-repeat ratios is printed beside it. The pipeline figure covers reading frames from the lake, JPEG decode, batched preprocessing, the
 forward pass, float16 conversion and writing Parquet (Beam DirectRunner, RunInference). The bare
 figure is the model forward alone on already-preprocessed batches. Without --model-dir the tiny
 random models of `rtcache models init-tiny` are used (real widths 1024 + 1152, one layer, 56 px)."""
@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -148,6 +149,9 @@ def main(argv=None) -> int:
         "pipeline_frames_per_s": round(len(frames) / pipeline_s, 1), "forward_frames_per_s": round(len(frames) / forward_s, 1),
         "pipeline_fixed_s": round(min(fixed_runs), 3),
         "ratio_pipeline_to_forward": round(pipeline_s / forward_s, 3), "target_ratio": 1.3,
+        # each repeat's pipeline over the forward measured just before it, median: less sensitive
+        # to one side's best run landing in a quieter moment of a noisy machine than the other's
+        "ratio_paired_median": round(statistics.median(p / f for p, f in zip(pipeline_runs, forward_runs)), 3),
     }
     print_result(result, a.json)
     return 0
