@@ -2,8 +2,9 @@
 `build_memory`, expert demos by `append_episodes`), run RT-Cache and VINN over views x objects x
 trials x horizons under test conditions that differ from the demos, and report metrics and plots.
 
-Few-shot: the demos' dataset is in the memory. Zero-shot: the same memory with the demos' dataset
-excluded from retrieval (no in-domain frames at all)."""
+Few-shot: the demos' dataset is in the memory. Zero-shot: the same memory with every dataset
+recorded in the sim scene (the reach demos, and the push episode `rtcache anchor` appends) excluded
+from retrieval (no in-domain frames at all)."""
 
 from __future__ import annotations
 
@@ -136,13 +137,14 @@ def prepare_memory(root: str, encoder: str, model_dir: Optional[str], image_size
 def load_runtime(root: str, cfg: EvalConfig, version: Optional[str] = None):
     from runtime.demos import DEMO_DATASET
     from runtime.memory import Memory
+    from runtime.push import PUSH_DATASET
     from runtime.records import LakeRecordStore
     from transforms.embed import load_encoder
     from transforms.encoders import resolve_encoder
 
     memory = Memory(root, cfg.encoder, version)
     if cfg.protocol == "zero-shot":
-        memory.exclude_datasets({DEMO_DATASET})
+        memory.exclude_datasets({DEMO_DATASET, PUSH_DATASET})
     records = LakeRecordStore(root, memory.version.id)
     encoder = load_encoder(resolve_encoder(cfg.encoder, cfg.model_dir), "cpu")
     return memory, records, encoder

@@ -157,3 +157,16 @@ def test_single_episode_anchoring_moves_the_block_after_the_append(sim_root, cap
     from catalog.duck import query
 
     assert query(root, "SELECT count(*) AS n FROM episodes WHERE dataset = 'sim_panda_push'").to_pylist() == [{"n": 1}]
+    # zero-shot hides every dataset of the sim scene, the appended push included: a push frame as
+    # the query finds itself few-shot and nothing of the scene zero-shot
+    import numpy as np
+
+    from runtime.evaluate import EvalConfig, load_runtime
+
+    row = query(root, "SELECT vector FROM embeddings WHERE dataset = 'sim_panda_push' AND encoder = 'pixels' "
+                      "AND camera = 'front' ORDER BY step_id LIMIT 1").to_pylist()[0]
+    q = np.asarray(row["vector"], np.float32)
+    for protocol, expect_scene in (("few-shot", True), ("zero-shot", False)):
+        memory = load_runtime(root, EvalConfig(protocol=protocol, encoder="pixels"))[0]
+        hits, _ = memory.search(q, k=5, mode="filtered", camera="front")
+        assert any(h.dataset.startswith("sim_panda_") for h in hits) == expect_scene, protocol
