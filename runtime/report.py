@@ -3,7 +3,6 @@ together (outcome matrix, completion-time box plots, 3-D end-effector paths, ret
 
 from __future__ import annotations
 
-import io
 import json
 from pathlib import Path
 from typing import Any
@@ -78,11 +77,11 @@ def paths_3d(path: Path, episodes, expert: np.ndarray) -> None:
 
 
 def _frame(con, dataset: str, episode: str, step: int, camera: str):
-    from PIL import Image
+    from transforms.images import decode_rgb
 
     row = con.execute("SELECT jpeg FROM frames WHERE dataset = ? AND episode_id = ? AND step_id = ? AND camera = ?",
                       [dataset, episode, step, camera]).fetchone()
-    return np.asarray(Image.open(io.BytesIO(row[0])).convert("RGB")) if row else None
+    return decode_rgb(row[0]) if row else None
 
 
 def retrieved_strip(path: Path, episode, root: str, version: str) -> None:

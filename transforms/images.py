@@ -34,11 +34,7 @@ def decode_rgb(data: bytes):
                 return simplejpeg.decode_jpeg(data, colorspace="RGB", strict=True)
         except ValueError:
             pass  # let PIL decode it or say why not
-    from PIL import Image
-
-    with Image.open(io.BytesIO(data)) as img:
-        img.load()
-        return np.asarray(img if img.mode == "RGB" else img.convert("RGB"))
+    return np.asarray(_decode(data))
 
 
 def encode_jpeg(rgb, quality: int = JPEG_QUALITY) -> bytes:
