@@ -189,8 +189,16 @@ def rollout(scene: PandaScene, controller, view: str, hit=None, keep_strip: int 
             frames_out: Optional[list] = None) -> Rollout:
     """Render -> decide -> replay the decision's actions, until 30 actions, a hold-still decision
     (the demos end holding still) or a stop for leaving the workspace. `hit(ee)` marks success time."""
+    from runtime.control import one_blas_thread
+
     ee = scene.ee.copy()
     r = Rollout([ee], 0, 0, False, 0.0, {"render": 0.0, "embed": 0.0, "retrieve": 0.0, "fetch_snippet": 0.0}, [], None)
+    with one_blas_thread():
+        _rollout_loop(scene, controller, view, hit, keep_strip, frames_out, r)
+    return r
+
+
+def _rollout_loop(scene: PandaScene, controller, view: str, hit, keep_strip: int, frames_out: Optional[list], r: Rollout) -> None:
     while r.steps < MAX_ACTIONS and not r.stopped:
         t = time.perf_counter()
         img = scene.render(view)
@@ -214,7 +222,6 @@ def rollout(scene: PandaScene, controller, view: str, hit=None, keep_strip: int 
             r.path.append(ee)
             if r.first_hit is None and hit is not None and hit(ee):
                 r.first_hit = (r.steps, r.compute_ms)
-    return r
 
 
 def run_episode(scene: PandaScene, controller, cond: Conditions, view: str, reference: Optional[np.ndarray] = None,

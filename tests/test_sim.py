@@ -62,6 +62,32 @@ def test_out_of_workspace_command_is_stopped_not_executed(scene):
     assert stopped and np.allclose(new, ee)
 
 
+def test_decisions_run_numpy_blas_on_one_thread(scene):
+    """Spinning OpenBLAS workers beside torch's OpenMP pool slowed every embedding after a retrieval
+    ~8x; the rollout keeps numpy's BLAS to one thread while it decides, and restores it after."""
+    from threadpoolctl import ThreadpoolController
+
+    from runtime.control import Decision
+    from runtime.evaluate import rollout
+
+    def blas_threads():
+        return [i["num_threads"] for i in ThreadpoolController().info() if i["user_api"] == "blas"]
+
+    seen = []
+
+    class Recorder:
+        def decide(self, image):
+            seen.append(blas_threads())
+            actions = np.array([[0.01, 0.0, 0.0]]) if len(seen) < 3 else np.zeros((1, 3))
+            return Decision(actions, {"embed": 0.0, "retrieve": 0.0, "fetch_snippet": 0.0})
+
+    before = blas_threads()
+    scene.reset(Conditions("mug", (0.55, 0.0)))
+    r = rollout(scene, Recorder(), "front")
+    assert r.decisions == 3 and seen and all(t == [1] * len(before) for t in seen)
+    assert blas_threads() == before
+
+
 def test_bad_choices_are_clear_errors(tmp_path):
     from runtime.evaluate import EvalConfig
 
