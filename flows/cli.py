@@ -379,6 +379,10 @@ def _pipeline_args(args) -> list[str]:
     return out
 
 
+ROUTER_HELP = ("first stage: calibrated (each dataset scored by (cos - mean) / spread of its own frames) "
+               "or centroid (plain cosine, the paper)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--root", default=None, help="lake root (default $RTCACHE_ROOT, else ./.rtcache)")
@@ -474,7 +478,7 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("--m", type=int, default=3)
     se.add_argument("--n", type=int, default=3)
     se.add_argument("--mode", choices=["hierarchical", "filtered", "exact"], default="hierarchical")
-    se.add_argument("--router", choices=["calibrated", "centroid"], default="calibrated", help="first stage: calibrated (each dataset scored by (cos - mean) / spread of its own frames) or centroid (plain cosine, the paper)")
+    se.add_argument("--router", choices=["calibrated", "centroid"], default="calibrated", help=ROUTER_HELP)
     se.add_argument("--choice", choices=["best", "mean"], default="best")
     se.add_argument("--weighted", action="store_true", help="similarity-weighted mean")
     se.add_argument("--encoder", default="dinov2-siglip")
@@ -492,7 +496,7 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.add_argument("--model-dir", default=None)
     ctl.add_argument("--mode", choices=["hierarchical", "filtered", "exact"], default="hierarchical")
     ctl.add_argument("--m", type=int, default=3)
-    ctl.add_argument("--router", choices=["calibrated", "centroid"], default="calibrated", help="first stage: calibrated (each dataset scored by (cos - mean) / spread of its own frames) or centroid (plain cosine, the paper)")
+    ctl.add_argument("--router", choices=["calibrated", "centroid"], default="calibrated", help=ROUTER_HELP)
     ctl.add_argument("--k", type=int, default=16)
     ctl.add_argument("--vinn-k", type=int, default=5)
     ctl.add_argument("--choice", choices=["best", "mean"], default="best")

@@ -73,8 +73,8 @@ def index_stats(lake, files: list[FileEntry], sidecars: dict[str, Any], params: 
                 rec["note"] = f"sample size {params.sample_size} >= the {total} frames of {ds}/{cam}: whole dataset taken"
             out.setdefault(ds, {})[cam] = rec
         ds_total = totals.get((ds, None), sum(c["frames"] for c in out[ds].values()))
-        out[ds]["_dataset"] = {"frames": ds_total, "rows": sum(c["rows"] for k, c in out[ds].items() if k != "_dataset"),
-                               "fraction": round(sum(c["rows"] for k, c in out[ds].items() if k != "_dataset") / ds_total, 6) if ds_total else 0.0,
+        rows = sum(c["rows"] for c in out[ds].values())
+        out[ds]["_dataset"] = {"frames": ds_total, "rows": rows, "fraction": round(rows / ds_total, 6) if ds_total else 0.0,
                                **cams.get("_dataset", {})}
     return out
 

@@ -17,6 +17,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from runtime.memory import ROUTERS
 from runtime.sim import (HZ, MAX_ACTIONS, OBJECT_SPECS, OBJECTS, VIEWS, Conditions, PandaScene, check_choice,
                          classify, expert_action)
 from schemas.errors import RTCacheError
@@ -54,7 +55,7 @@ class EvalConfig:
             check_choice("object", o, OBJECTS)
         for c in self.controllers:
             check_choice("controller", c, CONTROLLERS)
-        check_choice("router", self.router, ("calibrated", "centroid"))
+        check_choice("router", self.router, ROUTERS)
         if self.trials < 1 or any(h < 1 for h in self.horizons):
             raise RTCacheError("--trials and every horizon must be at least 1")
 
@@ -194,34 +195,30 @@ def rollout(scene: PandaScene, controller, view: str, hit=None, keep_strip: int 
     ee = scene.ee.copy()
     r = Rollout([ee], 0, 0, False, 0.0, {"render": 0.0, "embed": 0.0, "retrieve": 0.0, "fetch_snippet": 0.0}, [], None)
     with one_blas_thread():
-        _rollout_loop(scene, controller, view, hit, keep_strip, frames_out, r)
-    return r
-
-
-def _rollout_loop(scene: PandaScene, controller, view: str, hit, keep_strip: int, frames_out: Optional[list], r: Rollout) -> None:
-    while r.steps < MAX_ACTIONS and not r.stopped:
-        t = time.perf_counter()
-        img = scene.render(view)
-        r.timing_ms["render"] += (time.perf_counter() - t) * 1e3
-        if frames_out is not None:
-            frames_out.append(img)
-        dec = controller.decide(img)
-        r.decisions += 1
-        for k in ("embed", "retrieve", "fetch_snippet"):
-            r.timing_ms[k] += dec.timing_ms[k]
-            r.compute_ms += dec.timing_ms[k]
-        if len(r.strip) < keep_strip:
-            r.strip.append((img, dec.neighbours))
-        if len(dec.actions) == 0 or np.all(np.linalg.norm(dec.actions, axis=1) < 1e-3):
-            break
-        for a in dec.actions[: MAX_ACTIONS - r.steps]:
-            ee, r.stopped = scene.step(a)
-            if r.stopped:
+        while r.steps < MAX_ACTIONS and not r.stopped:
+            t = time.perf_counter()
+            img = scene.render(view)
+            r.timing_ms["render"] += (time.perf_counter() - t) * 1e3
+            if frames_out is not None:
+                frames_out.append(img)
+            dec = controller.decide(img)
+            r.decisions += 1
+            for k in ("embed", "retrieve", "fetch_snippet"):
+                r.timing_ms[k] += dec.timing_ms[k]
+                r.compute_ms += dec.timing_ms[k]
+            if len(r.strip) < keep_strip:
+                r.strip.append((img, dec.neighbours))
+            if len(dec.actions) == 0 or np.all(np.linalg.norm(dec.actions, axis=1) < 1e-3):
                 break
-            r.steps += 1
-            r.path.append(ee)
-            if r.first_hit is None and hit is not None and hit(ee):
-                r.first_hit = (r.steps, r.compute_ms)
+            for a in dec.actions[: MAX_ACTIONS - r.steps]:
+                ee, r.stopped = scene.step(a)
+                if r.stopped:
+                    break
+                r.steps += 1
+                r.path.append(ee)
+                if r.first_hit is None and hit is not None and hit(ee):
+                    r.first_hit = (r.steps, r.compute_ms)
+    return r
 
 
 def run_episode(scene: PandaScene, controller, cond: Conditions, view: str, reference: Optional[np.ndarray] = None,

@@ -67,9 +67,10 @@ def _decode_record_batch(task: FramesTask, batch) -> list[tuple[FrameKey, Any]]:
 class ReadFramesFn(beam.DoFn):
     """Stream a frames Parquet file in record batches and decode each JPEG (failures travel as
     values). Decoding reads one record batch ahead on a worker thread: the frames of batch i go
-    through the forward pass (fused downstream, same thread) while batch i+1 decodes; PIL and torch
-    both release the GIL. On 2 cores the gain is within noise; it is for machines with cores to
-    spare. Only PIL runs on that thread: torch ops on a second thread slowed later forward passes.
+    through the forward pass (fused downstream, same thread) while batch i+1 decodes; the JPEG
+    decoders and torch release the GIL. On 2 cores the gain is within noise; it is for machines with
+    cores to spare. Only decoding runs on that thread: torch ops on a second thread slowed later
+    forward passes.
     Order, and so the batches the model sees, are unchanged."""
 
     def __init__(self, batch_rows: int = 128, read_ahead: bool = True):
