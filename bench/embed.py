@@ -6,7 +6,7 @@ Both sides run on the same device over the same frames in the same batches, in o
 alternate --repeats times and the best run of each is kept (these machines are noisy); the median
 of the per-repeat ratios is printed beside it. The pipeline figure covers reading frames from the
 lake, JPEG decode, batched preprocessing, the forward pass, float16 conversion and writing Parquet
-(Beam DirectRunner, RunInference). The bare
+(Beam's in-process runner, RunInference). The bare
 figure is the model forward alone on already-preprocessed batches. Without --model-dir the tiny
 random models of `rtcache models init-tiny` are used (real widths 1024 + 1152, one layer, 56 px)."""
 

@@ -390,7 +390,7 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("--verbose", action="store_true", help="show library logs")
 
     beam_opts = argparse.ArgumentParser(add_help=False)
-    beam_opts.add_argument("--runner", default=None, help="Beam runner (default DirectRunner; DaskRunner, DataflowRunner, ...)")
+    beam_opts.add_argument("--runner", default=None, help="Beam runner (default FnApiRunner, in-process; DaskRunner, DataflowRunner, ...)")
     beam_opts.add_argument("--dask-address", default=None, help="dask.distributed scheduler address for DaskRunner")
     beam_opts.add_argument("--pipeline-option", action="append", metavar="KEY=VALUE",
                            help="any other Beam pipeline option, passed through (repeatable)")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import apache_beam as beam
 import pytest
+from apache_beam.options.pipeline_options import StandardOptions
 from apache_beam.testing.test_pipeline import TestPipeline
 from apache_beam.testing.util import assert_that, equal_to
 
@@ -56,6 +57,23 @@ def test_run_accepts_an_injected_pipeline(fixtures_dir, tmp_path):
     files = run_ingest_pipeline(tasks, {p.name: p.spec for p in plans}, str(tmp_path), "staging/x", pipeline=TestPipeline())
     assert {(f.table, f.dataset) for f in files} == {(t, n) for t in ("episodes", "steps", "frames") for n in NAMES}
     assert all((tmp_path / f.path).is_file() for f in files)
+
+
+def test_default_runner_stays_in_process(fixtures_dir, tmp_path, monkeypatch):
+    """The default pipeline runs in-process: no attempt to fetch and launch Beam's Prism runner,
+    which would leave its temp dir behind (and, online, run on an engine the tests never ran)."""
+    import tempfile
+
+    from transforms.lakeio import default_pipeline_options
+
+    assert default_pipeline_options().view_as(StandardOptions).runner == "FnApiRunner"
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+    plans, tasks = _tasks(fixtures_dir)
+    files = run_ingest_pipeline(tasks, {p.name: p.spec for p in plans}, str(tmp_path / "lake"), "staging/r")
+    assert {(f.table, f.dataset) for f in files} == {(t, n) for t in ("episodes", "steps", "frames") for n in NAMES}
+    assert not [d.name for d in scratch.iterdir() if d.name.startswith("beam-temp")]
 
 
 @pytest.fixture(scope="module")

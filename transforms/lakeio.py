@@ -94,14 +94,20 @@ def read_staged_manifest(path: str) -> list[FileEntry]:
 RUNNER_ALIASES = {"DaskRunner": "apache_beam.runners.dask.dask_runner.DaskRunner"}
 
 
+# Beam's in-process direct runner. `DirectRunner` itself first tries to download the Prism (Go)
+# runner from GitHub on every run: offline that costs ~0.1 s, opens a worker-pool port and leaves a
+# /tmp/beam-temp* dir behind; online it would run our pipelines on an engine the tests never ran.
+DEFAULT_RUNNER = "FnApiRunner"
+
+
 def default_pipeline_options(args: Sequence[str] = ()) -> PipelineOptions:
-    """DirectRunner unless the args say otherwise; any Beam option passes through."""
+    """The in-process direct runner unless the args say otherwise; any Beam option passes through."""
     args = [
         f"--runner={RUNNER_ALIASES.get(a.split('=', 1)[1], a.split('=', 1)[1])}" if a.startswith("--runner=") else a
         for a in args
     ]
     if not any(a.startswith("--runner") for a in args):
-        args.append("--runner=DirectRunner")
+        args.append(f"--runner={DEFAULT_RUNNER}")
     return PipelineOptions(args)
 
 
