@@ -340,13 +340,13 @@ def cmd_sim(args) -> int:
 
 
 def cmd_eval(args) -> int:
+    from dataclasses import asdict
+
     from flows.evaluate import evaluate_flow
 
     cfg = _eval_config(args)
     cfg.check()
-    doc = evaluate_flow(root=args.root, out=args.out, **{k: getattr(cfg, k) for k in (
-        "protocol", "views", "objects", "trials", "controllers", "horizons", "seed", "encoder", "model_dir", "mode",
-        "m", "k", "vinn_k", "choice", "image_size")})
+    doc = evaluate_flow(root=args.root, out=args.out, **asdict(cfg))  # every field: none left at a default
     rows = [{k: r[k] for k in ("controller", "horizon", "view", "object", "trials", "success_rate", "median_time_s")}
             for r in doc["rows"] if r["object"] == "all"]
     _emit(args, doc, _table_text(rows) + (f"\nreport: {doc['report']['report']}" if doc.get("report") else ""))

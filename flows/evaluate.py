@@ -40,8 +40,10 @@ def evaluate_flow(
     router: str = "calibrated",
 ) -> dict[str, Any]:
     """RT-Cache vs VINN on the simulated Panda: the JSON document of `rtcache eval --json`."""
-    cfg = EvalConfig(protocol, list(views), list(objects), trials, list(controllers), [int(h) for h in horizons], seed,
-                     encoder, model_dir, mode, m, k, vinn_k, choice, router, image_size)
+    cfg = EvalConfig(protocol=protocol, views=list(views), objects=list(objects), trials=trials,
+                     controllers=list(controllers), horizons=[int(h) for h in horizons], seed=seed, encoder=encoder,
+                     model_dir=model_dir, mode=mode, m=m, k=k, vinn_k=vinn_k, choice=choice, router=router,
+                     image_size=image_size)
     doc = evaluate_task(root, cfg, out)
     table = [{kk: (str(v) if isinstance(v, dict) else v) for kk, v in r.items()} for r in doc["rows"]]
     create_table_artifact(table, key="rtcache-eval-rows", description=f"{protocol} evaluation, encoder {encoder}")

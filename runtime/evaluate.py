@@ -243,6 +243,27 @@ def trial_conditions(seed: int, view: str, obj: str, trial: int) -> Conditions:
     return Conditions.test_draw(obj, rng)
 
 
+def nearest_demo_replay(cond: Conditions) -> bool:
+    """Would replaying the one demo recorded nearest this placement (same object) succeed? The expert
+    ends every demo at its grasp point (tested), so a replay of it ends there too: success iff that
+    point is inside this trial's graspable region. The ceiling of any controller that ends where some
+    single demo ended; beating it takes composing demos into a path none of them took."""
+    demos = np.asarray([c.xy for c in Conditions.demo_grid(cond.obj)])
+    return bool(np.linalg.norm(demos - np.asarray(cond.xy), axis=1).min() <= OBJECT_SPECS[cond.obj].radius)
+
+
+def nearest_demo_rows(cfg: EvalConfig) -> list[dict[str, Any]]:
+    """`nearest_demo_replay` over the grid's own trial conditions, per view x object and aggregated."""
+    hits = {(v, o): [nearest_demo_replay(trial_conditions(cfg.seed, v, o, t)) for t in range(cfg.trials)]
+            for v in cfg.views for o in cfg.objects}
+    rows = []
+    for v in [*cfg.views, "all"]:
+        for o in [*cfg.objects, "all"]:
+            sel = [h for (hv, ho), hs in hits.items() if v in ("all", hv) and o in ("all", ho) for h in hs]
+            rows.append({"view": v, "object": o, "trials": len(sel), "success_rate": round(sum(sel) / len(sel), 4)})
+    return rows
+
+
 # --- the grid ----------------------------------------------------------------------------------
 
 def run_grid(root: str, cfg: EvalConfig, version: Optional[str] = None) -> tuple[list[Episode], dict[str, Any]]:
@@ -318,7 +339,11 @@ def evaluate(root: str, cfg: EvalConfig, out_dir: Optional[str] = None) -> dict[
            "tiny_random_weights": bool(cfg.model_dir and Path(cfg.model_dir, ".complete").exists()),
            "memory_version": info["version"], "rows": rows,
            "wall_s": {"prepare": round(t1 - t0, 2), "grid": round(time.perf_counter() - t1, 2)},
-           "prepared": prep["steps"]}
+           "prepared": prep["steps"],
+           "config": {k: getattr(cfg, k) for k in ("views", "objects", "trials", "controllers", "horizons", "mode", "m",
+                                                   "k", "vinn_k", "choice", "router", "image_size")}}
+    if cfg.protocol == "few-shot":
+        doc["nearest_demo_replay"] = nearest_demo_rows(cfg)
     if out_dir:
         from runtime.report import write_report
 

@@ -148,6 +148,11 @@ def write_report(out_dir: str, doc: dict[str, Any], episodes, root: str, cfg) ->
             md.append(f"| {r['controller']} | {r['horizon']} | {r['view']} | {r['object']} | {r['trials']} | {r['success_rate']:.2f} | "
                       f"{r['median_time_s'] if r['median_time_s'] is not None else '-'} | {o['near_miss']} | {o['wrong_turn']} | "
                       f"{o['out_of_workspace']} | {r['mean_deviation_m']} |")
+    if doc.get("nearest_demo_replay"):
+        md += ["", "Ceiling of replaying one demo: the share of these trials in which the demo recorded nearest the "
+               "placement ends inside the graspable region (a controller that ends where some demo ended cannot do better).",
+               "", "| view | trials | nearest-demo replay success |", "|---|---|---|"]
+        md += [f"| {r['view']} | {r['trials']} | {r['success_rate']:.2f} |" for r in doc["nearest_demo_replay"] if r["object"] == "all"]
     md += ["", "![outcome matrix](outcome_matrix.png)", "", "![completion times](completion_times.png)", "",
            "![paths](paths_3d.png)", ""] + [f"![{k}]({v})" for k, v in files.items() if k.startswith("retrieved_")]
     (out / "report.md").write_text("\n".join(md) + "\n")

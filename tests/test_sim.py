@@ -29,6 +29,21 @@ def test_expert_reaches_every_object_at_every_demo_placement(scene):
             assert classify(ee, goal, OBJECT_SPECS[obj].radius, False) == "success", (obj, cond.xy)
 
 
+def test_nearest_demo_replay_ceiling_on_crafted_placements():
+    """On a demo placement (or within the radius of one) a replay of that demo succeeds; at the
+    centre of four demo placements, farther than the radius from each, no single demo's does."""
+    from runtime.evaluate import nearest_demo_replay
+
+    grid = Conditions.demo_grid("mug")
+    (x0, y0), (x1, y1) = grid[0].xy, grid[4].xy
+    r = OBJECT_SPECS["mug"].radius
+    assert nearest_demo_replay(Conditions("mug", (x0, y0), yaw=1.0))
+    assert nearest_demo_replay(Conditions("mug", (x0 + 0.9 * r, y0)))
+    assert not nearest_demo_replay(Conditions("mug", (x0 - 1.1 * r, y0)))  # past the grid's corner
+    mid = ((x0 + x1) / 2, (y0 + y1) / 2)
+    assert np.hypot(mid[0] - x0, mid[1] - y0) > r and not nearest_demo_replay(Conditions("mug", mid))
+
+
 def test_a_trial_is_reproducible_by_seed(scene):
     from runtime.evaluate import trial_conditions
 
@@ -141,10 +156,17 @@ def test_tiny_protocol_runs_and_its_json_has_every_key(sim_root, tmp_path, capsy
     assert {(r["view"], r["object"]) for r in doc["rows"]} >= {("front", "mug"), ("all", "all")}
     for f in ("outcome_matrix.png", "completion_times.png", "paths_3d.png", "retrieved_front.png", "report.md"):
         assert (out / f).stat().st_size > 0, f
+    ceiling = {(r["view"], r["object"]): r for r in doc["nearest_demo_replay"]}
+    assert set(ceiling) == {("front", "mug"), ("front", "all"), ("all", "mug"), ("all", "all")}
+    assert ceiling["all", "all"]["trials"] == 2 and 0 <= ceiling["all", "all"]["success_rate"] <= 1
+    assert "nearest-demo replay" in (out / "report.md").read_text()
     # zero-shot hides the demos: RT-Cache must act from background data alone
-    assert rtcache([*argv[:-3], "--protocol", "zero-shot", "--controllers", "rtcache", "--json"]) == 0
+    assert doc["config"]["router"] == "calibrated" and doc["config"]["horizons"] == [3]
+    # (with the paper's centroid router: every option reaches the flow)
+    assert rtcache([*argv[:-3], "--protocol", "zero-shot", "--controllers", "rtcache", "--router", "centroid", "--json"]) == 0
     zero = json.loads(capsys.readouterr().out)
     assert all(r["controller"] == "rtcache" for r in zero["rows"])
+    assert zero["config"]["router"] == "centroid" and "nearest_demo_replay" not in zero
 
 
 def test_sim_command_records_and_reports(sim_root, tmp_path, capsys):
