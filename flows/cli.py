@@ -307,9 +307,10 @@ def cmd_sim(args) -> int:
     check_choice("view", args.view, VIEWS)
     check_choice("object", args.object, OBJECTS)
     check_choice("controller", args.controller, CONTROLLERS_ALL)
-    if args.record and not args.record.lower().endswith(".gif"):
-        from schemas.errors import RTCacheError
-        raise RTCacheError(f"{args.record}: --record writes .gif (no video encoder is installed offline)")
+    if args.record:
+        from runtime.recording import check_record_path
+
+        check_record_path(args.record)
     cfg = _eval_config(args, views=[args.view], objects=[args.object], controllers=[args.controller],
                        horizons=[args.horizon], trials=1)
     cfg.model_dir = default_model_dir(args.root, cfg.encoder, cfg.model_dir)
@@ -327,10 +328,9 @@ def cmd_sim(args) -> int:
     finally:
         scene.close()
     if args.record:
-        from PIL import Image
+        from runtime.recording import write_recording
 
-        imgs = [Image.fromarray(f) for f in frames]
-        imgs[0].save(args.record, save_all=True, append_images=imgs[1:], duration=int(1000 / 10 * max(1, args.horizon)), loop=0)
+        write_recording(args.record, frames, ep.horizon)
     payload = {k: getattr(ep, k) for k in ("controller", "horizon", "view", "obj", "outcome", "steps", "decisions",
                                            "sim_time_s", "completion_time_s", "compute_ms", "path_length_m", "deviation_m", "timing_ms")}
     payload["final_ee"], payload["goal"], payload["version"], payload["record"] = ep.path[-1], ep.goal, memory.version.id, args.record
@@ -510,7 +510,7 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--horizon", type=int, default=3)
     sm.add_argument("--trial", type=int, default=0, help="which seeded test condition")
     sm.add_argument("--version", default=None)
-    sm.add_argument("--record", default=None, help="write the active view as an animated .gif")
+    sm.add_argument("--record", default=None, help="write the active view as out.mp4 (H.264) or out.gif")
     sm.set_defaults(func=cmd_sim)
 
     ev = sub.add_parser("eval", parents=[common, ctl], help="the paper's evaluation protocol in simulation")

@@ -178,6 +178,20 @@ def test_sim_command_records_and_reports(sim_root, tmp_path, capsys):
                     "--image-size", "64", "--record", str(gif), "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
     assert r["outcome"] in {"success", "near_miss", "wrong_turn", "out_of_workspace"} and gif.stat().st_size > 0
+    # the same seeded episode as H.264 MP4: one video frame per executed action, at the control rate
+    import imageio_ffmpeg
+
+    mp4 = tmp_path / "ep.mp4"
+    assert rtcache(["sim", "--root", root, "--encoder", "pixels", "--view", "wrist", "--object", "bowl",
+                    "--image-size", "64", "--horizon", "3", "--record", str(mp4), "--json"]) == 0
+    r3 = json.loads(capsys.readouterr().out)
+    reader = imageio_ffmpeg.read_frames(str(mp4))
+    meta = next(reader)
+    frames = [np.frombuffer(f, np.uint8) for f in reader]
+    assert meta["size"] == (64, 64) and meta["fps"] == 10 and meta["codec"] == "h264"
+    assert len(frames) == 3 * r3["decisions"] and frames[0].size == 64 * 64 * 3
+    assert rtcache(["sim", "--root", root, "--encoder", "pixels", "--record", str(tmp_path / "ep.avi")]) == 2
+    assert "--record writes .gif or .mp4, not .avi" in capsys.readouterr().err
     assert rtcache(["sim", "--root", root, "--encoder", "pixels", "--view", "top"]) == 2
     assert "unknown view 'top'" in capsys.readouterr().err
     assert rtcache(["sim", "--root", str(tmp_path / "empty"), "--encoder", "pixels"]) == 2

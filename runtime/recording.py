@@ -1,0 +1,53 @@
+"""Episode recordings of the active view: an animated GIF (PIL) or an H.264 MP4 through the ffmpeg
+binary that the imageio-ffmpeg wheel ships (a pinned requirement: no system ffmpeg needed)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from schemas.errors import RTCacheError
+
+FORMATS = (".gif", ".mp4")
+FPS = 10  # the control rate: one video frame per executed action
+
+
+def check_record_path(path: str) -> None:
+    """Refuse a format we cannot write, or a folder that is not there, before the episode runs."""
+    p = Path(path)
+    if p.suffix.lower() not in FORMATS:
+        raise RTCacheError(f"{path}: --record writes {' or '.join(FORMATS)}, not {p.suffix or 'a file without a suffix'}")
+    if not p.parent.is_dir():
+        raise RTCacheError(f"{path}: folder {p.parent} does not exist")
+
+
+def write_recording(path: str, frames: Sequence[np.ndarray], steps_per_frame: int = 1) -> None:
+    """Each frame is what the controller saw at a decision; it stays on screen for the actions that
+    decision replayed (`steps_per_frame`), so the recording plays at the control rate."""
+    check_record_path(path)
+    if not frames:
+        raise RTCacheError(f"{path}: the episode rendered no frames to record")
+    hold = max(1, int(steps_per_frame))
+    if Path(path).suffix.lower() == ".gif":
+        from PIL import Image
+
+        imgs = [Image.fromarray(f) for f in frames]
+        imgs[0].save(path, save_all=True, append_images=imgs[1:], duration=int(1000 / FPS * hold), loop=0)
+        return
+    import imageio_ffmpeg
+
+    h, w = frames[0].shape[:2]
+    writer = imageio_ffmpeg.write_frames(path, (w, h), fps=FPS, codec="libx264", pix_fmt_out="yuv420p", quality=None,
+                                         output_params=["-crf", "18"], macro_block_size=2, ffmpeg_log_level="error")
+    try:
+        writer.send(None)
+        for f in frames:
+            data = np.ascontiguousarray(f[..., :3], dtype=np.uint8)
+            for _ in range(hold):
+                writer.send(data)
+    except (OSError, RuntimeError) as exc:
+        raise RTCacheError(f"{path}: ffmpeg could not write the video ({str(exc).splitlines()[0]})") from None
+    finally:
+        writer.close()
