@@ -31,28 +31,6 @@ from _report import print_result  # noqa: E402
 DATASETS = ("jaco_play", "taco_play", "austin_buds_dataset_converted_externally_to_rlds", "fractal20220817_data")
 
 
-def write_full_size_random_models(out: Path) -> None:
-    """DINOv2 ViT-L/14 and SigLIP so400m/14-384 with their published configs and image processors,
-    randomly initialised (no hub here): the forward pass costs what the real one costs."""
-    import transformers
-
-    from transforms.encoders import DINOV2, SIGLIP, write_random_models
-
-    specs = [
-        (DINOV2, transformers.Dinov2Config(hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, mlp_ratio=4,
-                                           patch_size=14, image_size=518),
-         {"image_processor_type": "BitImageProcessor", "do_resize": True, "size": {"shortest_edge": 256}, "resample": 3,
-          "do_center_crop": True, "crop_size": {"height": 224, "width": 224}, "do_rescale": True, "rescale_factor": 1 / 255,
-          "do_normalize": True, "image_mean": [0.485, 0.456, 0.406], "image_std": [0.229, 0.224, 0.225]}),
-        (SIGLIP, transformers.SiglipVisionConfig(hidden_size=1152, intermediate_size=4304, num_hidden_layers=27,
-                                                 num_attention_heads=16, patch_size=14, image_size=384),
-         {"image_processor_type": "SiglipImageProcessor", "do_resize": True, "size": {"height": 384, "width": 384},
-          "resample": 3, "do_rescale": True, "rescale_factor": 1 / 255, "do_normalize": True,
-          "image_mean": [0.5, 0.5, 0.5], "image_std": [0.5, 0.5, 0.5]}),
-    ]
-    write_random_models(out, specs)
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--episodes", type=int, default=16)
@@ -84,6 +62,8 @@ def main(argv=None) -> int:
     work = Path(tempfile.mkdtemp(prefix="rtcache-bench-embed-"))
     model_dir = a.model_dir or str(work / "models")
     if a.full_size and not a.model_dir:
+        from transforms.encoders import write_full_size_random_models
+
         write_full_size_random_models(model_dir)
     elif not a.model_dir:
         write_tiny_models(model_dir)

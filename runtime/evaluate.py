@@ -79,6 +79,7 @@ class Episode:
     deviation_m: float
     timing_ms: dict[str, float] = field(default_factory=dict)
     strip: list[tuple] = field(default_factory=list)
+    decisions_to_success: Optional[int] = None  # decisions made up to the first step inside the region
 
 
 # --- memory ------------------------------------------------------------------------------------
@@ -183,7 +184,7 @@ class Rollout:
     compute_ms: float
     timing_ms: dict[str, float]
     strip: list
-    first_hit: Optional[tuple[int, float]]  # (steps, compute ms) when `hit` first held
+    first_hit: Optional[tuple[int, float, int]]  # (steps, compute ms, decisions) when `hit` first held
 
 
 def rollout(scene: PandaScene, controller, view: str, hit=None, keep_strip: int = 0,
@@ -217,7 +218,7 @@ def rollout(scene: PandaScene, controller, view: str, hit=None, keep_strip: int 
                 r.steps += 1
                 r.path.append(ee)
                 if r.first_hit is None and hit is not None and hit(ee):
-                    r.first_hit = (r.steps, r.compute_ms)
+                    r.first_hit = (r.steps, r.compute_ms, r.decisions)
     return r
 
 
@@ -234,7 +235,8 @@ def run_episode(scene: PandaScene, controller, cond: Conditions, view: str, refe
     sim_t = r.first_hit[0] / HZ if (outcome == "success" and r.first_hit) else None
     done_t = sim_t + r.first_hit[1] / 1e3 if sim_t is not None else None
     return Episode(getattr(controller, "name", "?"), getattr(controller, "horizon", 1), view, cond.obj, 0, outcome,
-                   r.steps, r.decisions, sim_t, done_t, r.compute_ms, p.tolist(), goal.tolist(), length, dev, r.timing_ms, r.strip)
+                   r.steps, r.decisions, sim_t, done_t, r.compute_ms, p.tolist(), goal.tolist(), length, dev, r.timing_ms, r.strip,
+                   r.first_hit[2] if sim_t is not None else None)
 
 
 def trial_conditions(seed: int, view: str, obj: str, trial: int) -> Conditions:

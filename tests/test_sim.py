@@ -103,6 +103,34 @@ def test_decisions_run_numpy_blas_on_one_thread(scene):
     assert blas_threads() == before
 
 
+def test_completion_time_is_sim_seconds_plus_the_compute_of_decisions_up_to_success(scene):
+    """A scripted controller replaying two expert steps a decision, each decision costing 5 ms: the
+    completion time counts the steps to the first one inside the region at 10 Hz plus 5 ms for each
+    decision made up to then, not the decisions after it."""
+    from runtime.control import Decision
+    from runtime.evaluate import run_episode
+    from runtime.sim import HZ
+
+    cond = Conditions("mug", (0.55, 0.05))
+
+    class TwoExpertSteps:
+        name, horizon = "scripted", 2
+
+        def decide(self, image):
+            ee, goal, acts = scene.ee.copy(), scene.goal(), []
+            for _ in range(2):
+                acts.append(expert_action(ee, goal))
+                ee = ee + acts[-1]
+            return Decision(np.asarray(acts), {"embed": 4.0, "retrieve": 1.0, "fetch_snippet": 0.0})
+
+    ep = run_episode(scene, TwoExpertSteps(), cond, "front", reference=np.zeros((1, 3)))
+    goal, radius = np.asarray(ep.goal), OBJECT_SPECS["mug"].radius
+    first = next(i for i, q in enumerate(ep.path) if np.linalg.norm(np.asarray(q) - goal) <= radius)
+    assert ep.outcome == "success" and ep.decisions_to_success == -(-first // 2) < ep.decisions
+    assert ep.sim_time_s == pytest.approx(first / HZ)
+    assert ep.completion_time_s == pytest.approx(first / HZ + 0.005 * ep.decisions_to_success)
+
+
 def test_bad_choices_are_clear_errors(tmp_path):
     from runtime.evaluate import EvalConfig
 

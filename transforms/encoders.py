@@ -247,6 +247,26 @@ def write_tiny_models(out: str | Path, seed: int = 0) -> dict[str, str]:
     return write_random_models(out, specs, seed, tiny_marker=True)
 
 
+def write_full_size_random_models(out: str | Path) -> dict[str, str]:
+    """DINOv2 ViT-L/14 and SigLIP so400m/14-384 with their published configs and image processors,
+    randomly initialised (no hub here): the forward pass costs what the real one costs."""
+    import transformers
+
+    specs = [
+        (DINOV2, transformers.Dinov2Config(hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, mlp_ratio=4,
+                                           patch_size=14, image_size=518),
+         {"image_processor_type": "BitImageProcessor", "do_resize": True, "size": {"shortest_edge": 256}, "resample": 3,
+          "do_center_crop": True, "crop_size": {"height": 224, "width": 224}, "do_rescale": True, "rescale_factor": 1 / 255,
+          "do_normalize": True, "image_mean": [0.485, 0.456, 0.406], "image_std": [0.229, 0.224, 0.225]}),
+        (SIGLIP, transformers.SiglipVisionConfig(hidden_size=1152, intermediate_size=4304, num_hidden_layers=27,
+                                                 num_attention_heads=16, patch_size=14, image_size=384),
+         {"image_processor_type": "SiglipImageProcessor", "do_resize": True, "size": {"height": 384, "width": 384},
+          "resample": 3, "do_rescale": True, "rescale_factor": 1 / 255, "do_normalize": True,
+          "image_mean": [0.5, 0.5, 0.5], "image_std": [0.5, 0.5, 0.5]}),
+    ]
+    return write_random_models(out, specs)
+
+
 def write_random_models(out: str | Path, specs, seed: int = 0, tiny_marker: bool = False) -> dict[str, str]:
     """Randomly initialise each (PartSpec, transformers config, preprocessor config) and save it in
     the --model-dir layout; `tiny_marker` flags the directories as test models (EncoderInfo.tiny)."""
