@@ -150,7 +150,8 @@ def write_report(out_dir: str, doc: dict[str, Any], episodes, root: str, cfg) ->
                       f"{o['out_of_workspace']} | {r['mean_deviation_m']} |")
     if doc.get("nearest_demo_replay"):
         md += ["", "Ceiling of replaying one demo: the share of these trials in which the demo recorded nearest the "
-               "placement ends inside the graspable region (a controller that ends where some demo ended cannot do better).",
+               "placement ends inside the graspable region. No controller that ends where one of the demos ended does better; "
+               "beating it takes composing demos into a path none of them took, as re-queries in the wrist view do.",
                "", "| view | trials | nearest-demo replay success |", "|---|---|---|"]
         md += [f"| {r['view']} | {r['trials']} | {r['success_rate']:.2f} |" for r in doc["nearest_demo_replay"] if r["object"] == "all"]
     md += ["", "![outcome matrix](outcome_matrix.png)", "", "![completion times](completion_times.png)", "",
