@@ -246,7 +246,14 @@ def test_search_command_end_to_end(memory_root, tmp_path, capsys):
 
     from flows.cli import main as rtcache
 
-    row = query(memory_root, "SELECT jpeg FROM frames WHERE dataset = 'taco_play' AND camera = 'wrist' LIMIT 1").to_pylist()[0]
+    from runtime.memory import Memory
+
+    # a frame the hierarchical index sampled (15 of the dataset's frames), so a search can find it
+    # itself; a bare LIMIT 1 returned whichever row DuckDB's parallel scan met first (a flaky test)
+    sampled = Memory(str(memory_root), "pixels")._local_block("taco_play", "wrist")
+    episode, step = sampled.episodes[0], int(sampled.steps[0])
+    row = query(memory_root, "SELECT jpeg FROM frames WHERE dataset = 'taco_play' AND camera = 'wrist' "
+                f"AND episode_id = '{episode}' AND step_id = {step}").to_pylist()[0]
     img = tmp_path / "q.jpg"
     img.write_bytes(row["jpeg"])
     code = rtcache(["search", "--image", str(img), "--camera", "wrist", "--k", "5", "--m", "2", "--n", "3",
