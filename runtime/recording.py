@@ -21,6 +21,8 @@ def check_record_path(path: str) -> None:
         raise RTCacheError(f"{path}: --record writes {' or '.join(FORMATS)}, not {p.suffix or 'a file without a suffix'}")
     if not p.parent.is_dir():
         raise RTCacheError(f"{path}: folder {p.parent} does not exist")
+    if p.is_dir():
+        raise RTCacheError(f"{path}: is a folder, not a file to write")
 
 
 def write_recording(path: str, frames: Sequence[np.ndarray], steps_per_frame: int = 1) -> None:
@@ -38,6 +40,7 @@ def write_recording(path: str, frames: Sequence[np.ndarray], steps_per_frame: in
         return
     import imageio_ffmpeg
 
+    Path(path).unlink(missing_ok=True)  # so a failed write cannot leave an older video looking new
     h, w = frames[0].shape[:2]
     writer = imageio_ffmpeg.write_frames(path, (w, h), fps=FPS, codec="libx264", pix_fmt_out="yuv420p", quality=None,
                                          output_params=["-crf", "18"], macro_block_size=2, ffmpeg_log_level="error")
@@ -51,3 +54,5 @@ def write_recording(path: str, frames: Sequence[np.ndarray], steps_per_frame: in
         raise RTCacheError(f"{path}: ffmpeg could not write the video ({str(exc).splitlines()[0]})") from None
     finally:
         writer.close()
+    if not Path(path).is_file() or Path(path).stat().st_size == 0:  # ffmpeg can fail without raising
+        raise RTCacheError(f"{path}: ffmpeg wrote no video")

@@ -226,6 +226,21 @@ def test_sim_command_records_and_reports(sim_root, tmp_path, capsys):
     assert "no lake version yet" in capsys.readouterr().err
 
 
+def test_recording_refuses_what_it_cannot_write(tmp_path):
+    from runtime.recording import write_recording
+
+    frame = np.zeros((32, 32, 3), np.uint8)
+    (tmp_path / "taken.mp4").mkdir()
+    for path, why in ((tmp_path / "taken.mp4", "is a folder"), (tmp_path / "no" / "ep.mp4", "does not exist"),
+                      (tmp_path / "ep.webm", "writes .gif or .mp4")):
+        with pytest.raises(RTCacheError, match=why):
+            write_recording(str(path), [frame])
+    with pytest.raises(RTCacheError, match="no frames"):
+        write_recording(str(tmp_path / "ep.gif"), [])
+    write_recording(str(tmp_path / "ep.mp4"), [frame, frame + 200], 2)
+    assert (tmp_path / "ep.mp4").stat().st_size > 0
+
+
 def test_expert_push_is_reproducible_and_reaches_the_target():
     from runtime.push import PushConditions, _fresh, expert_push_actions
 
