@@ -349,7 +349,9 @@ def cmd_eval(args) -> int:
     doc = evaluate_flow(root=args.root, out=args.out, **asdict(cfg))  # every field: none left at a default
     rows = [{k: r[k] for k in ("controller", "horizon", "view", "object", "trials", "success_rate", "median_time_s")}
             for r in doc["rows"] if r["object"] == "all"]
-    _emit(args, doc, _table_text(rows) + (f"\nreport: {doc['report']['report']}" if doc.get("report") else ""))
+    ceiling = ", ".join(f"{r['view']} {r['success_rate']:.2f}" for r in doc.get("nearest_demo_replay", []) if r["object"] == "all")
+    _emit(args, doc, _table_text(rows) + (f"\nnearest-demo replay ceiling: {ceiling}" if ceiling else "")
+          + (f"\nreport: {doc['report']['report']}" if doc.get("report") else ""))
     return 0
 
 

@@ -188,6 +188,8 @@ def test_tiny_protocol_runs_and_its_json_has_every_key(sim_root, tmp_path, capsy
     assert set(ceiling) == {("front", "mug"), ("front", "all"), ("all", "mug"), ("all", "all")}
     assert ceiling["all", "all"]["trials"] == 2 and 0 <= ceiling["all", "all"]["success_rate"] <= 1
     assert "nearest-demo replay" in (out / "report.md").read_text()
+    assert rtcache(argv[:-3]) == 0  # the human-readable table ends with the ceiling
+    assert f"nearest-demo replay ceiling: front {ceiling['front', 'all']['success_rate']:.2f}" in capsys.readouterr().out
     # zero-shot hides the demos: RT-Cache must act from background data alone
     assert doc["config"]["router"] == "calibrated" and doc["config"]["horizons"] == [3]
     # (with the paper's centroid router: every option reaches the flow)
