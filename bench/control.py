@@ -81,6 +81,7 @@ def main(argv=None) -> int:
     memory, records, encoder = load_runtime(root, cfg)
     scene = PandaScene(128)
     successes: dict[str, list] = {"rtcache": [], "vinn": []}
+    seen: list = []  # the first episode's frames: the full-size timing embeds one of them
     totals = {"rtcache": {"render": 0.0, "embed": 0.0, "retrieve": 0.0, "fetch_snippet": 0.0, "decisions": 0, "episodes": 0},
               "vinn": {"render": 0.0, "embed": 0.0, "retrieve": 0.0, "fetch_snippet": 0.0, "decisions": 0, "episodes": 0}}
     try:
@@ -91,7 +92,7 @@ def main(argv=None) -> int:
                 for t in range(a.trials):
                     cond = trial_conditions(0, view, obj, t)
                     for c in ctrls:
-                        ep = run_episode(scene, c, cond, view)
+                        ep = run_episode(scene, c, cond, view, frames_out=None if seen else seen)
                         tot = totals[c.name]
                         for k, v in ep.timing_ms.items():
                             tot[k] += v
@@ -117,13 +118,7 @@ def main(argv=None) -> int:
     if successes["rtcache"] and successes["vinn"]:
         out["ratio_median_completion"] = round(out["rtcache_median_completion_s"] / out["vinn_median_completion_s"], 3)
     if a.full_size_compute:
-        scene = PandaScene(128)
-        try:
-            scene.reset(trial_conditions(0, VIEWS[0], OBJECTS[0], 0))
-            frame = scene.render(VIEWS[0])
-        finally:
-            scene.close()
-        embed_ms = full_size_embed_ms(frame)
+        embed_ms = full_size_embed_ms(seen[0])
         out["full_size_embed_ms_per_decision"] = round(embed_ms, 1)
         for name, eps in successes.items():
             other = out[f"{name}_retrieve_ms_per_decision"] + out[f"{name}_fetch_snippet_ms_per_decision"]

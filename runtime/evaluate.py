@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 import statistics
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
@@ -342,8 +342,8 @@ def evaluate(root: str, cfg: EvalConfig, out_dir: Optional[str] = None) -> dict[
            "memory_version": info["version"], "rows": rows,
            "wall_s": {"prepare": round(t1 - t0, 2), "grid": round(time.perf_counter() - t1, 2)},
            "prepared": prep["steps"],
-           "config": {k: getattr(cfg, k) for k in ("views", "objects", "trials", "controllers", "horizons", "mode", "m",
-                                                   "k", "vinn_k", "choice", "router", "image_size")}}
+           # every option but those already above (and the local model path): a new field cannot be left out
+           "config": {k: v for k, v in asdict(cfg).items() if k not in ("protocol", "seed", "encoder", "model_dir")}}
     if cfg.protocol == "few-shot":
         doc["nearest_demo_replay"] = nearest_demo_rows(cfg)
     if out_dir:
