@@ -6,15 +6,28 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+from pathlib import Path
 from typing import Any, Callable, Iterable, Optional
 
 from catalog.versions import Version, VersionDraft
 from warehouse.lake import FileEntry
 
 
+def dummy_frames(lake, files: Iterable[FileEntry]) -> int:
+    """How many frames of these files are placeholders (read from their `dummy` column only)."""
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    total = 0
+    for e in files:
+        if e.table == "frames" and e.rows:
+            total += int(pc.sum(pq.read_table(Path(lake) / e.path, columns=["dummy"]).column("dummy")).as_py() or 0)
+    return total
+
+
 def dataset_record(
     *, hz: float, kind: str, status: str, reason: Optional[str], source: str, input_hash: str,
-    spec_hash: str, episodes_in: int, files: Iterable[FileEntry], episodes_filtered: int = 0,
+    spec_hash: str, episodes_in: int, files: Iterable[FileEntry], episodes_filtered: int = 0, frames_dummy: int = 0,
 ) -> dict[str, Any]:
     """A dataset's line in the manifest; counts come from the files actually written."""
     rows: dict[str, int] = {}
@@ -32,9 +45,19 @@ def dataset_record(
         "episodes_ingested": rows.get("episodes", 0),
         "episodes_quarantined": rows.get("quarantine", 0),
         "episodes_filtered": episodes_filtered,
+        "episodes_duplicate": rows.get("duplicates", 0),
         "steps": rows.get("steps", 0),
         "frames": rows.get("frames", 0),
+        "frames_dummy": frames_dummy,
     }
+
+
+ACCOUNTED = ("episodes_ingested", "episodes_quarantined", "episodes_filtered", "episodes_duplicate")
+
+
+def accounted_episodes(record: dict[str, Any]) -> int:
+    """ingested + quarantined + filtered + duplicate: must equal episodes_in."""
+    return sum(int(record.get(k, 0)) for k in ACCOUNTED)
 
 
 def replace_datasets(
@@ -44,7 +67,13 @@ def replace_datasets(
     files: list[FileEntry],
     inputs: list[dict[str, Any]],
 ) -> VersionDraft:
-    """The parent with `datasets` replaced (their files, records and inputs)."""
+    """The parent with `datasets` replaced (their files, records and inputs). A parent of another
+    lake schema carries nothing over: the new version holds only what this operation wrote."""
+    from schemas.lake import LAKE_SCHEMA_VERSION
+
+    if parent is not None and parent.schema_version != LAKE_SCHEMA_VERSION:
+        draft = replace_datasets(None, operation, datasets, files, inputs)
+        return draft
     touched = set(datasets)
     tables: dict[str, list[FileEntry]] = {}
     if parent is not None:

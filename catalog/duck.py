@@ -11,7 +11,7 @@ from typing import Any, Optional
 import duckdb
 import pyarrow as pa
 
-from catalog.versions import Version, get_version, list_versions
+from catalog.versions import Version, get_version, list_versions, require_readable
 from schemas.errors import RTCacheError
 from schemas.lake import DATASETS, LAKE_TABLES
 from warehouse.lake import lake_dir
@@ -74,7 +74,7 @@ def versions_table(root: str | Path) -> pa.Table:
 
 def connect(root: str | Path, version: Optional[str] = None) -> tuple[duckdb.DuckDBPyConnection, Version]:
     """An in-memory DuckDB connection whose views show the given (default: current) version."""
-    v = get_version(root, version)
+    v = require_readable(get_version(root, version))
     con = duckdb.connect(":memory:")
     lake = lake_dir(root)
     for table, schema in LAKE_TABLES.items():
@@ -83,7 +83,7 @@ def connect(root: str | Path, version: Optional[str] = None) -> tuple[duckdb.Duc
         if missing:
             raise RTCacheError(f"{missing[0]}: file of version {v.id} is missing from the lake")
         if files:
-            con.execute(f"CREATE VIEW {table} AS SELECT * FROM read_parquet({_sql_list(files)})")
+            con.execute(f"CREATE VIEW {table} AS SELECT * FROM read_parquet({_sql_list(files)}, hive_partitioning = false)")
         else:
             con.register(f"_empty_{table}", _duckdb_compatible(schema).empty_table())
             con.execute(f"CREATE VIEW {table} AS SELECT * FROM _empty_{table}")

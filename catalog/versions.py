@@ -111,10 +111,19 @@ def _read(path: Path) -> Version:
         data = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
         raise RTCacheError(f"{path}: unreadable version manifest: {exc}") from None
-    version = Version.from_dict(data)
+    try:
+        return Version.from_dict(data)
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise RTCacheError(f"{path}: malformed version manifest: {type(exc).__name__}: {str(exc)[:120]}") from None
+
+
+def require_readable(version: Version) -> Version:
+    """A version written under another lake schema is listed (lineage) but not read: its files hold
+    other columns. Re-ingesting its sources makes a version of this schema."""
     if version.schema_version != LAKE_SCHEMA_VERSION:
         raise RTCacheError(
-            f"{path}: lake schema version {version.schema_version} is not the {LAKE_SCHEMA_VERSION} this code reads"
+            f"version {version.id} is lake schema {version.schema_version}; this code reads schema {LAKE_SCHEMA_VERSION}: "
+            f"re-ingest its sources (rtcache ingest / rtcache build) to make a version of this schema"
         )
     return version
 
@@ -217,6 +226,11 @@ def commit_version(root: str | Path, build: Callable[[Optional[Version]], Option
             return parent, False
         seq = (parent.seq + 1) if parent else 1
         tables = {t: sorted(draft.tables.get(t, []), key=lambda e: e.path) for t in sorted(set(LAKE_TABLES) | set(draft.tables))}
+        if parent is not None and parent.schema_version != LAKE_SCHEMA_VERSION:
+            carried = {e.path for es in parent.tables.values() for e in es} & {e.path for es in tables.values() for e in es}
+            if carried:
+                require_readable(parent)  # never a version mixing two schemas' files
+        check_draft(root, parent, draft, tables)
         version = Version(
             id=f"v{seq}",
             seq=seq,
@@ -235,6 +249,25 @@ def commit_version(root: str | Path, build: Callable[[Optional[Version]], Option
         kill_point("commit:before-manifest")
         _atomic_write(d / f"{seq:06d}.json", json.dumps(version.to_dict(), indent=1))
         return version, True
+
+
+def check_draft(root: str | Path, parent: Optional[Version], draft: VersionDraft, tables: dict[str, list[FileEntry]]) -> None:
+    """Refuse a draft that lists a missing or changed file, or breaks a key invariant of a dataset
+    it touched (catalog/invariants.py); the current version stays as it was."""
+    from catalog.invariants import file_damage, key_violations, touched_datasets
+
+    lake = lake_dir(root)
+    damage = file_damage(lake, tables)
+    if damage:
+        first = damage[0]
+        source = draft.datasets.get(first.dataset, {}).get("source")
+        hint = f"; re-ingest it to repair the dataset (rtcache ingest --source {source})" if source else ""
+        more = f" (and {len(damage) - 1} more damaged files)" if len(damage) > 1 else ""
+        raise RTCacheError(f"refusing the commit: {first.message()}{more}{hint}")
+    violations = key_violations(lake, tables, touched_datasets(parent.tables if parent else {}, tables))
+    if violations:
+        more = f" (and {len(violations) - 1} more violations)" if len(violations) > 1 else ""
+        raise RTCacheError(f"refusing the commit: {violations[0].message()}{more}")
 
 
 def diff_versions(a: Version, b: Version) -> dict[str, Any]:

@@ -1,7 +1,8 @@
 """The append flow: a lab's new episodes into the memory without rebuilding anything.
 
-    plan (validate the source and its spec) -> unify into staging (the ingest pipeline itself)
-    -> drop episodes already present -> embed only the new frames (RunInference)
+    plan (validate the source and its spec) -> unify into staging (the ingest pipeline itself, told
+    the dataset's episodes in the lake: a copy of one becomes a duplicates row) -> embed only the
+    new frames (RunInference)
     -> commit one version (under the commit lock: re-check presence, fold centroids by running
        mean and local indexes by seeded bottom-k, so each stays a uniform sample) -> upsert into the
        published Qdrant / MongoDB targets (retried; `rtcache publish` catches a failed one up).
@@ -22,7 +23,7 @@ import pyarrow.parquet as pq
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 
-from catalog.drafts import dataset_record
+from catalog.drafts import accounted_episodes, dataset_record, dummy_frames
 from catalog.faults import kill_point
 from catalog.versions import Version, VersionDraft, commit_version, current_version, get_version
 from schemas.errors import RTCacheError, SourceError
@@ -42,23 +43,24 @@ EPISODE_TABLES = ("episodes", "steps", "frames", "embeddings")
 
 # --- pure-ish helpers (lake reads of one dataset only) -------------------------------------------
 
-def existing_episode_ids(root: str, version: Optional[Version], dataset: str) -> set[str]:
-    """Episode keys (source identities) of one dataset in a version: only its episodes files are read."""
+def existing_episodes(root: str, version: Optional[Version], dataset: str) -> dict[str, str]:
+    """Episode id -> content hash (record sha1) of one dataset in a version: only its episodes files
+    are read."""
     if version is None:
-        return set()
-    ids: set[str] = set()
+        return {}
+    out: dict[str, str] = {}
     for e in version.files("episodes"):
         if e.dataset == dataset:
-            ids.update(pq.read_table(lake_dir(root) / e.path, columns=["episode_id"]).column("episode_id").to_pylist())
-    return ids
+            t = pq.read_table(lake_dir(root) / e.path, columns=["episode_id", "record_sha1"])
+            out.update(zip(t.column("episode_id").to_pylist(), t.column("record_sha1").to_pylist()))
+    return out
 
 
-def staged_episode_ids(root: str, files: list[FileEntry]) -> set[str]:
-    ids: set[str] = set()
-    for e in files:
-        if e.table == "episodes":
-            ids.update(pq.read_table(lake_dir(root) / e.path, columns=["episode_id"]).column("episode_id").to_pylist())
-    return ids
+def staged_episodes(root: str, files: list[FileEntry]) -> pa.Table:
+    """The staged episodes rows (id, content hash, where they were read)."""
+    cols = ["dataset", "episode_id", "record_sha1", "source", "split", "source_shard", "record_index"]
+    tables = [pq.read_table(lake_dir(root) / e.path, columns=cols) for e in files if e.table == "episodes"]
+    return pa.concat_tables(tables) if tables else pa.table({c: [] for c in cols})
 
 
 def without_episodes(root: str, files: list[FileEntry], drop: set[str], staging: str) -> list[FileEntry]:
@@ -100,20 +102,28 @@ def _read(root: str, paths: list[str]) -> Optional[pa.Table]:
     return pa.concat_tables(tables) if tables else None
 
 
-def appended_record(parent: Optional[Version], plan: DatasetPlan, new: list[FileEntry], already: int) -> dict[str, Any]:
-    """The dataset's manifest line after the append: counts grow by what this source added, so
-    episodes_in = ingested + quarantined + filtered still holds; the input hash chains the sources."""
+APPENDED_COUNTS = ("episodes_in", "episodes_ingested", "episodes_quarantined", "episodes_duplicate", "steps", "frames",
+                   "frames_dummy")
+
+
+def appended_record(parent: Optional[Version], plan: DatasetPlan, new: list[FileEntry], frames_dummy: int) -> dict[str, Any]:
+    """The dataset's manifest line after the append: counts grow by what this source added (its
+    copies of episodes already present are duplicates), so episodes_in = ingested + quarantined +
+    filtered + duplicate still holds; the input hash chains the sources."""
     fresh = dataset_record(
         hz=plan.spec.hz, kind=plan.spec.action.kind, status="ingested", reason=None, source=plan.source.path,
         input_hash=plan.input_hash, spec_hash=plan.spec.config_hash(),
-        episodes_in=plan.source.expected_episodes - already, files=new,
+        episodes_in=plan.source.expected_episodes, files=new, frames_dummy=frames_dummy,
     )
+    if accounted_episodes(fresh) != fresh["episodes_in"]:
+        raise RTCacheError(f"{plan.source.path}: counts do not add up: dataset_info.json lists {fresh['episodes_in']} "
+                           f"episodes, the append accounted for {accounted_episodes(fresh)}")
     prev = (parent.datasets.get(plan.name) if parent else None)
     if not prev:
         fresh["appended_inputs"] = [plan.input_hash]
         return fresh
     rec = copy.deepcopy(prev)
-    for k in ("episodes_in", "episodes_ingested", "episodes_quarantined", "steps", "frames"):
+    for k in APPENDED_COUNTS:
         rec[k] = int(rec.get(k, 0)) + int(fresh[k])
     rec["input_hash"] = hashlib.sha256(f"{prev['input_hash']}|{plan.input_hash}".encode()).hexdigest()
     rec["appended_inputs"] = list(prev.get("appended_inputs", [])) + [plan.input_hash]
@@ -148,9 +158,9 @@ def fold_index(root: str, parent: Version, encoder: str, dataset: str, new_embed
 # --- tasks ----------------------------------------------------------------------------------------
 
 @task(name="plan-append", cache_policy=NO_CACHE)
-def plan_append_task(source: str, spec_files: list[str]) -> DatasetPlan:
+def plan_append_task(source: str, spec_files: list[str], splits: Optional[list[str]] = None) -> DatasetPlan:
     specs = resolve_specs(load_spec_file(f) for f in spec_files)
-    (plan,) = plan_ingest([source], specs)
+    (plan,) = plan_ingest([source], specs, splits)
     if plan.filter_reason:
         raise SourceError(plan.source.path, f"dataset {plan.name!r} is filtered out of the memory ({plan.filter_reason})")
     return plan
@@ -174,11 +184,12 @@ def resolve_encoders_task(root: str, model_dir: Optional[str]) -> list[EncoderIn
 
 
 @task(name="unify-new-episodes", cache_policy=NO_CACHE)
-def unify_task(plan: DatasetPlan, root: str, staging: str, pipeline_args: list[str]) -> tuple[list[FileEntry], int]:
-    """Unify the source exactly as ingest does; drop the episodes the dataset already holds."""
-    files = run_ingest_pipeline(plan.tasks(), {plan.name: plan.spec}, str(lake_dir(root)), staging, pipeline_args)
-    present = existing_episode_ids(root, current_version(root), plan.name) & staged_episode_ids(root, files)
-    return without_episodes(root, files, present, staging), len(present)
+def unify_task(plan: DatasetPlan, root: str, staging: str, pipeline_args: list[str]) -> list[FileEntry]:
+    """Unify the source exactly as ingest does, against the dataset's episodes in the lake: a record
+    whose content is already there becomes a duplicates row, and the ids in use are taken."""
+    existing = {plan.name: existing_episodes(root, current_version(root), plan.name)}
+    return run_ingest_pipeline(plan.tasks(), {plan.name: plan.spec}, str(lake_dir(root)), staging, pipeline_args,
+                               existing=existing)
 
 
 @task(name="embed-new-frames", cache_policy=NO_CACHE)
@@ -189,9 +200,32 @@ def embed_new_task(root: str, files: list[FileEntry], ingest_staging: str, info:
     return run_embed_pipeline(tasks, info, str(lake), staging, device, batch_size, pipeline_args) if tasks else []
 
 
+def raced_episodes(root: str, parent: Optional[Version], dataset: str, staged: list[FileEntry]) -> pa.Table:
+    """Staged episodes that a concurrent append landed first (same content: they become duplicates).
+    The same id with other content is refused: a rerun gives the newcomer a hashed id."""
+    existing = existing_episodes(root, parent, dataset)
+    rows = staged_episodes(root, staged)
+    ids, shas = rows.column("episode_id").to_pylist(), rows.column("record_sha1").to_pylist()
+    clash = [i for i, (ep, sha) in enumerate(zip(ids, shas)) if ep in existing and existing[ep] != sha]
+    if clash:
+        raise RTCacheError(f"dataset {dataset!r}: a concurrent append landed another episode with id {ids[clash[0]]!r}; "
+                           f"run the append again (it then gives this one a content-hashed id)")
+    return rows.take(pa.array([i for i, ep in enumerate(ids) if ep in existing], pa.int64()))
+
+
+def raced_duplicates(root: str, raced: pa.Table, input_hash: str, staging: str) -> list[FileEntry]:
+    """duplicates rows for episodes a concurrent append landed first."""
+    if raced.num_rows == 0:
+        return []
+    d = raced.to_pydict()
+    rows = {"dataset": d["dataset"], "source": d["source"], "split": d["split"],
+            "reference": [f"{s}#{i}" for s, i in zip(d["source_shard"], d["record_index"])], "duplicate_of": d["episode_id"]}
+    return [write_partition_file(lake_dir(root), staging, "duplicates", d["dataset"][0], rows, f"{input_hash}|raced")]
+
+
 @task(name="commit-append", cache_policy=NO_CACHE)
-def commit_append_task(root: str, plan: DatasetPlan, staged: dict[str, list[FileEntry]], infos: list[EncoderInfo],
-                       already_at_plan: int) -> tuple[Version, bool, dict[str, Any]]:
+def commit_append_task(root: str, plan: DatasetPlan, staged: dict[str, list[FileEntry]], infos: list[EncoderInfo]
+                       ) -> tuple[Version, bool, dict[str, Any]]:
     lake = lake_dir(root)
     report: dict[str, Any] = {}
     kill_point("append:staged")
@@ -205,16 +239,17 @@ def commit_append_task(root: str, plan: DatasetPlan, staged: dict[str, list[File
             report.update(already_present=plan.source.expected_episodes, new_episodes=0, reason="this source was already appended")
             return None
         # re-check under the lock: a concurrent append may have landed some of these episodes
-        all_staged = [e for files in staged.values() for e in files]
-        race = existing_episode_ids(root, parent, ds) & staged_episode_ids(root, all_staged)
-        kept = {k: without_episodes(root, v, race, k) for k, v in staged.items()}
-        ingest_key = next(iter(kept))
+        ingest_key = next(iter(staged))
+        raced = raced_episodes(root, parent, ds, staged[ingest_key])
+        race_ids = set(raced.column("episode_id").to_pylist())
+        kept = {k: without_episodes(root, v, race_ids, k) for k, v in staged.items()}
+        kept[ingest_key] = kept[ingest_key] + raced_duplicates(root, raced, plan.input_hash, ingest_key)
         new_lake = kept[ingest_key]
-        already = already_at_plan + len(race)
-        report.update(already_present=already, new_episodes=_rows(new_lake, "episodes"),
+        report.update(already_present=_rows(new_lake, "duplicates"), new_episodes=_rows(new_lake, "episodes"),
                       quarantined=_rows(new_lake, "quarantine"))
-        if not any(e.rows for e in new_lake):
+        if not _rows(new_lake, "episodes") and not _rows(new_lake, "quarantine"):
             return None
+        frames_dummy = dummy_frames(lake, new_lake)
         by_stage = {k: publish_staged(lake, v, k) for k, v in kept.items()}
         published = [f for v in by_stage.values() for f in v]
         artifacts = copy.deepcopy(parent.artifacts) if parent else {}
@@ -245,7 +280,7 @@ def commit_append_task(root: str, plan: DatasetPlan, staged: dict[str, list[File
         for e in published:
             tables.setdefault(e.table, []).append(e)
         datasets = dict(parent.datasets) if parent else {}
-        datasets[ds] = appended_record(parent, plan, by_stage[ingest_key], already)
+        datasets[ds] = appended_record(parent, plan, by_stage[ingest_key], frames_dummy)
         inputs = list(parent.inputs if parent else []) + [{**plan.input_record(), "operation": "append",
                                                             "episodes_new": report["new_episodes"]}]
         from catalog.drafts import config_hash
@@ -296,8 +331,10 @@ def append_episodes_flow(
     device: str = "auto",
     batch_size: int = 64,
     pipeline_args: Optional[list[str]] = None,
+    splits: Optional[list[str]] = None,
 ) -> dict[str, Any]:
-    """Append a tfds RLDS directory's episodes to the memory as one new version (idempotent)."""
+    """Append a tfds RLDS directory's episodes (every split, or `splits`) to the memory as one new
+    version (idempotent)."""
     from warehouse.publish import qdrant_target, qdrant_targets_from_state
 
     t0 = time.perf_counter()
@@ -308,7 +345,7 @@ def append_episodes_flow(
         timings[name] = round(now - since, 3)
         return now
 
-    plan = plan_append_task(source, specs or [])
+    plan = plan_append_task(source, specs or [], splits)
     infos = resolve_encoders_task(root, model_dir or os.environ.get("RTCACHE_MODEL_DIR"))
     parent = current_version(root)
     t = lap("plan", t0)
@@ -319,13 +356,13 @@ def append_episodes_flow(
             version, created = parent, False
             report = {"already_present": plan.source.expected_episodes, "new_episodes": 0, "reason": "this source was already appended"}
         else:
-            lake_files, already = unify_task(plan, root, stagings[0], pipeline_args or [])
+            lake_files = unify_task(plan, root, stagings[0], pipeline_args or [])
             t = lap("unify", t)
             staged = {stagings[0]: lake_files}
             for info, st in zip(infos, stagings[1:]):
                 staged[st] = embed_new_task(root, lake_files, stagings[0], info, st, device, batch_size, pipeline_args or [])
             t = lap("embed", t)
-            version, created, report = commit_append_task(root, plan, staged, infos, already)
+            version, created, report = commit_append_task(root, plan, staged, infos)
             t = lap("commit", t)
     finally:
         for st in stagings:
@@ -350,7 +387,7 @@ def append_episodes_flow(
         "dataset": plan.name, "source": plan.source.path, "source_episodes": plan.source.expected_episodes,
         "new_episodes": report.get("new_episodes", 0), "already_present": report.get("already_present", 0),
         "quarantined": report.get("quarantined", 0),
-        "dataset_totals": {k: rec.get(k) for k in ("episodes_in", "episodes_ingested", "episodes_quarantined", "steps", "frames")},
+        "dataset_totals": {k: rec.get(k) for k in APPENDED_COUNTS},
         "encoders": [i.name for i in infos], "published": published, "timings_s": timings,
         "wall_s": round(time.perf_counter() - t0, 3),
     }

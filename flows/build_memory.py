@@ -27,8 +27,9 @@ from warehouse.mongo import DEFAULT_COLLECTION, DEFAULT_DB
 
 
 @task(name="ingest-stage", cache_policy=NO_CACHE)
-def ingest_stage(sources: list[str], specs: list[str], root: str, pipeline_args: list[str]) -> dict[str, Any]:
-    return ingest_flow.fn(sources=sources, specs=specs, root=root, pipeline_args=pipeline_args)
+def ingest_stage(sources: list[str], specs: list[str], root: str, pipeline_args: list[str],
+                 splits: Optional[list[str]] = None) -> dict[str, Any]:
+    return ingest_flow.fn(sources=sources, specs=specs, root=root, pipeline_args=pipeline_args, splits=splits)
 
 
 @task(name="embed-stage", cache_policy=NO_CACHE)
@@ -93,8 +94,10 @@ def build_memory_flow(
     mongo_db: str = DEFAULT_DB,
     mongo_collection: str = DEFAULT_COLLECTION,
     pipeline_args: Optional[list[str]] = None,
+    splits: Optional[list[str]] = None,
 ) -> dict[str, Any]:
-    """Rebuild the memory from `sources`; a no-op returning the same version when nothing changed."""
+    """Rebuild the memory from `sources` (every split, or `splits`); a no-op returning the same
+    version when nothing changed."""
     args = pipeline_args or []
     model_dir = model_dir or os.environ.get("RTCACHE_MODEL_DIR")
     stages: dict[str, float] = {}
@@ -109,7 +112,7 @@ def build_memory_flow(
     from transforms.encoders import resolve_encoder
 
     resolve_encoder(encoder, model_dir)  # missing weights fail before any stage runs
-    out["ingest"] = timed("ingest", ingest_stage, sources, specs or [], root, args)
+    out["ingest"] = timed("ingest", ingest_stage, sources, specs or [], root, args, splits)
     out["embed"] = timed("embed", embed_stage, root, encoder, model_dir, batch_size, device, args)
     out["index"] = timed("index", index_stage, root, encoder, sample_size, sampling, seed, clusters, args)
     version_id = out["index"]["version"]

@@ -39,6 +39,23 @@ def default_root() -> str:
     return os.environ.get("RTCACHE_ROOT") or os.path.join(os.getcwd(), ".rtcache")
 
 
+def _names(value: Optional[str]) -> Optional[list[str]]:
+    """A comma-separated option as a list (None when not given)."""
+    return [x.strip() for x in value.split(",") if x.strip()] if value else None
+
+
+def _positive_int(value, option: str) -> int:
+    from schemas.errors import RTCacheError
+
+    try:
+        n = int(value)
+    except (TypeError, ValueError):
+        raise RTCacheError(f"{option}: not an integer: {str(value)[:40]!r}") from None
+    if n < 1:
+        raise RTCacheError(f"{option} must be at least 1")
+    return n
+
+
 def _emit(args, payload: Any, text: str) -> None:
     if args.json:
         sys.stdout.write(json.dumps(payload, default=str) + "\n")
@@ -65,14 +82,17 @@ def _table_text(rows: list[dict], columns: Optional[Sequence[str]] = None, max_w
 # --- commands ---------------------------------------------------------------------------------------
 
 def cmd_fixtures(args) -> int:
-    from transforms.fixtures import DEFAULT_DATASETS, DEFAULT_IMAGE_SIZE, write_fixtures
+    from transforms.fixtures import DEFAULT_DATASETS, DEFAULT_IMAGE_SIZE, FIXTURE_SPECS, spec_path, write_fixtures
 
-    datasets = [d.strip() for d in args.datasets.split(",") if d.strip()] if args.datasets else list(DEFAULT_DATASETS)
-    size = None if args.image_size == "real" else int(args.image_size or DEFAULT_IMAGE_SIZE)
-    paths = write_fixtures(args.out, datasets, args.episodes, args.seed, size)
-    payload = {"out": os.path.abspath(args.out), "datasets": {p.parent.name: str(p) for p in paths},
-               "episodes": args.episodes, "seed": args.seed, "image_size": args.image_size or DEFAULT_IMAGE_SIZE}
-    _emit(args, payload, "\n".join(f"wrote {p}" for p in paths))
+    datasets = _names(args.datasets) or list(DEFAULT_DATASETS)
+    size = None if args.image_size == "real" else _positive_int(args.image_size or DEFAULT_IMAGE_SIZE, "--image-size")
+    quirks = _names(args.quirks) or []
+    paths = write_fixtures(args.out, datasets, args.episodes, args.seed, size, quirks)
+    specs = {n: str(spec_path(args.out, n)) for n in datasets if n in FIXTURE_SPECS}
+    payload = {"out": os.path.abspath(args.out), "datasets": {p.parent.name: str(p) for p in paths}, "specs": specs,
+               "episodes": args.episodes, "seed": args.seed, "image_size": args.image_size or DEFAULT_IMAGE_SIZE,
+               "quirks": quirks}
+    _emit(args, payload, "\n".join([f"wrote {p}" for p in paths] + [f"wrote {s} (the spec of {n})" for n, s in specs.items()]))
     return 0
 
 
@@ -81,12 +101,13 @@ def cmd_ingest(args) -> int:
 
     report = ingest_flow(
         sources=list(args.source), specs=list(args.spec or []), root=args.root,
-        pipeline_args=_pipeline_args(args), progress=not args.json,
+        pipeline_args=_pipeline_args(args), progress=not args.json, splits=_names(args.split),
     )
     rows = [{"dataset": n, **d} for n, d in report["datasets"].items()]
     head = (f"version {report['version']} (parent {report['parent']}), content hash {report['content_hash'][:16]}"
             + ("" if report["created"] else " [unchanged: nothing new to commit]"))
-    cols = ["dataset", "status", "episodes_in", "episodes_ingested", "episodes_quarantined", "episodes_filtered", "steps", "frames"]
+    cols = ["dataset", "status", "episodes_in", "episodes_ingested", "episodes_quarantined", "episodes_filtered",
+            "episodes_duplicate", "steps", "frames", "frames_dummy"]
     _emit(args, report, head + "\n" + _table_text(rows, cols))
     return 0
 
@@ -138,6 +159,7 @@ def cmd_build(args) -> int:
         clusters=args.clusters, batch_size=args.batch_size, device=args.device, publish=not args.no_publish,
         qdrant_url=url, qdrant_path=path, mongo_uri=args.mongo_uri or os.environ.get("RTCACHE_MONGO_URI"),
         mongo_db=args.mongo_db, mongo_collection=args.mongo_collection, pipeline_args=_pipeline_args(args),
+        splits=_names(args.split),
     )
     r.pop("report_markdown", None)
     head = (f"version {r['version']} (parent {r['parent']}), content hash {r['content_hash'][:16]}"
@@ -155,13 +177,13 @@ def cmd_append(args) -> int:
         source=args.source, specs=list(args.spec or []), root=args.root, model_dir=args.model_dir,
         qdrant_url=url, qdrant_path=path, mongo_uri=args.mongo_uri or os.environ.get("RTCACHE_MONGO_URI"),
         mongo_db=args.mongo_db, mongo_collection=args.mongo_collection, publish=not args.no_publish,
-        device=args.device, batch_size=args.batch_size, pipeline_args=_pipeline_args(args),
+        device=args.device, batch_size=args.batch_size, pipeline_args=_pipeline_args(args), splits=_names(args.split),
     )
     if r["created"]:
         text = (f"version {r['version']} (parent {r['parent']}): {r['new_episodes']} new episodes of {r['dataset']} appended, "
-                f"{r['quarantined']} quarantined, {r['already_present']} already present")
+                f"{r['quarantined']} quarantined, {r['already_present']} duplicates of episodes already read (not landed again)")
     else:
-        text = f"version {r['version']} unchanged: all {r['already_present']} episodes of {r['source']} are already present"
+        text = f"version {r['version']} unchanged: the {r['already_present']} episodes of {r['source']} are already present"
     for key, res in r["published"].items():
         text += f"\npublished to {key}" + (" (incremental)" if res.get("incremental") else " (full catch-up)")
     _emit(args, r, text)
@@ -174,7 +196,8 @@ def cmd_embed(args) -> int:
     r = embed_flow(encoder=args.encoder, model_dir=args.model_dir, root=args.root, batch_size=args.batch_size,
                    device=args.device, pipeline_args=_pipeline_args(args))
     text = (f"version {r['version']}: {r['frames_embedded']} frames embedded with {r['encoder']} ({r['dim']}-d), "
-            f"{r['frames_quarantined']} quarantined" + ("" if r["created"] else " [nothing new to embed]"))
+            f"{r['frames_quarantined']} quarantined, {r['frames_dummy_skipped']} placeholder frames skipped"
+            + ("" if r["created"] else " [nothing new to embed]"))
     if r["tiny_random_weights"]:
         text += "\nnote: these are tiny random models (rtcache models init-tiny): a weak key, for tests only"
     _emit(args, r, text)
@@ -268,6 +291,9 @@ def cmd_search(args) -> int:
 
 def cmd_verify(args) -> int:
     from catalog.versions import get_version
+
+    if args.lake:
+        return _verify_lake(args)
     from warehouse.publish import published_version, qdrant_target, verify
 
     url, path = _qdrant_args(args)
@@ -277,6 +303,19 @@ def cmd_verify(args) -> int:
                (mongo_uri, args.mongo_db, args.mongo_collection) if mongo_uri else None)
     text = _table_text([{k: c.get(k) for k in ("store", "dataset", "camera", "lake", "store_count", "sampled", "ok")} for c in r["checks"]])
     _emit(args, r, text + f"\n{'OK' if r['ok'] else 'MISMATCH'}: version {r['version']}")
+    return 0 if r["ok"] else 1
+
+
+def _verify_lake(args) -> int:
+    from catalog.invariants import verify_lake
+    from catalog.versions import get_version
+    from warehouse.lake import lake_dir
+
+    r = verify_lake(lake_dir(args.root), get_version(args.root, args.version))
+    lines = [f"damaged: {d['path']}: {d['problem']} ({d['table']} of {d['dataset']})" for d in r["damaged_files"]]
+    lines += [f"violation: {v['table']} of {v['dataset']}: {v['count']} {v['rule']}" for v in r["violations"]]
+    lines.append(f"{'OK' if r['ok'] else 'DAMAGED'}: version {r['version']}, {len(r['datasets_checked'])} datasets' keys checked")
+    _emit(args, r, "\n".join(lines))
     return 0 if r["ok"] else 1
 
 
@@ -413,11 +452,15 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--episodes", type=int, default=4)
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--image-size", default=None, help="longest image side in px (default 64), or 'real'")
+    f.add_argument("--quirks", default=None,
+                   help="comma-separated quirks of real exports: int_ids (episode ids unique only per file path), "
+                        "val_repeats_train (a val split repeating train), dummy_frames (a missing camera's placeholder frames)")
     f.set_defaults(func=cmd_fixtures)
 
     i = sub.add_parser("ingest", parents=[common, beam_opts], help="ingest RLDS builder dirs into a new lake version")
     i.add_argument("--source", action="append", required=True, help="tfds builder directory (repeatable)")
     i.add_argument("--spec", action="append", help="dataset spec file, JSON or YAML (repeatable)")
+    i.add_argument("--split", default=None, help="comma-separated tfds splits to read (default: every split)")
     i.set_defaults(func=cmd_ingest)
 
     q = sub.add_parser("query", parents=[common], help="run SQL on the catalog views")
@@ -448,6 +491,7 @@ def build_parser() -> argparse.ArgumentParser:
     bd = sub.add_parser("build", parents=[common, beam_opts, stores], help="rebuild the memory: ingest, embed, index, publish")
     bd.add_argument("--source", action="append", required=True, help="tfds builder directory (repeatable)")
     bd.add_argument("--spec", action="append", help="dataset spec file, JSON or YAML (repeatable)")
+    bd.add_argument("--split", default=None, help="comma-separated tfds splits to read (default: every split)")
     bd.add_argument("--encoder", default="dinov2-siglip")
     bd.add_argument("--model-dir", default=None)
     bd.add_argument("--sample-size", type=int, default=5000)
@@ -462,6 +506,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap = sub.add_parser("append", parents=[common, beam_opts, stores], help="append new episodes (RLDS dir) to the memory")
     ap.add_argument("--source", required=True, help="tfds builder directory of the new episodes")
     ap.add_argument("--spec", action="append", help="spec file when the dataset is not in the registry")
+    ap.add_argument("--split", default=None, help="comma-separated tfds splits to read (default: every split)")
     ap.add_argument("--model-dir", default=None)
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--device", default="auto")
@@ -491,6 +536,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     vf = sub.add_parser("verify", parents=[common, stores], help="cross-check counts and ids: lake vs Qdrant vs MongoDB")
     vf.add_argument("--version", default=None)
+    vf.add_argument("--lake", action="store_true",
+                    help="check the lake version itself: every listed file present and intact, keys unique, references whole")
     vf.set_defaults(func=cmd_verify)
 
     ctl = argparse.ArgumentParser(add_help=False)

@@ -11,7 +11,7 @@ from typing import Any, Optional
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 
-from catalog.drafts import add_files
+from catalog.drafts import add_files, dummy_frames
 from catalog.versions import Version, commit_version, get_version
 from schemas.errors import RTCacheError
 from transforms.embed import FramesTask, run_embed_pipeline
@@ -109,9 +109,11 @@ def embed_flow(
     finally:
         remove_staging(lake_dir(root), staging)
     rows = {t: sum(f.rows for f in files if f.table == t) for t in ("embeddings", "quarantine")}
+    dummies = dummy_frames(lake_dir(root), [e for e in parent.files("frames") if e.path in {t.rel_path for t in tasks}])
     return {
         "version": version.id, "parent": version.parent, "content_hash": version.content_hash, "created": created,
         "encoder": info.name, "dim": info.dim, "weights_hash": info.weights_hash, "tiny_random_weights": info.tiny,
         "frames_files_embedded": len(tasks), "frames_embedded": rows["embeddings"], "frames_quarantined": rows["quarantine"],
+        "frames_dummy_skipped": dummies,
         "wall_s": round(time.perf_counter() - t0, 3),
     }

@@ -10,7 +10,7 @@ from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 
 from catalog.faults import kill_point
-from catalog.drafts import dataset_record, replace_datasets
+from catalog.drafts import accounted_episodes, dataset_record, dummy_frames, replace_datasets
 from catalog.versions import Version, commit_version, current_version
 from schemas.errors import RTCacheError
 from schemas.spec import load_spec_file
@@ -21,9 +21,9 @@ from warehouse.lake import FileEntry, lake_dir, publish_staged, remove_staging
 
 
 @task(name="plan-ingest", cache_policy=NO_CACHE)
-def plan_task(sources: Sequence[str], spec_files: Sequence[str]) -> list[DatasetPlan]:
+def plan_task(sources: Sequence[str], spec_files: Sequence[str], splits: Optional[Sequence[str]] = None) -> list[DatasetPlan]:
     specs = resolve_specs(load_spec_file(f) for f in spec_files)
-    return plan_ingest(sources, specs)
+    return plan_ingest(sources, specs, splits)
 
 
 @task(name="run-ingest-pipeline", cache_policy=NO_CACHE)
@@ -35,7 +35,7 @@ def pipeline_task(plans: list[DatasetPlan], root: str, staging: str, pipeline_ar
     return run_ingest_pipeline(tasks, specs, str(lake_dir(root)), staging, pipeline_args, progress=progress)
 
 
-def _dataset_records(plans: list[DatasetPlan], files: list[FileEntry]) -> dict[str, dict[str, Any]]:
+def _dataset_records(plans: list[DatasetPlan], files: list[FileEntry], lake) -> dict[str, dict[str, Any]]:
     records = {}
     for p in plans:
         mine = [f for f in files if f.dataset == p.name]
@@ -44,8 +44,10 @@ def _dataset_records(plans: list[DatasetPlan], files: list[FileEntry]) -> dict[s
             hz=p.spec.hz, kind=p.spec.action.kind, status="filtered" if p.filter_reason else "ingested",
             reason=p.filter_reason, source=p.source.path, input_hash=p.input_hash, spec_hash=p.spec.config_hash(),
             episodes_in=p.source.expected_episodes, files=mine, episodes_filtered=filtered,
+            frames_dummy=dummy_frames(lake, mine),
         )
-        accounted = rec["episodes_ingested"] + rec["episodes_quarantined"] + rec["episodes_filtered"]
+        rec["splits"] = list(p.source.splits)
+        accounted = accounted_episodes(rec)
         if accounted != rec["episodes_in"]:
             raise RTCacheError(
                 f"{p.source.path}: counts do not add up: dataset_info.json lists {rec['episodes_in']} episodes, "
@@ -58,7 +60,7 @@ def _dataset_records(plans: list[DatasetPlan], files: list[FileEntry]) -> dict[s
 @task(name="commit-ingest", cache_policy=NO_CACHE)
 def commit_task(root: str, plans: list[DatasetPlan], files: list[FileEntry], staging: str) -> tuple[Version, bool]:
     kill_point("ingest:staged")
-    records = _dataset_records(plans, files)
+    records = _dataset_records(plans, files, lake_dir(root))
     published = publish_staged(lake_dir(root), files, staging)
     kill_point("ingest:published")
     inputs = [p.input_record() for p in plans]
@@ -67,20 +69,30 @@ def commit_task(root: str, plans: list[DatasetPlan], files: list[FileEntry], sta
     return version, created
 
 
-def _unchanged(plans: list[DatasetPlan], current: Optional[Version]) -> bool:
+def _unchanged(root: str, plans: list[DatasetPlan], current: Optional[Version]) -> bool:
+    """Every dataset already holds exactly these inputs, and its files are intact (a damaged one is
+    re-ingested: that is the repair)."""
+    from catalog.invariants import file_damage
+
     if current is None:
         return False
-    return all(current.datasets.get(p.name, {}).get("input_hash") == p.input_hash for p in plans)
+    if not all(current.datasets.get(p.name, {}).get("input_hash") == p.input_hash for p in plans):
+        return False
+    return not file_damage(lake_dir(root), current.tables, {p.name for p in plans})
 
 
-def ingest_report(version: Version, names: Sequence[str], created: bool, wall_s: float) -> dict[str, Any]:
-    keys = ("status", "reason", "episodes_in", "episodes_ingested", "episodes_quarantined", "episodes_filtered", "steps", "frames")
+def ingest_report(version: Version, names: Sequence[str], created: bool, wall_s: float,
+                  parent: Optional[Version] = None) -> dict[str, Any]:
+    keys = ("status", "reason", "splits", "episodes_in", "episodes_ingested", "episodes_quarantined", "episodes_filtered",
+            "episodes_duplicate", "steps", "frames", "frames_dummy")
     return {
         "version": version.id,
         "parent": version.parent,
         "content_hash": version.content_hash,
         "created": created,
         "datasets": {n: {k: version.datasets[n].get(k) for k in keys} for n in names},
+        # datasets of a parent written under another lake schema are not carried into this version
+        "datasets_not_carried": sorted(set(parent.datasets) - set(version.datasets)) if parent and created else [],
         "wall_s": round(wall_s, 3),
     }
 
@@ -92,12 +104,14 @@ def ingest_flow(
     root: str = ".rtcache",
     pipeline_args: Optional[list[str]] = None,
     progress: bool = False,
+    splits: Optional[list[str]] = None,
 ) -> dict[str, Any]:
-    """Ingest RLDS builder dirs into a new lake version under `root` (a no-op if nothing changed)."""
+    """Ingest RLDS builder dirs into a new lake version under `root` (a no-op if nothing changed);
+    every split of each source, or only `splits`."""
     t0 = time.perf_counter()
-    plans = plan_task(sources, specs or [])
+    plans = plan_task(sources, specs or [], splits)
     current = current_version(root)
-    if _unchanged(plans, current):
+    if _unchanged(root, plans, current):
         return ingest_report(current, [p.name for p in plans], False, time.perf_counter() - t0)
     staging = f"staging/{time.time_ns()}-{os.getpid()}"
     try:
@@ -105,4 +119,4 @@ def ingest_flow(
         version, created = commit_task(root, plans, files, staging)
     finally:
         remove_staging(lake_dir(root), staging)
-    return ingest_report(version, [p.name for p in plans], created, time.perf_counter() - t0)
+    return ingest_report(version, [p.name for p in plans], created, time.perf_counter() - t0, current)

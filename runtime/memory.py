@@ -109,11 +109,11 @@ class Memory:
     ivf_nprobe = 16
 
     def __init__(self, root: str, encoder: str, version: Optional[str] = None):
-        from catalog.versions import get_version
+        from catalog.versions import get_version, require_readable
 
         self.root = root
         self.encoder = encoder
-        self.version = get_version(root, version)
+        self.version = require_readable(get_version(root, version))
         emb = self.version.artifacts.get("embeddings", {}).get(encoder)
         if not emb:
             raise RTCacheError(f"memory {self.version.id} has no embeddings for encoder {encoder!r}: run `rtcache embed`")

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import pyarrow as pa
 
-LAKE_SCHEMA_VERSION = "1"
+LAKE_SCHEMA_VERSION = "2"  # 2: episodes.split, steps.state, frames.dummy, the duplicates table
 TARGET_HZ = 10.0
 ACTION_DIM = 7  # [dx, dy, dz, droll, dpitch, dyaw, gripper]; metres, radians, gripper 1=open 0=closed
+STATE_DIM = 3  # end-effector position (x, y, z), in the dataset's own frame and units
 
 EPISODES = pa.schema(
     [
@@ -18,9 +19,10 @@ EPISODES = pa.schema(
         ("source_hz", pa.float32()),
         ("language_instruction", pa.string()),
         ("source", pa.string()),
+        ("split", pa.string()),  # the tfds split the record was read from
         ("source_shard", pa.string()),
         ("record_index", pa.int64()),
-        ("record_sha1", pa.string()),
+        ("record_sha1", pa.string()),  # sha1 of the serialized record: the episode's content identity
     ]
 )
 
@@ -35,6 +37,10 @@ STEPS = pa.schema(
         ("is_last", pa.bool_()),
         ("is_terminal", pa.bool_()),
         ("language_instruction", pa.string()),
+        # proprioceptive state (end-effector position, the dataset's own frame: STATE_DIM values) of
+        # the source step whose frame the step stores; null when the dataset's spec names no `state`
+        # (a variable-size list: Parquet cannot round-trip a null fixed-size list)
+        ("state", pa.list_(pa.float32())),
     ]
 )
 
@@ -47,6 +53,9 @@ FRAMES = pa.schema(
         ("jpeg", pa.binary()),
         ("height", pa.int32()),
         ("width", pa.int32()),
+        # a placeholder the source stored for a missing image (RLDS fills a constant frame and may
+        # flag it, e.g. episode_metadata/has_image_k): kept, counted, never embedded or searched
+        ("dummy", pa.bool_()),
     ]
 )
 
@@ -56,6 +65,19 @@ QUARANTINE = pa.schema(
         ("source", pa.string()),
         ("reference", pa.string()),
         ("reason", pa.string()),
+    ]
+)
+
+# Episodes whose content (the serialized record) was already read: another split, shard or folder
+# holding the same record, or an append of episodes the dataset already has. They land once;
+# `duplicate_of` is the episode id of the copy that landed.
+DUPLICATES = pa.schema(
+    [
+        ("dataset", pa.string()),
+        ("source", pa.string()),
+        ("split", pa.string()),
+        ("reference", pa.string()),
+        ("duplicate_of", pa.string()),
     ]
 )
 
@@ -107,6 +129,7 @@ LAKE_TABLES: dict[str, pa.Schema] = {
     "steps": STEPS,
     "frames": FRAMES,
     "quarantine": QUARANTINE,
+    "duplicates": DUPLICATES,
     "embeddings": EMBEDDINGS,
     "centroids": CENTROIDS,
     "local_index": LOCAL_INDEX,
@@ -125,7 +148,9 @@ DATASETS = pa.schema(
         ("episodes_ingested", pa.int64()),
         ("episodes_quarantined", pa.int64()),
         ("episodes_filtered", pa.int64()),
+        ("episodes_duplicate", pa.int64()),
         ("steps", pa.int64()),
         ("frames", pa.int64()),
+        ("frames_dummy", pa.int64()),
     ]
 )

@@ -21,6 +21,9 @@ RotationRepr = Literal["euler", "quat", "axis_angle", "none"]
 GripperConvention = Literal["open_is_1", "close_is_1", "relative_close_positive", "none"]
 
 ROTATION_WIDTH = {"euler": 3, "quat": 4, "axis_angle": 3, "none": 0}
+# The source's own identifiers of an episode, composed in this order when a spec names none.
+DEFAULT_EPISODE_KEYS = ("episode_id", "episode_metadata/file_path", "episode_metadata/episode_id")
+MAX_ERROR_CHARS = 300  # a refusal is one line of bounded length, whatever the input held
 
 
 @dataclass(frozen=True)
@@ -45,6 +48,14 @@ class GripperSpec:
 
 
 @dataclass(frozen=True)
+class StateSpec:
+    """The step's end-effector position: 3 values of `key` from `start`."""
+
+    key: str
+    start: int = 0
+
+
+@dataclass(frozen=True)
 class ActionSpec:
     kind: ActionKind
     translation: Optional[TranslationSpec] = None
@@ -60,6 +71,9 @@ class DatasetSpec:
     action: ActionSpec
     language: Optional[str] = None
     bgr_cameras: tuple[str, ...] = ()
+    camera_present: dict[str, str] = field(default_factory=dict)
+    episode_keys: tuple[str, ...] = DEFAULT_EPISODE_KEYS
+    state: Optional[StateSpec] = None
     exclude: Optional[str] = None
     notes: str = ""
     source: str = ""
@@ -81,6 +95,12 @@ class DatasetSpec:
             out["language"] = self.language
         if self.bgr_cameras:
             out["bgr_cameras"] = list(self.bgr_cameras)
+        if self.camera_present:
+            out["camera_present"] = dict(self.camera_present)
+        if self.episode_keys != DEFAULT_EPISODE_KEYS:
+            out["episode_keys"] = list(self.episode_keys)
+        if self.state:
+            out["state"] = asdict(self.state)
         if self.exclude:
             out["exclude"] = self.exclude
         action: dict[str, Any] = {"kind": self.action.kind}
@@ -111,7 +131,7 @@ def spec_from_dict(data: dict[str, Any], origin: str = "spec") -> DatasetSpec:
     if errors:
         err = errors[0]
         where = "/".join(str(p) for p in err.path) or "(top level)"
-        raise RTCacheError(f"{origin}: invalid dataset spec at {where}: {err.message}")
+        raise RTCacheError(f"{origin}: invalid dataset spec at {where}: {_bounded(err.message)}")
     a = data["action"]
     tr = a.get("translation")
     rot = a.get("rotation")
@@ -127,9 +147,10 @@ def spec_from_dict(data: dict[str, Any], origin: str = "spec") -> DatasetSpec:
     if action.gripper and action.gripper.convention != "none" and not action.gripper.key:
         raise RTCacheError(f"{origin}: invalid dataset spec at action/gripper: a key is required unless convention is none")
     bgr = tuple(data.get("bgr_cameras", ()))
-    unknown = [r for r in bgr if r not in data["cameras"]]
-    if unknown:
-        raise RTCacheError(f"{origin}: invalid dataset spec at bgr_cameras: unknown camera role {unknown[0]!r}")
+    for field_name, roles in (("bgr_cameras", bgr), ("camera_present", data.get("camera_present", {}))):
+        unknown = [r for r in roles if r not in data["cameras"]]
+        if unknown:
+            raise RTCacheError(f"{origin}: invalid dataset spec at {field_name}: unknown camera role {_bounded(repr(unknown[0]))}")
     return DatasetSpec(
         name=data["name"],
         hz=float(data["hz"]),
@@ -137,10 +158,38 @@ def spec_from_dict(data: dict[str, Any], origin: str = "spec") -> DatasetSpec:
         action=action,
         language=data.get("language"),
         bgr_cameras=bgr,
+        camera_present=dict(data.get("camera_present", {})),
+        episode_keys=tuple(data.get("episode_keys", DEFAULT_EPISODE_KEYS)),
+        state=StateSpec(**data["state"]) if data.get("state") else None,
         exclude=data.get("exclude"),
         notes=data.get("notes", ""),
         source=data.get("source", ""),
     )
+
+
+def _bounded(text: str) -> str:
+    text = " ".join(str(text).split())
+    return text if len(text) <= MAX_ERROR_CHARS else text[: MAX_ERROR_CHARS - 1] + "…"
+
+
+MAX_SPEC_BYTES = 1 << 20
+
+
+def _load_yaml(text: str) -> Any:
+    """YAML without anchors and aliases: a spec never needs them, and an alias bomb (a few hundred
+    bytes expanding to gigabytes) must be refused before it expands."""
+    import yaml
+
+    class NoAliasLoader(yaml.SafeLoader):
+        def compose_node(self, parent, index):
+            if self.check_event(yaml.AliasEvent):
+                raise yaml.YAMLError("anchors and aliases are not allowed in a spec")
+            event = self.peek_event()
+            if getattr(event, "anchor", None):
+                raise yaml.YAMLError("anchors and aliases are not allowed in a spec")
+            return super().compose_node(parent, index)
+
+    return yaml.load(text, Loader=NoAliasLoader)
 
 
 def load_spec_file(path: str | Path) -> DatasetSpec:
@@ -148,16 +197,16 @@ def load_spec_file(path: str | Path) -> DatasetSpec:
     p = Path(path)
     if not p.is_file():
         raise RTCacheError(f"{p}: spec file not found")
-    text = p.read_text()
+    if p.stat().st_size > MAX_SPEC_BYTES:
+        raise RTCacheError(f"{p}: a spec file is at most {MAX_SPEC_BYTES} bytes")
     try:
+        text = p.read_text()
         if p.suffix.lower() in (".yaml", ".yml"):
-            import yaml
-
-            data = yaml.safe_load(text)
+            data = _load_yaml(text)
         else:
             data = json.loads(text)
     except Exception as exc:  # parse errors of either format
-        raise RTCacheError(f"{p}: cannot parse spec: {exc}".splitlines()[0]) from None
+        raise RTCacheError(f"{p}: cannot parse spec: {_bounded(exc)}") from None
     if not isinstance(data, dict):
         raise RTCacheError(f"{p}: a spec must be a JSON/YAML object")
     return spec_from_dict(data, origin=str(p))

@@ -17,7 +17,13 @@ os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
 
 import pytest
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+# Prefect's first `from prefect import flow` runs logging.config.dictConfig, which closes every
+# handler already installed, absl's among them, and absl's handler closes its stream: the test's
+# sys.stderr when TensorFlow was imported first (a fixture writing tfds data). Configure Prefect's
+# logging before anything imports TensorFlow.
+import prefect.main  # noqa: E402,F401
+
+DATA = Path(__file__).resolve().parent / "data"  # Open-X facts and real schemas (copied: tests/data/README.md)
 TEST_IMAGE_SIZE = 32
 
 
@@ -85,6 +91,19 @@ def edit_example(raw: bytes, edit: Callable) -> bytes:
 
 @pytest.fixture
 def shared_dir() -> Path:
-    if not SHARED.is_dir():
-        pytest.skip("../shared is not beside this checkout")
-    return SHARED
+    """The shared Open-X facts, as copied into the repository (never ../shared)."""
+    return DATA
+
+
+def run_cli(args: list[str]) -> tuple[int, str, str]:
+    """`rtcache ARGS` in this process: (exit code, stdout, stderr). Output goes to in-memory buffers
+    that stay open, so a library handler that grabbed the stream (absl's does) can still write."""
+    import contextlib
+    import io
+
+    from flows.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(args)
+    return code, out.getvalue(), err.getvalue()

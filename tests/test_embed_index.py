@@ -215,6 +215,15 @@ def test_undecodable_frame_is_quarantined_and_the_rest_embedded(fixtures_dir, pr
     from schemas.lake import FRAMES
 
     pq.write_table(pa.Table.from_pydict(t, schema=FRAMES), path)
+    # a lake that stored such a frame: the manifest records the file as it now is
+    import json
+
+    v = current_version(root)
+    doc = v.to_dict()
+    for e in doc["tables"]["frames"]:
+        if e["path"] == entry.path:
+            e["bytes"] = path.stat().st_size
+    (lake_dir(root) / "versions" / f"{v.seq:06d}.json").write_text(json.dumps(doc))
     r = embed_flow(encoder="dinov2-siglip", model_dir=str(models), root=str(root))
     assert r["frames_quarantined"] == 1 and r["frames_embedded"] == entry.rows - 1
     [q] = query(root, "SELECT source, reference, reason FROM quarantine").to_pylist()

@@ -32,7 +32,8 @@ def _expected_rows(plans):
         dec = skip_image_decoders(features)
         for shard in p.source.shards:
             for i, raw in read_tfrecords(shard.path):
-                rows = unify_episode(decode_episode(features, raw, dec), p.spec, record_ref(p.name, p.source.path, shard.name, i, raw))
+                ref = record_ref(p.name, p.source.path, shard.split, shard.name, i, raw)
+                rows = unify_episode(decode_episode(features, raw, dec), p.spec, ref, f"episode-{i}")
                 for table, cols in rows.tables.items():
                     out[(table, p.name)] = out.get((table, p.name), 0) + len(cols["dataset"])
     return out

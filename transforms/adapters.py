@@ -1,16 +1,23 @@
-"""Adapters: a DatasetSpec applied to a decoded RLDS episode gives the lake's rows for it."""
+"""Adapters: a DatasetSpec applied to a decoded RLDS episode gives the lake's rows for it (its id is
+decided beforehand for the whole dataset: transforms/identity.py)."""
 
 from __future__ import annotations
 
 import hashlib
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from schemas.errors import EpisodeError
+from schemas.lake import STATE_DIM, TARGET_HZ
 from schemas.spec import ROTATION_WIDTH, DatasetSpec
 from transforms.images import lake_jpeg
 from transforms.rlds import DecodedEpisode, as_text
+
+# The longest episode the lake takes: 10,000 unified steps (1,000 s at 10 Hz; Open-X episodes last
+# seconds to minutes). A wrong rate in a spec must not turn 62 steps into millions.
+MAX_UNIFIED_STEPS = 10_000
 from transforms.unify import gripper_to_absolute, unify_actions
 
 
@@ -20,6 +27,7 @@ class RecordRef:
 
     dataset: str
     source: str
+    split: str
     shard: str
     index: int
     sha1: str
@@ -85,24 +93,60 @@ def extract_actions(episode: DecodedEpisode, spec: DatasetSpec) -> tuple[np.ndar
     return translation, rotation, gripper_to_absolute(raw_grip, g.convention, g.fill)
 
 
-def episode_identity(episode: DecodedEpisode, ref: RecordRef) -> str:
-    """The source's own id when it has one (bridge's episode_id, episode_metadata), else the record's
-    content hash: stable across re-reads, so re-ingesting or re-appending an episode is idempotent."""
-    for key in ("episode_id", "episode_metadata/episode_id", "episode_metadata/file_path"):
-        if key in episode.top:
-            text = as_text(episode.top[key])
-            if text:
-                if key == "episode_metadata/file_path":
-                    # file paths repeat across episodes in some datasets: add the record hash
-                    return f"{text}#{ref.sha1[:12]}"
-                return text
-    return ref.sha1[:20]
+def _episode_flags(episode: DecodedEpisode, path: str, n_source: int, what: str) -> np.ndarray:
+    """A boolean per source step from an episode-level value (e.g. episode_metadata/has_image_1) or
+    a per-step one."""
+    if path in episode.top:
+        return np.full(n_source, bool(np.asarray(episode.top[path]).reshape(-1)[0]))
+    if path in episode.steps:
+        return np.asarray([bool(np.asarray(v).reshape(-1)[0]) for v in episode.steps[path]])
+    raise EpisodeError(f"missing key {path!r} ({what})")
 
 
-def unify_episode(episode: DecodedEpisode, spec: DatasetSpec, ref: RecordRef) -> EpisodeRows:
+def _camera_frames(episode: DecodedEpisode, spec: DatasetSpec, role: str, obs_key: str, frame_index: np.ndarray) -> list:
+    """(LakeFrame, dummy) of each unified step for one camera role; each source frame converted once."""
+    images = episode.steps.get(f"observation/{obs_key}")
+    if images is None:
+        raise EpisodeError(f"missing image key 'observation/{obs_key}' (camera {role})")
+    present_path = spec.camera_present.get(role)
+    present = _episode_flags(episode, present_path, episode.n_steps, f"camera_present of {role}") if present_path else None
+    bgr = role in spec.bgr_cameras
+    converted: dict[int, tuple] = {}
+    out = []
+    for k in frame_index.tolist():
+        if k not in converted:
+            try:
+                frame = lake_jpeg(images[k], bgr=bgr)
+            except EpisodeError as exc:
+                raise EpisodeError(f"{exc} (camera {role}, source step {k})") from None
+            converted[k] = (frame, frame.constant or (present is not None and not present[k]))
+        out.append(converted[k])
+    return out
+
+
+def _states(episode: DecodedEpisode, spec: DatasetSpec, frame_index: np.ndarray) -> list:
+    """The end-effector position of the source step each unified step stores the frame of."""
+    if spec.state is None:
+        return [None] * len(frame_index)
+    values = _slice(_column(episode, spec.state.key), spec.state.key, spec.state.start, STATE_DIM, "state")
+    if not np.all(np.isfinite(values)):
+        bad = int(np.flatnonzero(~np.isfinite(values).all(axis=1))[0])
+        raise EpisodeError(f"non-finite state at step {bad}")
+    return [values[k].astype(np.float32).tolist() for k in frame_index.tolist()]
+
+
+def check_unified_length(n_source: int, hz: float) -> None:
+    """Refuse, before resampling, an episode whose unified length passes the per-episode limit."""
+    n = int(math.ceil(n_source / hz * TARGET_HZ))
+    if n > MAX_UNIFIED_STEPS:
+        raise EpisodeError(f"episode of {n_source} steps at {hz:g} Hz gives {n} unified steps, over the limit of {MAX_UNIFIED_STEPS}")
+
+
+def unify_episode(episode: DecodedEpisode, spec: DatasetSpec, ref: RecordRef, episode_id: str) -> EpisodeRows:
     """All lake rows of one episode; raises EpisodeError (-> quarantine) when it cannot be unified."""
     if episode.n_steps == 0:
         raise EpisodeError("empty episode (no steps)")
+    check_unified_length(episode.n_steps, spec.hz)
     translation, rotation, gripper = extract_actions(episode, spec)
     unified = unify_actions(
         spec.action.kind, translation, rotation, spec.action.rotation.repr, gripper, spec.hz
@@ -113,29 +157,13 @@ def unify_episode(episode: DecodedEpisode, spec: DatasetSpec, ref: RecordRef) ->
     is_terminal_src = episode.steps.get("is_terminal")
     last_terminal = bool(is_terminal_src[-1]) if is_terminal_src else False
 
-    episode_id = episode_identity(episode, ref)
     n = len(unified.times)
-    frames: dict[str, list] = {k: [] for k in ("dataset", "episode_id", "step_id", "camera", "jpeg", "height", "width")}
+    frames: dict[str, list] = {k: [] for k in ("dataset", "episode_id", "step_id", "camera", "jpeg", "height", "width", "dummy")}
     for role, obs_key in spec.cameras.items():
-        images = episode.steps.get(f"observation/{obs_key}")
-        if images is None:
-            raise EpisodeError(f"missing image key 'observation/{obs_key}' (camera {role})")
-        bgr = role in spec.bgr_cameras
-        converted: dict[int, tuple[bytes, int, int]] = {}
-        for j, k in enumerate(unified.frame_index.tolist()):
-            if k not in converted:
-                try:
-                    converted[k] = lake_jpeg(images[k], bgr=bgr)
-                except EpisodeError as exc:
-                    raise EpisodeError(f"{exc} (camera {role}, source step {k})") from None
-            jpeg, h, w = converted[k]
-            frames["dataset"].append(spec.name)
-            frames["episode_id"].append(episode_id)
-            frames["step_id"].append(j)
-            frames["camera"].append(role)
-            frames["jpeg"].append(jpeg)
-            frames["height"].append(h)
-            frames["width"].append(w)
+        for j, (frame, dummy) in enumerate(_camera_frames(episode, spec, role, obs_key, unified.frame_index)):
+            for name, value in (("dataset", spec.name), ("episode_id", episode_id), ("step_id", j), ("camera", role),
+                                ("jpeg", frame.jpeg), ("height", frame.height), ("width", frame.width), ("dummy", dummy)):
+                frames[name].append(value)
 
     step_ids = list(range(n))
     steps = {
@@ -148,6 +176,7 @@ def unify_episode(episode: DecodedEpisode, spec: DatasetSpec, ref: RecordRef) ->
         "is_last": [j == n - 1 for j in step_ids],
         "is_terminal": [j == n - 1 and last_terminal for j in step_ids],
         "language_instruction": [language] * n,
+        "state": _states(episode, spec, unified.frame_index),
     }
     episodes = {
         "dataset": [spec.name],
@@ -157,6 +186,7 @@ def unify_episode(episode: DecodedEpisode, spec: DatasetSpec, ref: RecordRef) ->
         "source_hz": [spec.hz],
         "language_instruction": [language],
         "source": [ref.source],
+        "split": [ref.split],
         "source_shard": [ref.shard],
         "record_index": [ref.index],
         "record_sha1": [ref.sha1],
@@ -164,5 +194,5 @@ def unify_episode(episode: DecodedEpisode, spec: DatasetSpec, ref: RecordRef) ->
     return EpisodeRows(episode_id, {"episodes": episodes, "steps": steps, "frames": frames})
 
 
-def record_ref(dataset: str, source: str, shard: str, index: int, raw: bytes) -> RecordRef:
-    return RecordRef(dataset, source, shard, index, hashlib.sha1(raw).hexdigest())
+def record_ref(dataset: str, source: str, split: str, shard: str, index: int, raw: bytes) -> RecordRef:
+    return RecordRef(dataset, source, split, shard, index, hashlib.sha1(raw).hexdigest())

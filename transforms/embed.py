@@ -4,7 +4,8 @@
                  | ToEmbeddingRows | WriteLakePartitions | CollectStagedFiles
 
 Frames that fail to decode reach the handler as `DecodeFailure` and come out as quarantine rows;
-embedding proceeds for the rest. Each frames file gives its own embeddings file(s), named from the
+embedding proceeds for the rest. Placeholder frames (`dummy`) are skipped: frames = embedded +
+quarantined + dummy. Each frames file gives its own embeddings file(s), named from the
 encoder, its weights hash and the frames file, so incremental runs embed only new frames files."""
 
 from __future__ import annotations
@@ -51,10 +52,13 @@ class DecodeFailure:
 
 
 def _decode_record_batch(task: FramesTask, batch) -> list[tuple[FrameKey, Any]]:
-    """One record batch of a frames file -> (key, decoded frame or DecodeFailure), in file order."""
+    """One record batch of a frames file -> (key, decoded frame or DecodeFailure), in file order.
+    Placeholder frames (dummy) are never embedded: they are not in the output."""
     d = batch.to_pydict()
     out: list[tuple[FrameKey, Any]] = []
-    for ds, ep, st, cam, jpeg in zip(d["dataset"], d["episode_id"], d["step_id"], d["camera"], d["jpeg"]):
+    for ds, ep, st, cam, jpeg, dummy in zip(d["dataset"], d["episode_id"], d["step_id"], d["camera"], d["jpeg"], d["dummy"]):
+        if dummy:
+            continue
         key = FrameKey(ds, ep, int(st), cam, task.rel_path)
         try:
             value: Any = decode_rgb(jpeg)
@@ -92,7 +96,7 @@ class ReadFramesFn(beam.DoFn):
     def process(self, task: FramesTask):
         import pyarrow.parquet as pq
 
-        cols = ["dataset", "episode_id", "step_id", "camera", "jpeg"]
+        cols = ["dataset", "episode_id", "step_id", "camera", "jpeg", "dummy"]
         batches = pq.ParquetFile(task.path).iter_batches(batch_size=self._batch_rows, columns=cols)
         if self._pool is None:
             for batch in batches:

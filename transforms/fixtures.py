@@ -1,8 +1,17 @@
 """Synthetic Open-X fixtures: tfds RLDS builder dirs named and shaped like the real datasets (feature
-keys, nesting, dtypes, JPEG/PNG encoding, control rate, from ../shared/oxe_datasets.json and the real
-features.json of bridge and language_table), with smooth end-effector motion and images rendered
-from it. Each raw action is derived from a known ground-truth motion, so tests can check that the
-adapters recover it."""
+keys, nesting, dtypes, JPEG/PNG encoding, control rate, from the shared Open-X facts copied into
+tests/data/oxe_datasets.json and the real features.json of bridge and language_table), with smooth
+end-effector motion and images rendered from it. Each raw action is derived from a known
+ground-truth motion, so tests can check that the adapters recover it.
+
+Real exports have quirks, each a fixture option of its own (`QUIRKS`):
+- `int_ids`: `episode_metadata/episode_id` an int32 unique only within one `file_path` (0 included),
+  as BridgeData V2's tfds export numbers the trajectories of each raw file;
+- `val_repeats_train`: a `val` split holding the very records of `train`;
+- `dummy_frames`: in every third episode one camera is missing: RLDS stores a constant (black) frame
+  for it, flagged `has_image_k = False` where the layout has those flags.
+`bridge_dataset` (BridgeData V2 as rail-berkeley exports it, not a registry row: a spec file is
+written beside it) has integer ids per file path by nature."""
 
 from __future__ import annotations
 
@@ -158,6 +167,8 @@ class Layout:
     gripper: str = "close_midway"
     episode_id: bool = False
     episode_metadata: bool = False
+    metadata_ids: bool = False  # episode_metadata/episode_id: int32, unique only within a file_path
+    camera_flags: bool = False  # episode_metadata/has_image_k per image key (and has_language)
     language_embedding: bool = True
     extra_obs: dict[str, int] = field(default_factory=dict)
 
@@ -199,13 +210,37 @@ LAYOUTS: dict[str, Layout] = {l.name: l for l in [
     Layout("language_table", 10, {"rgb": (360, 640)}, F(("xy",)), language="codes", rotate=False, gripper="open",
            episode_id=True, language_embedding=False,
            extra_obs={"effector_translation": 2, "effector_target_translation": 2}),
+    Layout("bridge_dataset", 5, {"image_0": (256, 256), "image_1": (256, 256), "image_2": (256, 256), "image_3": (256, 256)},
+           F(("dpos", "drot_euler", "g_open01")), language="step_text", state_dim=7, episode_metadata=True,
+           metadata_ids=True, camera_flags=True),
     Layout("toto", 30, {"image": (480, 640)},
            {"world_vector": F(("dpos",)), "rotation_delta": F(("drot_euler",)), "open_gripper": F(("g_open01",), "bool", scalar=True),
             "terminate_episode": F(("terminate",), scalar=True)},
            state_dim=7),
 ]}
 
-DEFAULT_DATASETS = tuple(LAYOUTS)
+# what `rtcache fixtures` writes by default: the registry's datasets (bridge_dataset is a lab format)
+DEFAULT_DATASETS = tuple(n for n in LAYOUTS if n != "bridge_dataset")
+QUIRKS = ("int_ids", "val_repeats_train", "dummy_frames")
+FILE_PATH_EPISODES = 4  # with integer ids: episodes per source file path
+
+# Spec files written beside fixtures whose dataset is not a registry row (the format a lab uses).
+FIXTURE_SPECS = {
+    "bridge_dataset": {
+        "name": "bridge_dataset", "hz": 5,
+        "cameras": {"front": "image_0", "side": "image_1", "side2": "image_2", "wrist": "image_3"},
+        "camera_present": {"front": "episode_metadata/has_image_0", "side": "episode_metadata/has_image_1",
+                           "side2": "episode_metadata/has_image_2", "wrist": "episode_metadata/has_image_3"},
+        "language": "language_instruction",
+        "state": {"key": "observation/state", "start": 0},
+        "action": {"kind": "eef_delta", "translation": {"key": "action", "start": 0},
+                   "rotation": {"key": "action", "start": 3, "repr": "euler"},
+                   "gripper": {"key": "action", "index": 6, "convention": "open_is_1"}},
+        "notes": "BridgeData V2 (rail-berkeley bridge_dataset 1.0.0): 7-D end-effector deltas, gripper 1 = open; "
+                 "episode_id is unique only within a file_path; has_image_k flags placeholder cameras.",
+        "source": "rail-berkeley/bridge_data_v2 tfds export (feature names and types)",
+    },
+}
 
 
 def scaled_size(hw: tuple[int, int], image_size: Optional[int]) -> tuple[int, int]:
@@ -247,7 +282,7 @@ def render_frame(position: np.ndarray, rotation: Rotation, gripper: float, view:
     return np.clip(img * 255, 0, 255).astype(np.uint8)
 
 
-def _features(layout: Layout, hw: dict[str, tuple[int, int]], sample: Motion):
+def _features(layout: Layout, hw: dict[str, tuple[int, int]], sample: Motion, int_ids: bool = False):
     import tensorflow_datasets as tfds
 
     tf_ = tfds.features
@@ -267,7 +302,7 @@ def _features(layout: Layout, hw: dict[str, tuple[int, int]], sample: Motion):
     elif layout.language == "codes":
         obs["instruction"] = tf_.Tensor(shape=(512,), dtype=np.int32)
     else:
-        step["language_instruction"] = tf_.Tensor(shape=(), dtype=np.str_)
+        step["language_instruction"] = tf_.Text() if layout.language == "step_text" else tf_.Tensor(shape=(), dtype=np.str_)
         step["language_embedding"] = tf_.Tensor(shape=(512,), dtype=np.float32)
         step["discount"] = tf_.Scalar(dtype=np.float32)
 
@@ -292,7 +327,13 @@ def _features(layout: Layout, hw: dict[str, tuple[int, int]], sample: Motion):
     if layout.episode_id:
         top["episode_id"] = tf_.Tensor(shape=(), dtype=np.str_)
     if layout.episode_metadata:
-        top["episode_metadata"] = tf_.FeaturesDict({"file_path": tf_.Tensor(shape=(), dtype=np.str_)})
+        meta: dict = {"file_path": tf_.Tensor(shape=(), dtype=np.str_)}
+        if layout.metadata_ids or int_ids:
+            meta["episode_id"] = tf_.Scalar(dtype=np.int32)
+        if layout.camera_flags:
+            meta.update({f"has_image_{k}": tf_.Scalar(dtype=np.bool_) for k in range(len(layout.images))})
+            meta["has_language"] = tf_.Scalar(dtype=np.bool_)
+        top["episode_metadata"] = tf_.FeaturesDict(meta)
     return tf_.FeaturesDict(top)
 
 
@@ -301,7 +342,25 @@ def motion_for(layout: Layout, seed: int, index: int) -> Motion:
     return synth_motion(episode_rng(seed, layout.name, index), layout.hz, layout.rotate, layout.gripper)
 
 
-def _episode(layout: Layout, seed: int, index: int, hw: dict[str, tuple[int, int]]) -> dict:
+def dummy_camera(layout: Layout, index: int, quirks: frozenset) -> Optional[str]:
+    """The image key stored as a placeholder in this episode (the `dummy_frames` quirk), if any."""
+    if "dummy_frames" in quirks and index % 3 == 1 and len(layout.images) > 1:
+        return list(layout.images)[-1]
+    return None
+
+
+def _metadata(layout: Layout, seed: int, index: int, dummy: Optional[str], int_ids: bool) -> dict:
+    if not int_ids:
+        return {"file_path": f"/data/{layout.name}/episode_{seed}_{index:05d}.npy"}
+    meta: dict = {"file_path": f"/data/{layout.name}/raw/seed{seed}/traj_group{index // FILE_PATH_EPISODES}.npy",
+                  "episode_id": np.int32(index % FILE_PATH_EPISODES)}
+    if layout.camera_flags:
+        meta.update({f"has_image_{k}": key != dummy for k, key in enumerate(layout.images)})
+        meta["has_language"] = True
+    return meta
+
+
+def _episode(layout: Layout, seed: int, index: int, hw: dict[str, tuple[int, int]], quirks: frozenset = frozenset()) -> dict:
     m = motion_for(layout, seed, index)
     rng = episode_rng(seed + 1, layout.name, index)
     instruction = rng.choice(TASKS).format(o=rng.choice(OBJECTS))
@@ -312,10 +371,14 @@ def _episode(layout: Layout, seed: int, index: int, hw: dict[str, tuple[int, int
     else:
         actions = layout.action.values(m)
     T = m.n_steps
+    dummy = dummy_camera(layout, index, quirks)
     steps = []
     for k in range(T):
         obs: dict = {}
         for view, key in enumerate(layout.images):
+            if key == dummy:
+                obs[key] = np.zeros((*hw[key], 3), np.uint8)  # RLDS's placeholder for a missing camera
+                continue
             img = render_frame(m.positions[k], m.rotations[k], m.gripper[k], view, hw[key], hue)
             obs[key] = img[..., ::-1].copy() if key in layout.bgr else img
         if layout.state_dim:
@@ -355,44 +418,69 @@ def _episode(layout: Layout, seed: int, index: int, hw: dict[str, tuple[int, int
     if layout.episode_id:
         ep["episode_id"] = f"{layout.name}-{seed}-{index:05d}"
     if layout.episode_metadata:
-        ep["episode_metadata"] = {"file_path": f"/data/{layout.name}/episode_{seed}_{index:05d}.npy"}
+        ep["episode_metadata"] = _metadata(layout, seed, index, dummy, layout.metadata_ids or "int_ids" in quirks)
     return ep
+
+
+def _check_quirks(layout: Layout, quirks: frozenset) -> None:
+    from schemas.errors import RTCacheError
+
+    unknown = sorted(set(quirks) - set(QUIRKS))
+    if unknown:
+        raise RTCacheError(f"unknown fixture quirk {unknown[0]!r} (known: {', '.join(QUIRKS)})")
+    if "int_ids" in quirks and not layout.episode_metadata:
+        raise RTCacheError(f"quirk int_ids needs a dataset with episode_metadata ({layout.name} has none)")
 
 
 def write_fixture(
     out: str | Path, name: str, episodes: int = 4, seed: int = 0, image_size: Optional[int] = DEFAULT_IMAGE_SIZE,
-    start_index: int = 0,
+    start_index: int = 0, quirks: Sequence[str] = (),
 ) -> Path:
-    """Write one fixture dataset as a tfds builder dir out/<name>/<version>; returns that dir."""
+    """Write one fixture dataset as a tfds builder dir out/<name>/<version>; returns that dir. A
+    dataset that is not a registry row gets its spec file beside it, out/<name>.spec.json."""
     import tensorflow_datasets as tfds
     from absl import logging as absl_logging
 
     tfds.disable_progress_bar()
     absl_logging.set_verbosity(absl_logging.ERROR)
     layout = LAYOUTS[name]
+    quirks = frozenset(quirks)
+    _check_quirks(layout, quirks)
     hw = {k: scaled_size(v, image_size) for k, v in layout.images.items()}
     sample = motion_for(layout, seed, start_index)
-    features = _features(layout, hw, sample)
-    examples = [(i, _episode(layout, seed, i, hw)) for i in range(start_index, start_index + episodes)]
+    features = _features(layout, hw, sample, "int_ids" in quirks)
+    examples = [(i, _episode(layout, seed, i, hw, quirks)) for i in range(start_index, start_index + episodes)]
+    splits = {"train": examples, **({"val": examples} if "val_repeats_train" in quirks else {})}
     with contextlib.redirect_stdout(io.StringIO()):  # tfds prints "Downloading and preparing ..."
         tfds.dataset_builders.store_as_tfds_dataset(
-            name=name, version=FIXTURE_VERSION, features=features, split_datasets={"train": examples},
+            name=name, version=FIXTURE_VERSION, features=features, split_datasets=splits,
             data_dir=str(out), disable_shuffling=True,
             description=f"RT-Cache synthetic fixture shaped like Open-X {name} (seed {seed}).",
         )
+    if name in FIXTURE_SPECS:
+        import json
+
+        spec_path(out, name).write_text(json.dumps(FIXTURE_SPECS[name], indent=1) + "\n")
     return Path(out) / name / FIXTURE_VERSION
+
+
+def spec_path(out: str | Path, name: str) -> Path:
+    """Where write_fixture puts the spec file of a dataset that is not a registry row."""
+    return Path(out) / f"{name}.spec.json"
 
 
 def write_fixtures(
     out: str | Path, datasets: Sequence[str] = DEFAULT_DATASETS, episodes: int = 4, seed: int = 0,
-    image_size: Optional[int] = DEFAULT_IMAGE_SIZE,
+    image_size: Optional[int] = DEFAULT_IMAGE_SIZE, quirks: Sequence[str] = (),
 ) -> list[Path]:
     unknown = [d for d in datasets if d not in LAYOUTS]
     if unknown:
         from schemas.errors import RTCacheError
 
         raise RTCacheError(f"unknown fixture dataset {unknown[0]!r} (known: {', '.join(LAYOUTS)})")
-    paths = [write_fixture(out, d, episodes, seed, image_size) for d in datasets]
+    for d in datasets:
+        _check_quirks(LAYOUTS[d], frozenset(quirks))
+    paths = [write_fixture(out, d, episodes, seed, image_size, quirks=quirks) for d in datasets]
     scratch = Path(out) / "downloads"  # tfds leaves an empty download dir beside the builders
     if scratch.is_dir() and not any(scratch.iterdir()):
         scratch.rmdir()

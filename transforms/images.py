@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+from dataclasses import dataclass
 
 from schemas.errors import EpisodeError
 
@@ -47,8 +48,44 @@ def encode_jpeg(rgb, quality: int = JPEG_QUALITY) -> bytes:
     return buf.getvalue()
 
 
-def lake_jpeg(data: bytes, bgr: bool = False) -> tuple[bytes, int, int]:
-    """(jpeg bytes, height, width) for one stored image.
+CONSTANT_TOLERANCE = 2  # grey levels: a placeholder frame is one colour, up to JPEG rounding
+# A JPEG of one colour costs under ~0.05 bytes a pixel (every block is a DC value and an end of
+# block); real frames cost ten times that. Only JPEGs under this size are decoded to check.
+_CONSTANT_JPEG_BYTES_PER_PIXEL = 0.25
+_JPEG_HEADER_BYTES = 2048
+
+
+def is_constant(rgb) -> bool:
+    """Whether an image is one colour (what RLDS stores for a camera an episode lacks)."""
+    import numpy as np
+
+    arr = np.asarray(rgb)
+    return arr.size == 0 or int(arr.max()) - int(arr.min()) <= CONSTANT_TOLERANCE
+
+
+def _jpeg_is_constant(data: bytes, height: int, width: int) -> bool:
+    """A constant-colour check that decodes only small JPEGs, at 1/8 scale (the DCT's DC terms:
+    exactly the block means)."""
+    if len(data) > _JPEG_HEADER_BYTES + _CONSTANT_JPEG_BYTES_PER_PIXEL * height * width:
+        return False
+    import simplejpeg
+
+    try:
+        return is_constant(simplejpeg.decode_jpeg(data, colorspace="RGB", min_height=1, min_width=1))
+    except ValueError:
+        return False  # a JPEG simplejpeg refuses is not judged here; the embedder reports it
+
+
+@dataclass(frozen=True)
+class LakeFrame:
+    jpeg: bytes
+    height: int
+    width: int
+    constant: bool  # one colour: a placeholder, stored with dummy = true
+
+
+def lake_jpeg(data: bytes, bgr: bool = False) -> LakeFrame:
+    """One stored image as the lake keeps it.
 
     A JPEG source is checked (start and end markers, a readable header) and kept byte for byte; a
     full decode is left to the embedder, which quarantines what fails then."""
@@ -62,12 +99,12 @@ def lake_jpeg(data: bytes, bgr: bool = False) -> tuple[bytes, int, int]:
                 raise EpisodeError("truncated JPEG (no end-of-image marker)")
             with Image.open(io.BytesIO(data)) as img:
                 width, height = img.size
-            return bytes(data), height, width
+            return LakeFrame(bytes(data), height, width, _jpeg_is_constant(bytes(data), height, width))
         img = _decode(data)
         if bgr:
             r, g, b = img.split()
             img = Image.merge("RGB", (b, g, r))
-        return encode_jpeg(img), img.height, img.width
+        return LakeFrame(encode_jpeg(img), img.height, img.width, is_constant(img))
     except EpisodeError:
         raise
     except Exception as exc:

@@ -1,15 +1,23 @@
 """The ingest pipeline: TFRecord shards -> decoded episodes -> unified rows -> staged Parquet files.
 
-    shards | ReadShardRecords | UnifyEpisodes | WriteLakePartitions | CollectStagedFiles
+    shards | ReadEpisodeKeys | GroupByDataset | AssignIdentities ----------------+ (side input)
+    shards | ReadShardRecords | UnifyEpisodes(identities) | WriteLakePartitions | CollectStagedFiles
 
-One element type flows after decoding, `TableRows` (quarantine entries are rows of the quarantine
-table), so the pipeline needs no tagged outputs and runs the same on every runner.
+A first, cheap pass reads each record's content hash and source identifiers (no step is decoded),
+so that every episode's id, and whether it is a copy of another, is decided for the whole dataset
+before any episode is unified (transforms/identity.py). The second pass reads the shards again: a
+shuffle of whole episodes would hold the dataset in memory.
+
+One element type flows after decoding, `TableRows` (quarantine and duplicate entries are rows of
+their tables), so the pipeline needs no tagged outputs and runs the same on every runner.
 
 Per-episode problems become `quarantine` rows; records lost to a corrupt shard are quarantined one
-by one (dataset_info.json says how many there were), so input = ingested + quarantined + filtered."""
+by one (dataset_info.json says how many there were), so input = ingested + quarantined + filtered
++ duplicate."""
 
 from __future__ import annotations
 
+import hashlib
 import sys
 from dataclasses import dataclass
 from typing import Any, Iterable, Optional, Sequence
@@ -19,11 +27,14 @@ import apache_beam as beam
 from schemas.errors import EpisodeError
 from schemas.spec import DatasetSpec
 from transforms.adapters import record_ref, unify_episode
+from transforms.identity import EpisodeKey, Identity, assign_identities
 from transforms.lakeio import TableRows, WriteLakePartitionsFn, run_to_staging
-from transforms.rlds import Shard, ShardCorruption, decode_episode, load_features, read_tfrecords, skip_image_decoders
+from transforms.rlds import (Shard, ShardCorruption, decode_episode, load_features, read_tfrecords, record_identifiers,
+                             skip_image_decoders)
 from warehouse.lake import FileEntry
 
 QUARANTINE = "quarantine"
+DUPLICATES = "duplicates"
 
 
 @dataclass(frozen=True)
@@ -34,6 +45,7 @@ class ShardTask:
     source: str
     shard: Shard
     input_hash: str
+    split_order: int = 0  # the split's place in dataset_info.json: earlier splits' copies land
 
 
 def _quarantine_rows(task: ShardTask, reference: str, reason: str) -> TableRows:
@@ -83,8 +95,55 @@ class ReadShardRecordsFn(beam.DoFn):
             self._bar.close()
 
 
+class ReadEpisodeKeysFn(beam.DoFn):
+    """The first pass: each readable record's content hash and source identifiers. What cannot be
+    read is left to the second pass, which quarantines it."""
+
+    def __init__(self, specs: dict[str, DatasetSpec]):
+        self._specs = specs
+
+    def process(self, task: ShardTask):
+        keys = self._specs[task.dataset].episode_keys
+        try:
+            for index, raw in read_tfrecords(task.shard.path):
+                yield EpisodeKey(task.dataset, task.source, task.shard.split, task.split_order, task.shard.name,
+                                 task.shard.index, index, hashlib.sha1(raw).hexdigest(), record_identifiers(raw, keys))
+        except (ShardCorruption, OSError):
+            return
+
+
+def _identities_of(kv, existing: dict[str, dict[str, str]]) -> list[tuple[tuple[str, str], Identity]]:
+    dataset, keys = kv
+    return [((dataset, ref), ident) for ref, ident in assign_identities(keys, existing.get(dataset, {})).items()]
+
+
+class AssignIdentities(beam.PTransform):
+    """Composite: shard tasks -> ((dataset, reference), Identity) for every readable record."""
+
+    def __init__(self, specs: dict[str, DatasetSpec], existing: dict[str, dict[str, str]]):
+        super().__init__()
+        self._specs = specs
+        self._existing = existing
+
+    def expand(self, tasks):
+        return (
+            tasks
+            | "ReadEpisodeKeys" >> beam.ParDo(ReadEpisodeKeysFn(self._specs))
+            | "KeysByDataset" >> beam.Map(lambda key: (key.dataset, key))
+            | "GroupKeysByDataset" >> beam.GroupByKey()
+            | "DecideIdentities" >> beam.FlatMap(_identities_of, self._existing)
+        )
+
+
+def _duplicate_rows(task: ShardTask, reference: str, duplicate_of: str) -> TableRows:
+    row = {"dataset": task.dataset, "source": task.source, "split": task.shard.split, "reference": reference,
+           "duplicate_of": duplicate_of}
+    return TableRows(DUPLICATES, task.dataset, task.input_hash, reference, {k: [v] for k, v in row.items()})
+
+
 class UnifyEpisodesFn(beam.DoFn):
-    """Decode a record with its builder's features and unify it; features load once per worker."""
+    """Decode a record with its builder's features and unify it under the id decided for it (a copy
+    of another record becomes a duplicates row, undecoded); features load once per worker."""
 
     def __init__(self, specs: dict[str, DatasetSpec]):
         self._specs = specs
@@ -99,16 +158,23 @@ class UnifyEpisodesFn(beam.DoFn):
             self._features[builder_dir] = (features, skip_image_decoders(features))
         return self._features[builder_dir]
 
-    def process(self, item):
+    def process(self, item, identities):
         if isinstance(item, TableRows):  # quarantined while reading: pass through
             yield item
             return
         task, index, raw = item
-        ref = record_ref(task.dataset, task.source, task.shard.name, index, raw)
+        ref = record_ref(task.dataset, task.source, task.shard.split, task.shard.name, index, raw)
+        identity = identities.get((task.dataset, ref.reference))
+        if identity is None:  # read now but not by the first pass: the shard changed under us
+            yield _quarantine_rows(task, ref.reference, "record was not readable when episode identities were decided")
+            return
+        if identity.is_duplicate:
+            yield _duplicate_rows(task, ref.reference, identity.duplicate_of)
+            return
         try:
             features, decoders = self._features_for(task.source)
             episode = decode_episode(features, raw, decoders)
-            rows = unify_episode(episode, self._specs[task.dataset], ref)
+            rows = unify_episode(episode, self._specs[task.dataset], ref, identity.episode_id)
         except EpisodeError as exc:
             yield _quarantine_rows(task, ref.reference, str(exc))
             return
@@ -117,20 +183,26 @@ class UnifyEpisodesFn(beam.DoFn):
 
 
 class IngestShards(beam.PTransform):
-    """Composite: shard tasks -> staged Parquet files (one FileEntry per file written)."""
+    """Composite: shard tasks -> staged Parquet files (one FileEntry per file written).
 
-    def __init__(self, specs: dict[str, DatasetSpec], lake: str, staging_subdir: str, progress_total: int = 0):
+    `existing`: per dataset, the episode ids already in the lake and their content hashes (an
+    append); a record with one of those contents is a duplicate, and those ids are taken."""
+
+    def __init__(self, specs: dict[str, DatasetSpec], lake: str, staging_subdir: str, progress_total: int = 0,
+                 existing: Optional[dict[str, dict[str, str]]] = None):
         super().__init__()
         self._specs = specs
         self._lake = lake
         self._subdir = staging_subdir
         self._progress_total = progress_total
+        self._existing = existing or {}
 
     def expand(self, tasks):
+        identities = tasks | "AssignIdentities" >> AssignIdentities(self._specs, self._existing)
         return (
             tasks
             | "ReadShardRecords" >> beam.ParDo(ReadShardRecordsFn(self._progress_total))
-            | "UnifyEpisodes" >> beam.ParDo(UnifyEpisodesFn(self._specs))
+            | "UnifyEpisodes" >> beam.ParDo(UnifyEpisodesFn(self._specs), identities=beam.pvalue.AsDict(identities))
             | "WriteLakePartitions" >> beam.ParDo(WriteLakePartitionsFn(self._lake, self._subdir))
         )
 
@@ -143,9 +215,10 @@ def run_ingest_pipeline(
     pipeline_args: Sequence[str] = (),
     pipeline: Optional[beam.Pipeline] = None,
     progress: bool = False,
+    existing: Optional[dict[str, dict[str, str]]] = None,
 ) -> list[FileEntry]:
     """Run the ingest on the given (or a new) pipeline; returns the staged files it wrote."""
     tasks = list(tasks)
     total = sum(t.shard.expected_records for t in tasks) if progress else 0
-    return run_to_staging(lake, staging_subdir, "Ingest", tasks, IngestShards(specs, lake, staging_subdir, total),
-                          pipeline_args, pipeline)
+    return run_to_staging(lake, staging_subdir, "Ingest", tasks,
+                          IngestShards(specs, lake, staging_subdir, total, existing), pipeline_args, pipeline)

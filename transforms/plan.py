@@ -6,11 +6,12 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import dataclass
-from typing import Iterable, Optional
+from typing import Iterable, Optional, Sequence
 
 from schemas.errors import SourceError
 from schemas.lake import LAKE_SCHEMA_VERSION, TARGET_HZ
 from schemas.spec import DatasetSpec
+from transforms.identity import IDENTITY_SCHEME
 from transforms.images import JPEG_QUALITY
 from transforms.ingest import ShardTask
 from transforms.rlds import Source, resolve_source
@@ -31,13 +32,16 @@ class DatasetPlan:
         return self.spec.filter_reason
 
     def tasks(self) -> list[ShardTask]:
-        return [ShardTask(self.name, self.source.path, shard, self.input_hash) for shard in self.source.shards]
+        order = {split: i for i, split in enumerate(self.source.splits)}
+        return [ShardTask(self.name, self.source.path, shard, self.input_hash, order.get(shard.split, 0))
+                for shard in self.source.shards]
 
     def input_record(self) -> dict:
         return {
             "dataset": self.name,
             "path": self.source.path,
             "version": self.source.version,
+            "splits": list(self.source.splits),
             "shards": [
                 {"file": s.name, "split": s.split, "records": s.expected_records, "bytes": s.size, "sha256": s.sha256}
                 for s in self.source.shards
@@ -46,9 +50,10 @@ class DatasetPlan:
 
 
 def dataset_input_hash(source: Source, spec: DatasetSpec) -> str:
-    """Same shards (by content, not path) + same spec + same schema -> same hash."""
+    """Same shards (by content, not path) + same spec + same schema and identity rule -> same hash."""
     blob = {
         "schema": LAKE_SCHEMA_VERSION,
+        "identity": IDENTITY_SCHEME,
         "target_hz": TARGET_HZ,
         "jpeg_quality": JPEG_QUALITY,
         "spec": spec.config_hash(),
@@ -57,15 +62,17 @@ def dataset_input_hash(source: Source, spec: DatasetSpec) -> str:
     return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()
 
 
-def plan_ingest(source_dirs: Iterable[str], specs: dict[str, DatasetSpec]) -> list[DatasetPlan]:
-    """Resolve every source; raise SourceError (naming the path) on the first unusable one."""
+def plan_ingest(source_dirs: Iterable[str], specs: dict[str, DatasetSpec],
+                splits: Optional[Sequence[str]] = None) -> list[DatasetPlan]:
+    """Resolve every source (every split, or the named ones); raise SourceError (naming the path)
+    on the first unusable one."""
     plans: list[DatasetPlan] = []
     seen: dict[str, str] = {}
     dirs = list(source_dirs)
     if not dirs:
         raise SourceError("--source", "no source directory given")
     for d in dirs:
-        source = resolve_source(d)
+        source = resolve_source(d, splits)
         spec = specs.get(source.name)
         if spec is None:
             raise SourceError(source.path, f"dataset {source.name!r} has no registry entry and no --spec file")

@@ -8,7 +8,7 @@ import json
 import struct
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterator, Optional, Sequence
 
 import numpy as np
 
@@ -41,6 +41,7 @@ class Source:
     name: str
     version: str
     shards: tuple[Shard, ...]
+    splits: tuple[str, ...] = ()  # the splits read, in dataset_info.json's order
 
     @property
     def expected_episodes(self) -> int:
@@ -112,46 +113,103 @@ def _builder_dir(path: Path) -> Path:
     raise SourceError(str(path), "not a tfds builder directory (no dataset_info.json)")
 
 
-def resolve_source(path: str | Path) -> Source:
-    """Check that `path` is a readable tfds builder dir and list its shards with checksums."""
+@dataclass(frozen=True)
+class SplitInfo:
+    """One split of dataset_info.json: its name, the record count of each shard, the file template."""
+
+    name: str
+    shard_lengths: tuple[int, ...]
+    template: str
+
+
+def _read_info(p: Path) -> tuple[str, str, list[SplitInfo], str]:
+    """(dataset name, file format, splits, version) from dataset_info.json; a malformed file is one
+    error naming it."""
+    info_path = p / "dataset_info.json"
+    try:
+        info = json.loads(info_path.read_text())
+        name = info.get("name")
+        file_format = info.get("fileFormat", "tfrecord")
+        splits = [SplitInfo(str(sp["name"]), tuple(int(x) for x in sp.get("shardLengths", [])),
+                            str(sp.get("filepathTemplate", "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}")))
+                  for sp in info.get("splits", [])]
+        version = str(info.get("version", p.name))
+    except (OSError, ValueError) as exc:
+        raise SourceError(str(info_path), f"unreadable dataset_info.json: {exc}") from None
+    except (KeyError, TypeError, AttributeError) as exc:
+        raise SourceError(str(info_path), f"malformed dataset_info.json: {type(exc).__name__}: {exc}") from None
+    if not name or not isinstance(name, str):
+        raise SourceError(str(info_path), "dataset_info.json has no dataset name")
+    if file_format != "tfrecord":
+        raise SourceError(str(p), f"unsupported file format {file_format!r} (only tfrecord)")
+    return name, file_format, splits, version
+
+
+def _split_shards(p: Path, name: str, file_format: str, split: SplitInfo) -> list[Shard]:
+    n = len(split.shard_lengths)
+    shards = []
+    for i, expected in enumerate(split.shard_lengths):
+        fname = (
+            split.template.replace("{DATASET}", name)
+            .replace("{SPLIT}", split.name)
+            .replace("{FILEFORMAT}", file_format)
+            .replace("{SHARD_X_OF_Y}", f"{i:05d}-of-{n:05d}")
+            .replace("{SHARD_INDEX}", f"{i:05d}")
+            .replace("{NUM_SHARDS}", f"{n:05d}")
+        )
+        fpath = p / fname
+        if fpath.resolve().parent != p.resolve():
+            raise SourceError(str(p / "dataset_info.json"), f"shard name {fname!r} points outside the builder directory")
+        if not fpath.is_file():
+            raise SourceError(str(fpath), "shard listed in dataset_info.json is missing")
+        shards.append(Shard(str(fpath), split.name, i, expected, fpath.stat().st_size, _sha256(fpath)))
+    return shards
+
+
+def resolve_source(path: str | Path, splits: Optional[Sequence[str]] = None) -> Source:
+    """Check that `path` is a readable tfds builder dir and list its shards with checksums: every
+    split by default, else the named ones (an unknown split name is an error naming the path)."""
     p = Path(path).expanduser()
     if not p.exists():
         raise SourceError(str(p), "source directory does not exist")
     p = _builder_dir(p)
     if not (p / "features.json").is_file():
         raise SourceError(str(p), "not a tfds builder directory (no features.json)")
-    try:
-        info = json.loads((p / "dataset_info.json").read_text())
-    except (OSError, ValueError) as exc:
-        raise SourceError(str(p / "dataset_info.json"), f"unreadable dataset_info.json: {exc}") from None
-    name = info.get("name")
-    if not name:
-        raise SourceError(str(p / "dataset_info.json"), "dataset_info.json has no dataset name")
-    file_format = info.get("fileFormat", "tfrecord")
-    if file_format != "tfrecord":
-        raise SourceError(str(p), f"unsupported file format {file_format!r} (only tfrecord)")
-    shards: list[Shard] = []
-    for split in info.get("splits", []):
-        lengths = [int(x) for x in split.get("shardLengths", [])]
-        template = split.get("filepathTemplate", "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}")
-        n = len(lengths)
-        for i, expected in enumerate(lengths):
-            fname = (
-                template.replace("{DATASET}", name)
-                .replace("{SPLIT}", split["name"])
-                .replace("{FILEFORMAT}", file_format)
-                .replace("{SHARD_X_OF_Y}", f"{i:05d}-of-{n:05d}")
-                .replace("{SHARD_INDEX}", f"{i:05d}")
-                .replace("{NUM_SHARDS}", f"{n:05d}")
-            )
-            fpath = p / fname
-            if not fpath.is_file():
-                raise SourceError(str(fpath), "shard listed in dataset_info.json is missing")
-            shards.append(Shard(str(fpath), split["name"], i, expected, fpath.stat().st_size, _sha256(fpath)))
+    name, file_format, all_splits, version = _read_info(p)
+    available = [sp.name for sp in all_splits]
+    unknown = [sp for sp in (splits or ()) if sp not in available]
+    if unknown:
+        raise SourceError(str(p), f"no split {unknown[0]!r} (has: {', '.join(available) or 'none'})")
+    chosen = [sp for sp in all_splits if not splits or sp.name in splits]
+    shards = [shard for sp in chosen for shard in _split_shards(p, name, file_format, sp)]
     if not shards:
         raise SourceError(str(p), "dataset_info.json lists no shards")
-    version = info.get("version", p.name)
-    return Source(str(p), name, str(version), tuple(shards))
+    return Source(str(p), name, version, tuple(shards), tuple(sp.name for sp in chosen))
+
+
+def record_identifiers(raw: bytes, keys: tuple[str, ...]) -> Optional[str]:
+    """The source's own identifiers of a serialized episode (its top-level `keys`, those present),
+    read from the tf.train.Example without decoding the steps; None when it has none or does not
+    parse (the unify pass then quarantines it with the reason)."""
+    from tensorflow.core.example import example_pb2
+
+    from transforms.identity import compose_identifiers
+
+    try:
+        feature = example_pb2.Example.FromString(raw).features.feature
+    except Exception:
+        return None
+    values = []
+    for key in keys:
+        if key not in feature:
+            continue
+        f = feature[key]
+        kind = f.WhichOneof("kind")
+        if kind == "bytes_list":
+            values.append(b"/".join(f.bytes_list.value))
+        elif kind == "int64_list":
+            values.append("/".join(str(int(v)) for v in f.int64_list.value))
+    return compose_identifiers(values)
 
 
 def load_features(builder_dir: str):
