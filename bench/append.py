@@ -50,6 +50,32 @@ def _list16(v: np.ndarray) -> pa.Array:
     return pa.ListArray.from_arrays(pa.array(np.arange(0, n * d + 1, d, dtype=np.int32)), pa.array(v.reshape(-1)))
 
 
+def synthetic_steps(ds: str, episodes: list[str], steps: list[int], rng) -> pa.Table:
+    """Steps rows for synthetic embedded frames (every embedding has its step: a commit checks it)."""
+    from schemas.lake import STEPS
+
+    n = len(episodes)
+    actions = rng.normal(0, 0.01, (n, 7)).astype(np.float32)
+    return pa.table({
+        "dataset": [ds] * n, "episode_id": episodes, "step_id": pa.array(steps, pa.int32()),
+        "t": pa.array(np.asarray(steps, np.float64) / 10.0), "action": pa.FixedSizeListArray.from_arrays(pa.array(actions.reshape(-1)), 7),
+        "is_first": pa.array(np.asarray(steps) == 0), "is_last": pa.array(np.asarray(steps) == 14),
+        "is_terminal": pa.array(np.zeros(n, bool)), "language_instruction": [""] * n, "state": pa.nulls(n, pa.list_(pa.float32())),
+    }, schema=STEPS)
+
+
+def synthetic_episodes(ds: str, frames: int, length: int) -> pa.Table:
+    from schemas.lake import EPISODES
+
+    ids = [f"{ds}-{i:06d}" for i in range((frames + length - 1) // length)]
+    n = len(ids)
+    return pa.table({"dataset": [ds] * n, "episode_id": ids, "n_steps": pa.array([length] * n, pa.int32()),
+                     "source_n_steps": pa.array([length] * n, pa.int32()), "source_hz": pa.array([10.0] * n, pa.float32()),
+                     "language_instruction": [""] * n, "source": ["synthetic"] * n, "split": ["train"] * n,
+                     "source_shard": ["synthetic"] * n, "record_index": pa.array(range(n), pa.int64()),
+                     "record_sha1": ids}, schema=EPISODES)
+
+
 def add_synthetic_background(root: str, frames: int, datasets: int, seed: int = 0) -> int:
     """Commit a version holding `frames` synthetic embedded frames over `datasets` datasets."""
     import pyarrow.parquet as pq
@@ -86,6 +112,7 @@ def add_synthetic_background(root: str, frames: int, datasets: int, seed: int = 
             t = pa.table({"dataset": [ds] * n, "episode_id": eps, "step_id": pa.array(steps, pa.int32()),
                           "camera": ["front"] * n, "encoder": [ENCODER] * n, "vector": _list16(v)}, schema=EMBEDDINGS)
             write("embeddings", ds, f"{start:09d}", t)
+            write("steps", ds, f"{start:09d}", synthetic_steps(ds, eps, steps, rng))
             total += v.astype(np.float64).sum(0)
             pr = np.array([priority(0, ds, "front", e, s, "front") for e, s in zip(eps, steps)])
             keep = np.argsort(pr)[:S]
@@ -98,10 +125,11 @@ def add_synthetic_background(root: str, frames: int, datasets: int, seed: int = 
             "dataset": [ds] * len(best), "camera": ["front"] * len(best), "encoder": [ENCODER] * len(best),
             "episode_id": [b[1] for b in best], "step_id": pa.array([b[2] for b in best], pa.int32()),
             "priority": [b[0] for b in best], "vector": _list16(np.stack([b[3] for b in best]))}, schema=LOCAL_INDEX))
+        write("episodes", ds, "e", synthetic_episodes(ds, per, 15))
         records[ds] = {"hz": 10.0, "kind": "synthetic", "status": "ingested", "reason": None, "source": "synthetic",
                        "input_hash": f"synthetic-{seed}-{d}-{per}", "spec_hash": "", "episodes_in": per // 15,
                        "episodes_ingested": per // 15, "episodes_quarantined": 0, "episodes_filtered": 0,
-                       "steps": per, "frames": per}
+                       "steps": per, "frames": 0}  # embeddings without frames (no JPEGs written)
 
     def build(parent):
         art = copy.deepcopy(parent.artifacts)
@@ -113,7 +141,7 @@ def add_synthetic_background(root: str, frames: int, datasets: int, seed: int = 
         idx["outputs"] = sorted(idx["outputs"] + [e.path for e in files if e.table != "embeddings"])
         idx["built_from"] = sorted(idx["built_from"] + emb_paths)
         for ds, cams in sidecars.items():
-            n = records[ds]["frames"]
+            n = records[ds]["steps"]
             idx["datasets"][ds] = {c: {**x, "frames": n, "fraction": x["rows"] / n} for c, x in cams.items() if c != "_dataset"}
         tables = {t: list(es) for t, es in parent.tables.items()}
         for e in files:
