@@ -82,7 +82,8 @@ def add_synthetic_background(root: str, frames: int, datasets: int, seed: int = 
 
     from catalog.versions import VersionDraft, commit_version
     from schemas.lake import CENTROIDS, EMBEDDINGS, LOCAL_INDEX
-    from transforms.index import IndexParams, priority, write_mmap_sidecars
+    from transforms.sampling import priority, write_mmap_sidecars
+    from transforms.tasks import IndexParams
     from warehouse.lake import FileEntry, lake_dir
 
     lake = lake_dir(root)

@@ -1,5 +1,13 @@
-"""DuckDB over one lake version: a view per table (read_parquet over the version's file list), plus
-`datasets` (from the manifest) and `versions` (the lineage)."""
+"""DuckDB over one lake version: a view per table, plus `datasets` (from the manifest),
+`local_index_stats` and `versions` (the lineage).
+
+Two kinds of connection:
+- `connect`: for the project's own SQL (publish, verify, reports): views read the version's Parquet
+  files directly.
+- `query` (what `rtcache query` runs): a user's SQL, read-only and sandboxed. Exactly one SELECT
+  statement; the tables are Arrow datasets over the version's files, registered by the project, so
+  the SQL names no path; DuckDB's file system access is off (no read or write of any file, no
+  ATTACH, COPY, EXPORT, no extension installed or loaded) and its configuration locked."""
 
 from __future__ import annotations
 
@@ -96,14 +104,70 @@ def connect(root: str | Path, version: Optional[str] = None) -> tuple[duckdb.Duc
     return con, v
 
 
+SANDBOX = {
+    "enable_external_access": False,  # no file, no network: the tables are registered Arrow datasets
+    "autoinstall_known_extensions": False,
+    "autoload_known_extensions": False,
+    "allow_community_extensions": False,
+    "lock_configuration": True,  # no SET can undo the above
+}
+ALLOWED_STATEMENTS = ("SELECT",)
+
+
+def _one_line(exc: Exception) -> str:
+    text = " ".join(str(exc).split())
+    return text if len(text) <= 300 else text[:299] + "…"
+
+
+def check_read_only(sql: str) -> None:
+    """Exactly one statement, and a SELECT (WITH, FROM-first, DESCRIBE, SUMMARIZE are SELECTs)."""
+    try:
+        statements = duckdb.extract_statements(sql)
+    except duckdb.Error as exc:
+        raise RTCacheError(f"query refused: {_one_line(exc)}") from None
+    if len(statements) != 1:
+        raise RTCacheError(f"query refused: one statement at a time (got {len(statements)})")
+    kind = statements[0].type.name
+    if kind not in ALLOWED_STATEMENTS:
+        raise RTCacheError(f"query refused: {kind} statements are not allowed; rtcache query is read-only (SELECT only)")
+
+
+def _arrow_table(lake: Path, files: list, schema: pa.Schema):
+    """The version's files of one table as an Arrow dataset DuckDB can scan (float16 widened)."""
+    import pyarrow.dataset as ds
+
+    compatible = _duckdb_compatible(schema)
+    if not files:
+        return compatible.empty_table()
+    return ds.dataset([str(lake / e.path) for e in files], schema=compatible, format="parquet")
+
+
+def sandboxed(root: str | Path, version: Optional[str] = None) -> tuple[duckdb.DuckDBPyConnection, Version]:
+    """A connection for untrusted SQL over one version: registered Arrow tables, no file access."""
+    v = require_readable(get_version(root, version))
+    lake = lake_dir(root)
+    missing = [str(lake / e.path) for t in LAKE_TABLES for e in v.files(t) if not (lake / e.path).is_file()]
+    if missing:
+        raise RTCacheError(f"{missing[0]}: file of version {v.id} is missing from the lake (rtcache verify --lake)")
+    con = duckdb.connect(":memory:", config=dict(SANDBOX))
+    for table, schema in LAKE_TABLES.items():
+        con.register(table, _arrow_table(lake, v.files(table), schema))
+    con.register("datasets", datasets_table(v))
+    con.register("local_index_stats", local_index_stats_table(v))
+    con.register("versions", versions_table(root))
+    return con, v
+
+
 def query(root: str | Path, sql: str, version: Optional[str] = None) -> pa.Table:
-    """Run SQL on a version's views; SQL errors come back as one-line RTCacheErrors."""
-    con, _ = connect(root, version)
+    """Run one read-only SELECT on a version's tables, sandboxed; refusals and SQL errors come back
+    as one-line RTCacheErrors."""
+    check_read_only(sql)
+    con, _ = sandboxed(root, version)
     try:
         rel = con.sql(sql)
         return rel.to_arrow_table() if rel is not None else pa.table({})
     except duckdb.Error as exc:
-        raise RTCacheError(f"query failed: {str(exc).splitlines()[0]}") from None
+        raise RTCacheError(f"query failed: {_one_line(exc)}") from None
     finally:
         con.close()
 

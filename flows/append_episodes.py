@@ -21,6 +21,7 @@ from typing import Any, Optional
 import pyarrow as pa
 import pyarrow.parquet as pq
 from prefect import flow, task
+from pydantic import SecretStr
 from prefect.cache_policies import NO_CACHE
 
 from catalog.drafts import accounted_episodes, dataset_record, dummy_frames
@@ -28,13 +29,12 @@ from catalog.faults import kill_point
 from catalog.versions import Version, VersionDraft, commit_version, current_version, get_version
 from schemas.errors import RTCacheError, SourceError
 from schemas.spec import load_spec_file
-from transforms.embed import FramesTask, run_embed_pipeline
+from flows.index import index_stats
 from transforms.encoders import EncoderInfo, resolve_encoder
 from transforms.fold import drop_episodes, fold_centroids, fold_local_index
-from flows.index import index_stats
-from transforms.index import IndexParams, write_mmap_sidecars
-from transforms.ingest import run_ingest_pipeline
 from transforms.plan import DatasetPlan, plan_ingest
+from transforms.sampling import write_mmap_sidecars
+from transforms.tasks import FramesTask, IndexParams
 from transforms.registry import resolve_specs
 from warehouse.lake import FileEntry, lake_dir, publish_staged, remove_staging, write_partition_file
 
@@ -187,6 +187,8 @@ def resolve_encoders_task(root: str, model_dir: Optional[str]) -> list[EncoderIn
 def unify_task(plan: DatasetPlan, root: str, staging: str, pipeline_args: list[str]) -> list[FileEntry]:
     """Unify the source exactly as ingest does, against the dataset's episodes in the lake: a record
     whose content is already there becomes a duplicates row, and the ids in use are taken."""
+    from transforms.ingest import run_ingest_pipeline  # Beam and TensorFlow: only when there is work
+
     existing = {plan.name: existing_episodes(root, current_version(root), plan.name)}
     return run_ingest_pipeline(plan.tasks(), {plan.name: plan.spec}, str(lake_dir(root)), staging, pipeline_args,
                                existing=existing)
@@ -197,7 +199,11 @@ def embed_new_task(root: str, files: list[FileEntry], ingest_staging: str, info:
                    device: str, batch_size: int, pipeline_args: list[str]) -> list[FileEntry]:
     lake = lake_dir(root)
     tasks = [FramesTask(e.dataset, str(lake / e.path), _final_path(e, ingest_staging)) for e in files if e.table == "frames"]
-    return run_embed_pipeline(tasks, info, str(lake), staging, device, batch_size, pipeline_args) if tasks else []
+    if not tasks:
+        return []
+    from transforms.embed import run_embed_pipeline  # Beam and torch: only when there is work
+
+    return run_embed_pipeline(tasks, info, str(lake), staging, device, batch_size, pipeline_args)
 
 
 def raced_episodes(root: str, parent: Optional[Version], dataset: str, staged: list[FileEntry]) -> pa.Table:
@@ -298,7 +304,7 @@ def commit_append_task(root: str, plan: DatasetPlan, staged: dict[str, list[File
 
 def embed_stage(ingest_staging: str, info: EncoderInfo) -> str:
     """The staging directory of one encoder's embeddings in an append."""
-    return ingest_staging.removesuffix("-ingest") + "-embed-" + info.name.replace(":", "_")
+    return ingest_staging.removesuffix("-ingest") + "-embed-" + info.name
 
 
 @task(name="publish-append-qdrant", retries=2, retry_delay_seconds=[1, 3], cache_policy=NO_CACHE)
@@ -316,6 +322,15 @@ def publish_mongo_increment_task(root: str, version_id: str, uri: str, database:
     return sync_mongo(root, get_version(root, version_id), uri, database, collection, steps_files, cameras)
 
 
+def _landed_then(version: Version, root: str, target: str, publish):
+    """Publish to one target; a failure says that the version landed and how to catch the target up."""
+    try:
+        return publish()
+    except RTCacheError as exc:
+        raise RTCacheError(f"version {version.id} landed, but publishing it to {target} failed: {exc}; "
+                           f"catch the target up with: rtcache publish --root {root}") from None
+
+
 @flow(name="append_episodes")
 def append_episodes_flow(
     source: str,
@@ -324,7 +339,7 @@ def append_episodes_flow(
     model_dir: Optional[str] = None,
     qdrant_url: Optional[str] = None,
     qdrant_path: Optional[str] = None,
-    mongo_uri: Optional[str] = None,
+    mongo_uri: Optional[SecretStr] = None,
     mongo_db: str = "rtcache",
     mongo_collection: str = "steps",
     publish: bool = True,
@@ -335,7 +350,8 @@ def append_episodes_flow(
 ) -> dict[str, Any]:
     """Append a tfds RLDS directory's episodes (every split, or `splits`) to the memory as one new
     version (idempotent)."""
-    from warehouse.publish import qdrant_target, qdrant_targets_from_state
+    from warehouse.publish import qdrant_target
+    from warehouse.state import qdrant_targets_from_state, target_key
 
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
@@ -345,6 +361,10 @@ def append_episodes_flow(
         timings[name] = round(now - since, 3)
         return now
 
+    if publish:
+        from warehouse.state import read_state
+
+        read_state(root)  # a malformed publish.json is refused before anything is committed
     plan = plan_append_task(source, specs or [], splits)
     infos = resolve_encoders_task(root, model_dir or os.environ.get("RTCACHE_MODEL_DIR"))
     parent = current_version(root)
@@ -369,17 +389,17 @@ def append_episodes_flow(
             remove_staging(lake_dir(root), st)
     published: dict[str, Any] = {}
     if created and publish:
-        targets = {tg.endpoint: tg for tg in qdrant_targets_from_state(root)}
+        targets = {target_key(root, tg): tg for tg in qdrant_targets_from_state(root)}
         if qdrant_url or qdrant_path:
             tg = qdrant_target(root, qdrant_url, qdrant_path)
-            targets[tg.endpoint] = tg
-        for tg in targets.values():
-            published["qdrant:" + tg.endpoint] = publish_qdrant_increment_task(
-                root, version.id, tg, report["new_files"]["embeddings"])
+            targets[target_key(root, tg)] = tg
+        for key, tg in targets.items():
+            published[key] = _landed_then(version, root, key, lambda tg=tg: publish_qdrant_increment_task(
+                root, version.id, tg, report["new_files"]["embeddings"]))
         if mongo_uri:
-            published["mongodb"] = publish_mongo_increment_task(
+            published["mongodb"] = _landed_then(version, root, "mongodb", lambda: publish_mongo_increment_task(
                 root, version.id, mongo_uri, mongo_db, mongo_collection,
-                report["new_files"]["steps"], {plan.name: report["cameras"]})
+                report["new_files"]["steps"], {plan.name: report["cameras"]}))
         lap("publish", t)
     rec = version.datasets.get(plan.name, {})
     return {

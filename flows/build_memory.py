@@ -16,6 +16,7 @@ import time
 from typing import Any, Optional
 
 from prefect import flow, task
+from pydantic import SecretStr
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.cache_policies import NO_CACHE
 
@@ -90,7 +91,7 @@ def build_memory_flow(
     publish: bool = True,
     qdrant_url: Optional[str] = None,
     qdrant_path: Optional[str] = None,
-    mongo_uri: Optional[str] = None,
+    mongo_uri: Optional[SecretStr] = None,
     mongo_db: str = DEFAULT_DB,
     mongo_collection: str = DEFAULT_COLLECTION,
     pipeline_args: Optional[list[str]] = None,

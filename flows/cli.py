@@ -6,7 +6,6 @@ stdout). Errors are one line on stderr and a non-zero exit; set RTCACHE_DEBUG=1 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import logging
 import os
@@ -14,25 +13,38 @@ import sys
 from typing import Any, Optional, Sequence
 
 
-def _quiet_environment(verbose: bool) -> None:
-    """Keep library chatter (Prefect, Beam, TensorFlow) off the user's terminal unless asked for."""
+def _quiet_environment(verbose: bool, orchestrated: bool) -> None:
+    """Keep library chatter (Prefect, Beam, TensorFlow) off the user's terminal unless asked for.
+    Only a command that runs flows imports Prefect (and Beam): the others stay light."""
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
     os.environ.setdefault("TF_ENABLE_ONEDNN_OPTS", "0")  # else TF logs a oneDNN notice before its log level applies
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    if not verbose:
-        os.environ["PREFECT_LOGGING_LEVEL"] = "CRITICAL"
-        import prefect  # noqa: F401  (configures its logging on import; quieten it after)
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    if verbose:
+        return
+    os.environ["PREFECT_LOGGING_LEVEL"] = "CRITICAL"
+    os.environ.setdefault("TRANSFORMERS_VERBOSITY", "error")
+    os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
+    if orchestrated:
+        # Prefect configures logging when its flow API is first imported, closing every handler
+        # installed before (absl's closes its stream with it): import it first, then quieten
+        import prefect.main  # noqa: F401
 
         logging.getLogger().setLevel(logging.ERROR)
-        # Beam warns on the root logger when it first imports its BigQuery clients (inside pipeline
-        # construction, after Prefect has put a handler on root): import them now, while quiet.
-        with contextlib.suppress(Exception):
-            import apache_beam.io.gcp.internal.clients.bigquery  # noqa: F401
-        os.environ.setdefault("HF_HUB_OFFLINE", "1")
-        os.environ.setdefault("TRANSFORMERS_VERBOSITY", "error")
-        os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
-        for name in ("apache_beam", "prefect", "absl", "tensorflow", "distributed", "transformers"):
-            logging.getLogger(name).setLevel(logging.CRITICAL)
+    for name in ("apache_beam", "prefect", "absl", "tensorflow", "distributed", "transformers"):
+        logging.getLogger(name).setLevel(logging.CRITICAL)
+
+
+# Exit codes: 0 done; 1 a check found a mismatch (verify); 2 bad input (a one-line error naming the
+# file or option and the cause); 3 an internal error (a bug: RTCACHE_DEBUG=1 shows the trace).
+EXIT_MISMATCH, EXIT_BAD_INPUT, EXIT_INTERNAL = 1, 2, 3
+MAX_ERROR_CHARS = 500
+
+
+def one_line(exc: BaseException) -> str:
+    """An error as one line of bounded length, whatever the input held."""
+    text = " ".join(str(exc).split())
+    return text if len(text) <= MAX_ERROR_CHARS else text[: MAX_ERROR_CHARS - 1] + "…"
 
 
 def default_root() -> str:
@@ -157,7 +169,7 @@ def cmd_build(args) -> int:
         sources=list(args.source), specs=list(args.spec or []), root=args.root, encoder=args.encoder,
         model_dir=args.model_dir, sample_size=args.sample_size, sampling=args.sampling, seed=args.seed,
         clusters=args.clusters, batch_size=args.batch_size, device=args.device, publish=not args.no_publish,
-        qdrant_url=url, qdrant_path=path, mongo_uri=args.mongo_uri or os.environ.get("RTCACHE_MONGO_URI"),
+        qdrant_url=url, qdrant_path=path, mongo_uri=_mongo_uri(args),
         mongo_db=args.mongo_db, mongo_collection=args.mongo_collection, pipeline_args=_pipeline_args(args),
         splits=_names(args.split),
     )
@@ -175,7 +187,7 @@ def cmd_append(args) -> int:
     url, path = _qdrant_args(args)
     r = append_episodes_flow(
         source=args.source, specs=list(args.spec or []), root=args.root, model_dir=args.model_dir,
-        qdrant_url=url, qdrant_path=path, mongo_uri=args.mongo_uri or os.environ.get("RTCACHE_MONGO_URI"),
+        qdrant_url=url, qdrant_path=path, mongo_uri=_mongo_uri(args),
         mongo_db=args.mongo_db, mongo_collection=args.mongo_collection, publish=not args.no_publish,
         device=args.device, batch_size=args.batch_size, pipeline_args=_pipeline_args(args), splits=_names(args.split),
     )
@@ -227,6 +239,14 @@ def cmd_models_init_tiny(args) -> int:
     return 0
 
 
+def _mongo_uri(args):
+    """--mongo-uri, else $RTCACHE_MONGO_URI, as a SecretStr: Prefect records flow parameters, and
+    records a secret as ********** (warehouse/secrets.py)."""
+    from warehouse.secrets import mongo_uri_from
+
+    return mongo_uri_from(getattr(args, "mongo_uri", None))
+
+
 def _qdrant_args(args) -> tuple:
     return getattr(args, "qdrant_url", None), getattr(args, "qdrant_path", None)
 
@@ -236,7 +256,7 @@ def cmd_publish(args) -> int:
 
     url, path = _qdrant_args(args)
     r = publish_flow(root=args.root, version=args.version, qdrant_url=url, qdrant_path=path,
-                     mongo_uri=args.mongo_uri or os.environ.get("RTCACHE_MONGO_URI"),
+                     mongo_uri=_mongo_uri(args),
                      mongo_db=args.mongo_db, mongo_collection=args.mongo_collection)
     lines = [f"published {r['version']} to Qdrant {r['qdrant']['endpoint']}: "
              + ", ".join(f"{c['collection']} ({c['points']} points)" for c in r["qdrant"]["collections"].values())]
@@ -253,7 +273,8 @@ def cmd_search(args) -> int:
     from runtime.records import LakeRecordStore, MongoRecordStore
     from runtime.search import SearchParams, load_query_image, search_vector
     from transforms.encoders import Encoder, resolve_encoder
-    from warehouse.publish import published_version, qdrant_target
+    from warehouse.publish import qdrant_target
+    from warehouse.state import published_version
 
     image = load_query_image(args.image)
     version = args.version or published_version(args.root)
@@ -266,7 +287,7 @@ def cmd_search(args) -> int:
     t = time.perf_counter()
     vector = encoder.embed([image])[0]
     embed_ms = (time.perf_counter() - t) * 1e3
-    mongo_uri = args.mongo_uri or os.environ.get("RTCACHE_MONGO_URI")
+    mongo_uri = _mongo_uri(args)
     if mongo_uri:
         from warehouse.mongo import MongoStore
 
@@ -294,16 +315,17 @@ def cmd_verify(args) -> int:
 
     if args.lake:
         return _verify_lake(args)
-    from warehouse.publish import published_version, qdrant_target, verify
+    from warehouse.publish import qdrant_target, verify
+    from warehouse.state import published_version
 
     url, path = _qdrant_args(args)
     version = get_version(args.root, args.version or published_version(args.root))
-    mongo_uri = args.mongo_uri or os.environ.get("RTCACHE_MONGO_URI")
+    mongo_uri = _mongo_uri(args)
     r = verify(args.root, version, qdrant_target(args.root, url, path),
                (mongo_uri, args.mongo_db, args.mongo_collection) if mongo_uri else None)
     text = _table_text([{k: c.get(k) for k in ("store", "dataset", "camera", "lake", "store_count", "sampled", "ok")} for c in r["checks"]])
     _emit(args, r, text + f"\n{'OK' if r['ok'] else 'MISMATCH'}: version {r['version']}")
-    return 0 if r["ok"] else 1
+    return 0 if r["ok"] else EXIT_MISMATCH
 
 
 def _verify_lake(args) -> int:
@@ -316,7 +338,41 @@ def _verify_lake(args) -> int:
     lines += [f"violation: {v['table']} of {v['dataset']}: {v['count']} {v['rule']}" for v in r["violations"]]
     lines.append(f"{'OK' if r['ok'] else 'DAMAGED'}: version {r['version']}, {len(r['datasets_checked'])} datasets' keys checked")
     _emit(args, r, "\n".join(lines))
-    return 0 if r["ok"] else 1
+    return 0 if r["ok"] else EXIT_MISMATCH
+
+
+def cmd_server(args) -> int:
+    from flows import server
+
+    if args.action == "start":
+        server.ensure_api(lambda msg: print(msg, file=sys.stderr, flush=True))
+    elif args.action == "stop":
+        stopped = server.stop()
+        _emit(args, {"stopped": stopped is not None, "prefect_home": str(server.prefect_home())},
+              f"stopped the local Prefect server at {stopped.ui}" if stopped else "no local Prefect server was running")
+        return 0
+    st = server.status()
+    if st.get("api_url_from_environment"):
+        text = f"PREFECT_API_URL is set ({st['api_url_from_environment']}): rtcache reports to that server and starts none"
+    elif st["running"]:
+        text = (f"running: {st['ui']} (pid {st['server_pid']}, up {st['uptime_s']:.0f} s, idle {st['idle_s']:.0f} s; "
+                f"stops after {st['idle_stop_s']:.0f} s idle); log {st['log']}")
+    else:
+        text = f"not running (the next pipeline command starts it; PREFECT_HOME {st['prefect_home']})"
+    _emit(args, st, text)
+    return 0
+
+
+def cmd_gc(args) -> int:
+    from catalog.gc import collect
+
+    r = collect(args.root, dry_run=args.dry_run)
+    verb = "would remove" if args.dry_run else "removed"
+    lines = [f"{verb} {p}" for p in r["files"] + r["folders"]]
+    lines.append(f"{verb} {len(r['files'])} files and {len(r['folders'])} staging folders ({r['bytes'] / 1e6:.1f} MB) "
+                 "that no version references")
+    _emit(args, r, "\n".join(lines))
+    return 0
 
 
 def _eval_config(args, **over):
@@ -439,7 +495,8 @@ def build_parser() -> argparse.ArgumentParser:
     stores = argparse.ArgumentParser(add_help=False)
     stores.add_argument("--qdrant-url", default=None, help="Qdrant server URL (API key from $RTCACHE_QDRANT_API_KEY)")
     stores.add_argument("--qdrant-path", default=None, help="embedded Qdrant directory (default ROOT/qdrant)")
-    stores.add_argument("--mongo-uri", default=None, help="MongoDB URI (default $RTCACHE_MONGO_URI; none: the lake)")
+    stores.add_argument("--mongo-uri", default=None, help="MongoDB URI, or prefect-secret:<Secret block> (default $RTCACHE_MONGO_URI; none: the lake). "
+                        "Never stored: Prefect records it as **********")
     stores.add_argument("--mongo-db", default="rtcache")
     stores.add_argument("--mongo-collection", default="steps")
 
@@ -461,7 +518,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--source", action="append", required=True, help="tfds builder directory (repeatable)")
     i.add_argument("--spec", action="append", help="dataset spec file, JSON or YAML (repeatable)")
     i.add_argument("--split", default=None, help="comma-separated tfds splits to read (default: every split)")
-    i.set_defaults(func=cmd_ingest)
+    i.set_defaults(func=cmd_ingest, orchestrated=True)
 
     q = sub.add_parser("query", parents=[common], help="run SQL on the catalog views")
     q.add_argument("sql")
@@ -473,11 +530,11 @@ def build_parser() -> argparse.ArgumentParser:
     v.set_defaults(func=cmd_versions)
 
     e = sub.add_parser("embed", parents=[common, beam_opts], help="embed lake frames (RunInference) into a new version")
-    e.add_argument("--encoder", default="dinov2-siglip", help="dinov2-siglip (default), clip, clip:<model dir>, pixels")
+    e.add_argument("--encoder", default="dinov2-siglip", help="dinov2-siglip (default), clip, clip.<model name> (a CLIP model in --model-dir), pixels")
     e.add_argument("--model-dir", default=None, help="local model directory (default $RTCACHE_MODEL_DIR, else the HF cache)")
     e.add_argument("--batch-size", type=int, default=64)
     e.add_argument("--device", default="auto", help="auto (CUDA + float16 when present, else CPU float32), cpu, cuda")
-    e.set_defaults(func=cmd_embed)
+    e.set_defaults(func=cmd_embed, orchestrated=True)
 
     x = sub.add_parser("index", parents=[common, beam_opts], help="build centroids and sampled local indexes")
     x.add_argument("--encoder", default="dinov2-siglip")
@@ -486,7 +543,7 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--seed", type=int, default=0)
     x.add_argument("--clusters", type=int, default=16, help="k of k-means for --sampling cluster")
     x.add_argument("--version", default=None, help="build from this version's embeddings (default: current)")
-    x.set_defaults(func=cmd_index)
+    x.set_defaults(func=cmd_index, orchestrated=True)
 
     bd = sub.add_parser("build", parents=[common, beam_opts, stores], help="rebuild the memory: ingest, embed, index, publish")
     bd.add_argument("--source", action="append", required=True, help="tfds builder directory (repeatable)")
@@ -501,7 +558,7 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument("--batch-size", type=int, default=64)
     bd.add_argument("--device", default="auto")
     bd.add_argument("--no-publish", action="store_true", help="stop after the lake version (publish later)")
-    bd.set_defaults(func=cmd_build)
+    bd.set_defaults(func=cmd_build, orchestrated=True)
 
     ap = sub.add_parser("append", parents=[common, beam_opts, stores], help="append new episodes (RLDS dir) to the memory")
     ap.add_argument("--source", required=True, help="tfds builder directory of the new episodes")
@@ -511,11 +568,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--device", default="auto")
     ap.add_argument("--no-publish", action="store_true", help="do not upsert into the published targets")
-    ap.set_defaults(func=cmd_append)
+    ap.set_defaults(func=cmd_append, orchestrated=True)
 
     pb = sub.add_parser("publish", parents=[common, stores], help="publish a version to Qdrant (and MongoDB)")
     pb.add_argument("--version", default=None)
-    pb.set_defaults(func=cmd_publish)
+    pb.set_defaults(func=cmd_publish, orchestrated=True)
 
     se = sub.add_parser("search", parents=[common, stores], help="retrieve neighbours and an N-step snippet for a frame")
     se.add_argument("--image", required=True)
@@ -539,6 +596,14 @@ def build_parser() -> argparse.ArgumentParser:
     vf.add_argument("--lake", action="store_true",
                     help="check the lake version itself: every listed file present and intact, keys unique, references whole")
     vf.set_defaults(func=cmd_verify)
+
+    sv = sub.add_parser("server", parents=[common], help="the local Prefect server rtcache starts on first use")
+    sv.add_argument("action", choices=["status", "start", "stop"], nargs="?", default="status")
+    sv.set_defaults(func=cmd_server)
+
+    gc = sub.add_parser("gc", parents=[common], help="remove lake files no version references, and dead runs' staging")
+    gc.add_argument("--dry-run", action="store_true", help="list what would be removed, remove nothing")
+    gc.set_defaults(func=cmd_gc)
 
     ctl = argparse.ArgumentParser(add_help=False)
     ctl.add_argument("--encoder", default="dinov2-siglip", help="dinov2-siglip (tiny random models unless --model-dir), clip, pixels")
@@ -570,13 +635,13 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--controllers", default="rtcache,vinn")
     ev.add_argument("--horizons", default="1,3,5")
     ev.add_argument("--out", default=None, help="report directory (plots, report.md, eval.json)")
-    ev.set_defaults(func=cmd_eval)
+    ev.set_defaults(func=cmd_eval, orchestrated=True)
 
     an = sub.add_parser("anchor", parents=[common, ctl], help="single-episode anchoring: a push task before/after one appended demo")
     an.add_argument("--views", default="wrist,side,front")
     an.add_argument("--trials", type=int, default=3)
     an.add_argument("--horizon", type=int, default=3)
-    an.set_defaults(func=cmd_anchor)
+    an.set_defaults(func=cmd_anchor, orchestrated=True)
 
     m = sub.add_parser("models", help="model utilities")
     msub = m.add_subparsers(dest="models_command", required=True)
@@ -591,23 +656,27 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     args.root = os.path.abspath(args.root or default_root())
-    _quiet_environment(args.verbose)
     from schemas.errors import RTCacheError
 
     try:
+        orchestrated = getattr(args, "orchestrated", False)
+        if orchestrated:
+            from flows.server import ensure_api
+
+            ensure_api(lambda msg: print(msg, file=sys.stderr, flush=True))
+        _quiet_environment(args.verbose, orchestrated)
         return args.func(args)
     except RTCacheError as exc:
-        print(f"rtcache: error: {exc}", file=sys.stderr)
-        return 2
+        print(f"rtcache: error: {one_line(exc)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("rtcache: interrupted", file=sys.stderr)
         return 130
     except Exception as exc:  # the interface is one line, never a trace
         if os.environ.get("RTCACHE_DEBUG"):
             raise
-        msg = str(exc).splitlines()[0] if str(exc) else ""
-        print(f"rtcache: internal error: {type(exc).__name__}: {msg} (set RTCACHE_DEBUG=1 for the trace)", file=sys.stderr)
-        return 1
+        print(f"rtcache: internal error: {type(exc).__name__}: {one_line(exc)} (set RTCACHE_DEBUG=1 for the trace)", file=sys.stderr)
+        return EXIT_INTERNAL
 
 
 if __name__ == "__main__":

@@ -14,8 +14,8 @@ from prefect.cache_policies import NO_CACHE
 from catalog.drafts import add_files, dummy_frames
 from catalog.versions import Version, commit_version, get_version
 from schemas.errors import RTCacheError
-from transforms.embed import FramesTask, run_embed_pipeline
 from transforms.encoders import EncoderInfo, resolve_encoder
+from transforms.tasks import FramesTask
 from warehouse.lake import FileEntry, lake_dir, publish_staged, remove_staging
 
 
@@ -57,17 +57,18 @@ def embed_pipeline_task(tasks: list[FramesTask], info: EncoderInfo, root: str, s
                         batch_size: int, pipeline_args: list[str]) -> list[FileEntry]:
     if not tasks:
         return []
+    from transforms.embed import run_embed_pipeline  # Beam and torch: only when there is work
+
     return run_embed_pipeline(tasks, info, str(lake_dir(root)), staging, device, batch_size, pipeline_args)
 
 
 @task(name="commit-embed", cache_policy=NO_CACHE)
 def commit_embed_task(root: str, info: EncoderInfo, tasks: list[FramesTask], files: list[FileEntry], staging: str) -> tuple[Version, bool]:
-    published = publish_staged(lake_dir(root), files, staging)
-
     def build(parent: Optional[Version]):
         if parent is None:
             raise RTCacheError("the lake has no version to embed")
         check_dimension(parent, info)
+        published = publish_staged(lake_dir(root), files, staging)  # under the commit lock (see gc)
         art = copy.deepcopy(embeddings_artifact(parent, info.name) or {})
         same_weights = art.get("weights_hash") == info.weights_hash
         old_outputs = set(art.get("outputs", [])) if not same_weights else set()

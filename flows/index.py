@@ -14,7 +14,8 @@ from prefect.cache_policies import NO_CACHE
 from catalog.drafts import add_files
 from catalog.versions import Version, commit_version, get_version
 from schemas.errors import RTCacheError
-from transforms.index import EmbeddingsTask, IndexParams, run_index_pipeline, write_mmap_sidecars
+from transforms.sampling import write_mmap_sidecars
+from transforms.tasks import EmbeddingsTask, IndexParams
 from warehouse.lake import FileEntry, lake_dir, publish_staged, remove_staging
 
 
@@ -51,7 +52,11 @@ def index_up_to_date(version: Version, params: IndexParams) -> bool:
 
 @task(name="run-index-pipeline", cache_policy=NO_CACHE)
 def index_pipeline_task(tasks: list[EmbeddingsTask], params: IndexParams, root: str, staging: str, pipeline_args: list[str]) -> list[FileEntry]:
-    return run_index_pipeline(tasks, params, str(lake_dir(root)), staging, pipeline_args) if tasks else []
+    if not tasks:
+        return []
+    from transforms.index import run_index_pipeline  # Beam: only when there is work
+
+    return run_index_pipeline(tasks, params, str(lake_dir(root)), staging, pipeline_args)
 
 
 def index_stats(lake, files: list[FileEntry], sidecars: dict[str, Any], params: IndexParams) -> dict[str, Any]:
@@ -82,14 +87,15 @@ def index_stats(lake, files: list[FileEntry], sidecars: dict[str, Any], params: 
 @task(name="commit-index", cache_policy=NO_CACHE)
 def commit_index_task(root: str, params: IndexParams, built_from: Version, files: list[FileEntry], staging: str) -> tuple[Version, bool, dict]:
     lake = lake_dir(root)
-    published = publish_staged(lake, files, staging)
-    sidecars = write_mmap_sidecars(lake, published, params)
-    stats = index_stats(lake, published, sidecars, params)
     source_outputs = sorted(_embeddings_outputs(built_from, params.encoder))
+    stats: dict[str, Any] = {}
 
     def build(parent: Optional[Version]):
         if parent is None or sorted(_embeddings_outputs(parent, params.encoder)) != source_outputs:
             raise RTCacheError(f"the embeddings of {params.encoder!r} changed since {built_from.id}; run `rtcache index` again")
+        published = publish_staged(lake, files, staging)  # under the commit lock (see gc)
+        sidecars = write_mmap_sidecars(lake, published, params)
+        stats.update(index_stats(lake, published, sidecars, params))
         old = set(parent.artifacts.get("index", {}).get(params.encoder, {}).get("outputs", []))
         artifacts = copy.deepcopy(parent.artifacts)
         artifacts.setdefault("index", {})[params.encoder] = {

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import time
+from pathlib import Path
 from typing import Any, Optional, Sequence
 
 from prefect import flow, task
@@ -14,7 +15,6 @@ from catalog.drafts import accounted_episodes, dataset_record, dummy_frames, rep
 from catalog.versions import Version, commit_version, current_version
 from schemas.errors import RTCacheError
 from schemas.spec import load_spec_file
-from transforms.ingest import run_ingest_pipeline
 from transforms.plan import DatasetPlan, plan_ingest
 from transforms.registry import resolve_specs
 from warehouse.lake import FileEntry, lake_dir, publish_staged, remove_staging
@@ -31,6 +31,7 @@ def pipeline_task(plans: list[DatasetPlan], root: str, staging: str, pipeline_ar
     tasks = [t for p in plans if p.filter_reason is None for t in p.tasks()]
     if not tasks:
         return []
+    from transforms.ingest import run_ingest_pipeline  # Beam and TensorFlow: only when there is work
     specs = {p.name: p.spec for p in plans}
     return run_ingest_pipeline(tasks, specs, str(lake_dir(root)), staging, pipeline_args, progress=progress)
 
@@ -61,24 +62,29 @@ def _dataset_records(plans: list[DatasetPlan], files: list[FileEntry], lake) -> 
 def commit_task(root: str, plans: list[DatasetPlan], files: list[FileEntry], staging: str) -> tuple[Version, bool]:
     kill_point("ingest:staged")
     records = _dataset_records(plans, files, lake_dir(root))
-    published = publish_staged(lake_dir(root), files, staging)
-    kill_point("ingest:published")
     inputs = [p.input_record() for p in plans]
-    version, created = commit_version(root, lambda parent: replace_datasets(parent, "ingest", records, published, inputs))
+
+    def build(parent: Optional[Version]):
+        # files enter lake/data only under the commit lock: `rtcache gc` (which holds it) never sees
+        # a file that is published but not yet listed
+        published = publish_staged(lake_dir(root), files, staging)
+        kill_point("ingest:published")
+        return replace_datasets(parent, "ingest", records, published, inputs)
+
+    version, created = commit_version(root, build)
     remove_staging(lake_dir(root), staging)
     return version, created
 
 
-def _unchanged(root: str, plans: list[DatasetPlan], current: Optional[Version]) -> bool:
-    """Every dataset already holds exactly these inputs, and its files are intact (a damaged one is
-    re-ingested: that is the repair)."""
+def _same_inputs(plans: list[DatasetPlan], current: Optional[Version]) -> bool:
+    return current is not None and all(current.datasets.get(p.name, {}).get("input_hash") == p.input_hash for p in plans)
+
+
+def _damaged(root: str, plans: list[DatasetPlan], current: Optional[Version]) -> list[str]:
+    """Files of these datasets the current version lists but the lake lacks (or holds changed)."""
     from catalog.invariants import file_damage
 
-    if current is None:
-        return False
-    if not all(current.datasets.get(p.name, {}).get("input_hash") == p.input_hash for p in plans):
-        return False
-    return not file_damage(lake_dir(root), current.tables, {p.name for p in plans})
+    return [d.path for d in file_damage(lake_dir(root), current.tables, {p.name for p in plans})] if current else []
 
 
 def ingest_report(version: Version, names: Sequence[str], created: bool, wall_s: float,
@@ -111,7 +117,8 @@ def ingest_flow(
     t0 = time.perf_counter()
     plans = plan_task(sources, specs or [], splits)
     current = current_version(root)
-    if _unchanged(root, plans, current):
+    damaged = _damaged(root, plans, current)
+    if _same_inputs(plans, current) and not damaged:
         return ingest_report(current, [p.name for p in plans], False, time.perf_counter() - t0)
     staging = f"staging/{time.time_ns()}-{os.getpid()}"
     try:
@@ -119,4 +126,8 @@ def ingest_flow(
         version, created = commit_task(root, plans, files, staging)
     finally:
         remove_staging(lake_dir(root), staging)
-    return ingest_report(version, [p.name for p in plans], created, time.perf_counter() - t0, current)
+    report = ingest_report(version, [p.name for p in plans], created, time.perf_counter() - t0, current)
+    # a damaged dataset re-ingested from the same inputs: its files are rewritten (their names derive
+    # from their content), so the very version is whole again
+    report["repaired"] = [p for p in damaged if Path(p).is_file()]
+    return report

@@ -7,24 +7,25 @@ from __future__ import annotations
 from typing import Any, Optional
 
 from prefect import flow, task
+from pydantic import SecretStr
 from prefect.cache_policies import NO_CACHE
 
 from catalog.versions import get_version
 from warehouse.mongo import DEFAULT_COLLECTION, DEFAULT_DB
-from warehouse.publish import publish_mongo, publish_qdrant, qdrant_target, record_state
+from warehouse.publish import publish_mongo, qdrant_target, sync_qdrant
+from warehouse.state import record_state
 
 
 @task(name="publish-qdrant", retries=2, retry_delay_seconds=[1, 3], cache_policy=NO_CACHE)
 def publish_qdrant_task(root: str, version_id: str, url: Optional[str], path: Optional[str]) -> dict[str, Any]:
-    result = publish_qdrant(root, get_version(root, version_id), qdrant_target(root, url, path))
-    record_state(root, "qdrant:" + result["endpoint"], result)
-    return result
+    """An explicit publish: the whole version, and the store becomes this root's."""
+    return sync_qdrant(root, get_version(root, version_id), qdrant_target(root, url, path), claim=True)
 
 
 @task(name="publish-mongodb", retries=2, retry_delay_seconds=[1, 3], cache_policy=NO_CACHE)
 def publish_mongo_task(root: str, version_id: str, uri: str, database: str, collection: str) -> dict[str, Any]:
     result = publish_mongo(root, get_version(root, version_id), uri, database, collection)
-    record_state(root, f"mongodb:{result['endpoint']}/{database}/{collection}", result)
+    record_state(root, f"mongodb:{result['endpoint']}/{database}/{collection}", result)  # the endpoint: no credentials
     return result
 
 
@@ -34,7 +35,7 @@ def publish_flow(
     version: Optional[str] = None,
     qdrant_url: Optional[str] = None,
     qdrant_path: Optional[str] = None,
-    mongo_uri: Optional[str] = None,
+    mongo_uri: Optional[SecretStr] = None,
     mongo_db: str = DEFAULT_DB,
     mongo_collection: str = DEFAULT_COLLECTION,
 ) -> dict[str, Any]:

@@ -132,6 +132,11 @@ def spec_from_dict(data: dict[str, Any], origin: str = "spec") -> DatasetSpec:
         err = errors[0]
         where = "/".join(str(p) for p in err.path) or "(top level)"
         raise RTCacheError(f"{origin}: invalid dataset spec at {where}: {_bounded(err.message)}")
+    from schemas.names import check_name
+
+    check_name("dataset", data["name"])
+    for role in data["cameras"]:
+        check_name("camera role", role)
     a = data["action"]
     tr = a.get("translation")
     rot = a.get("rotation")

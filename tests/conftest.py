@@ -27,6 +27,15 @@ DATA = Path(__file__).resolve().parent / "data"  # Open-X facts and real schemas
 TEST_IMAGE_SIZE = 32
 
 
+@pytest.fixture(scope="session", autouse=True)
+def no_server_left_behind():
+    """A test that starts this PREFECT_HOME's local server (flows/server.py) must not leave it running."""
+    yield
+    from flows.server import stop
+
+    stop()
+
+
 @pytest.fixture(scope="session")
 def prefect_harness():
     """One Prefect test server for the session; yields its API URL for subprocesses."""
@@ -91,7 +100,7 @@ def edit_example(raw: bytes, edit: Callable) -> bytes:
 
 @pytest.fixture
 def shared_dir() -> Path:
-    """The shared Open-X facts, as copied into the repository (never ../shared)."""
+    """The shared Open-X facts, as copied into the repository: a clone needs nothing beside it."""
     return DATA
 
 

@@ -40,9 +40,13 @@ def _expected_rows(plans):
 
 
 def test_ingest_transform_on_a_test_pipeline(fixtures_dir, tmp_path):
+    from transforms.ingest import read_episode_keys, with_identities
+
     plans, tasks = _tasks(fixtures_dir)
     specs = {p.name: p.spec for p in plans}
     expected = _expected_rows(plans)
+    tasks = with_identities(tasks, read_episode_keys(tasks, specs, str(tmp_path), "staging/keys"))
+    assert all(len(t.identities) == t.shard.expected_records for t in tasks)
     with TestPipeline() as p:
         files = p | "Tasks" >> beam.Create(tasks) | "Ingest" >> IngestShards(specs, str(tmp_path), "staging/t")
         counts = (

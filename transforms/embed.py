@@ -21,16 +21,8 @@ from apache_beam.ml.inference.base import KeyedModelHandler, ModelHandler, Predi
 from transforms.encoders import Encoder, EncoderInfo
 from transforms.images import decode_rgb
 from transforms.lakeio import TableRows, WriteLakePartitionsFn, run_to_staging
+from transforms.tasks import FramesTask
 from warehouse.lake import FileEntry
-
-
-@dataclass(frozen=True)
-class FramesTask:
-    """One frames file of the lake to embed."""
-
-    dataset: str
-    path: str  # absolute
-    rel_path: str  # as in the manifest
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from schemas.errors import RTCacheError
+from schemas.names import check_name
 from transforms.preprocess import Preprocessor
 
 
@@ -44,15 +45,20 @@ CLIP_DEFAULT = PartSpec("openai/clip-vit-base-patch32", "CLIPVisionModelWithProj
 
 ENCODER_PARTS: dict[str, tuple[PartSpec, ...]] = {
     "dinov2-siglip": (DINOV2, SIGLIP),  # the paper's key: e = Norm([d || s]), 2176-d
-    "clip": (CLIP_DEFAULT,),  # the paper's ablation; `clip:<dir>` picks another CLIP model
+    "clip": (CLIP_DEFAULT,),  # the paper's ablation; `clip.<model name>` picks another CLIP model
 }
+OTHER_CLIP = "clip."  # `clip.<name>`: the CLIP vision model in <model dir>/<name> (or any org's in the HF cache)
 
 
 def encoder_parts(name: str) -> tuple[PartSpec, ...]:
-    if name.startswith("clip:"):
-        return (PartSpec(name.split(":", 1)[1], CLIP_DEFAULT.model_class, CLIP_DEFAULT.pooled, CLIP_DEFAULT.dim_from),)
+    """The models of an encoder. Encoder names are names (schemas/names.py): they name lake folders."""
+    if name == "pixels":
+        return ()
+    check_name("encoder", name)
+    if name.startswith(OTHER_CLIP) and len(name) > len(OTHER_CLIP):
+        return (PartSpec(name[len(OTHER_CLIP):], CLIP_DEFAULT.model_class, CLIP_DEFAULT.pooled, CLIP_DEFAULT.dim_from),)
     if name not in ENCODER_PARTS:
-        raise RTCacheError(f"unknown encoder {name!r} (known: {', '.join(ENCODER_PARTS)}, clip:<model dir>)")
+        raise RTCacheError(f"unknown encoder {name!r} (known: {', '.join(ENCODER_PARTS)}, pixels, {OTHER_CLIP}<model name>)")
     return ENCODER_PARTS[name]
 
 
@@ -61,9 +67,10 @@ def default_model_dir() -> Optional[str]:
 
 
 def _hf_cache_dirs(repo: str) -> list[Path]:
+    """Snapshots of a repo in the local Hugging Face cache; a bare model name matches any org's."""
     base = Path(os.environ.get("HF_HUB_CACHE") or Path(os.environ.get("HF_HOME", Path.home() / ".cache" / "huggingface")) / "hub")
-    snaps = base / f"models--{repo.replace('/', '--')}" / "snapshots"
-    return sorted(snaps.iterdir()) if snaps.is_dir() else []
+    pattern = f"models--{repo.replace('/', '--')}" if "/" in repo else f"models--*--{repo}"
+    return sorted(snap for d in sorted(base.glob(pattern)) if (d / "snapshots").is_dir() for snap in (d / "snapshots").iterdir())
 
 
 def locate_part(part: PartSpec, model_dir: Optional[str]) -> Path:

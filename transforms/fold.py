@@ -18,7 +18,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from schemas.lake import CENTROIDS, LOCAL_INDEX
-from transforms.index import ALL_CAMERAS, priority
+from transforms.sampling import ALL_CAMERAS, priority
 
 
 def embedding_matrix(table: pa.Table) -> np.ndarray:

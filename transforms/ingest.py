@@ -1,12 +1,14 @@
 """The ingest pipeline: TFRecord shards -> decoded episodes -> unified rows -> staged Parquet files.
 
-    shards | ReadEpisodeKeys | GroupByDataset | AssignIdentities ----------------+ (side input)
-    shards | ReadShardRecords | UnifyEpisodes(identities) | WriteLakePartitions | CollectStagedFiles
+    shards | ReadEpisodeKeys | CollectKeys                   (pipeline 1: keys; identities decided)
+    shards+identities | ReadShardRecords | UnifyEpisodes | WriteLakePartitions | CollectStagedFiles
 
 A first, cheap pass reads each record's content hash and source identifiers (no step is decoded),
 so that every episode's id, and whether it is a copy of another, is decided for the whole dataset
-before any episode is unified (transforms/identity.py). The second pass reads the shards again: a
-shuffle of whole episodes would hold the dataset in memory.
+before any episode is unified (transforms/identity.py). Each shard task then carries its records'
+identities into the second pass, which reads the shards again: a shuffle of whole episodes would
+hold the dataset in memory, and a side input is recomputed per bundle on DaskRunner (it deadlocked
+a 2-worker cluster).
 
 One element type flows after decoding, `TableRows` (quarantine and duplicate entries are rows of
 their tables), so the pipeline needs no tagged outputs and runs the same on every runner.
@@ -17,9 +19,11 @@ by one (dataset_info.json says how many there were), so input = ingested + quara
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+import json
 import sys
-from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Iterable, Optional, Sequence
 
 import apache_beam as beam
@@ -27,25 +31,16 @@ import apache_beam as beam
 from schemas.errors import EpisodeError
 from schemas.spec import DatasetSpec
 from transforms.adapters import record_ref, unify_episode
-from transforms.identity import EpisodeKey, Identity, assign_identities
-from transforms.lakeio import TableRows, WriteLakePartitionsFn, run_to_staging
-from transforms.rlds import (Shard, ShardCorruption, decode_episode, load_features, read_tfrecords, record_identifiers,
+from transforms.identity import EpisodeKey, assign_identities
+from transforms.lakeio import TableRows, WriteLakePartitionsFn, default_pipeline_options, run_to_staging
+from transforms.rlds import (ShardCorruption, decode_episode, load_features, read_tfrecords, record_identifiers,
                              skip_image_decoders)
+from transforms.tasks import ShardTask
 from warehouse.lake import FileEntry
 
 QUARANTINE = "quarantine"
 DUPLICATES = "duplicates"
-
-
-@dataclass(frozen=True)
-class ShardTask:
-    """One shard to read, with everything a worker needs to unify its episodes."""
-
-    dataset: str
-    source: str
-    shard: Shard
-    input_hash: str
-    split_order: int = 0  # the split's place in dataset_info.json: earlier splits' copies land
+KEYS_FILE = "episode_keys.json"
 
 
 def _quarantine_rows(task: ShardTask, reference: str, reason: str) -> TableRows:
@@ -112,27 +107,41 @@ class ReadEpisodeKeysFn(beam.DoFn):
             return
 
 
-def _identities_of(kv, existing: dict[str, dict[str, str]]) -> list[tuple[tuple[str, str], Identity]]:
-    dataset, keys = kv
-    return [((dataset, ref), ident) for ref, ident in assign_identities(keys, existing.get(dataset, {})).items()]
-
-
-class AssignIdentities(beam.PTransform):
-    """Composite: shard tasks -> ((dataset, reference), Identity) for every readable record."""
-
-    def __init__(self, specs: dict[str, DatasetSpec], existing: dict[str, dict[str, str]]):
-        super().__init__()
-        self._specs = specs
-        self._existing = existing
-
-    def expand(self, tasks):
-        return (
-            tasks
-            | "ReadEpisodeKeys" >> beam.ParDo(ReadEpisodeKeysFn(self._specs))
-            | "KeysByDataset" >> beam.Map(lambda key: (key.dataset, key))
-            | "GroupKeysByDataset" >> beam.GroupByKey()
-            | "DecideIdentities" >> beam.FlatMap(_identities_of, self._existing)
+def read_episode_keys(tasks: Sequence[ShardTask], specs: dict[str, DatasetSpec], lake: str, staging_subdir: str,
+                      pipeline_args: Sequence[str] = ()) -> list[EpisodeKey]:
+    """The first pass as its own pipeline (distributed like the second): every record's key."""
+    out = Path(lake) / staging_subdir / KEYS_FILE
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with beam.Pipeline(options=default_pipeline_options(pipeline_args)) as p:
+        (
+            p
+            | "ListShards" >> beam.Create(list(tasks))
+            | "ReadEpisodeKeys" >> beam.ParDo(ReadEpisodeKeysFn(specs))
+            | "CollectKeys" >> beam.combiners.ToList()
+            | "WriteKeys" >> beam.Map(_write_keys, str(out))
         )
+    return [EpisodeKey(**row) for row in json.loads(out.read_text())]
+
+
+def _write_keys(keys: list[EpisodeKey], path: str) -> None:
+    Path(path).write_text(json.dumps([dataclasses.asdict(k) for k in keys]))
+
+
+def with_identities(tasks: Sequence[ShardTask], keys: Iterable[EpisodeKey],
+                    existing: Optional[dict[str, dict[str, str]]] = None) -> list[ShardTask]:
+    """Each shard task carrying the identity of each of its records, decided per dataset over all
+    of its keys (transforms/identity.py): the second pass needs no side input or shuffle."""
+    by_dataset: dict[str, list[EpisodeKey]] = {}
+    for k in keys:
+        by_dataset.setdefault(k.dataset, []).append(k)
+    decided = {ds: assign_identities(ks, (existing or {}).get(ds, {})) for ds, ks in by_dataset.items()}
+    out = []
+    for t in tasks:
+        mine = decided.get(t.dataset, {})
+        prefix = t.shard.name + "#"
+        out.append(dataclasses.replace(t, identities={int(ref[len(prefix):]): ident for ref, ident in mine.items()
+                                                      if ref.startswith(prefix)}))
+    return out
 
 
 def _duplicate_rows(task: ShardTask, reference: str, duplicate_of: str) -> TableRows:
@@ -158,13 +167,13 @@ class UnifyEpisodesFn(beam.DoFn):
             self._features[builder_dir] = (features, skip_image_decoders(features))
         return self._features[builder_dir]
 
-    def process(self, item, identities):
+    def process(self, item):
         if isinstance(item, TableRows):  # quarantined while reading: pass through
             yield item
             return
         task, index, raw = item
         ref = record_ref(task.dataset, task.source, task.shard.split, task.shard.name, index, raw)
-        identity = identities.get((task.dataset, ref.reference))
+        identity = (task.identities or {}).get(index)
         if identity is None:  # read now but not by the first pass: the shard changed under us
             yield _quarantine_rows(task, ref.reference, "record was not readable when episode identities were decided")
             return
@@ -188,21 +197,18 @@ class IngestShards(beam.PTransform):
     `existing`: per dataset, the episode ids already in the lake and their content hashes (an
     append); a record with one of those contents is a duplicate, and those ids are taken."""
 
-    def __init__(self, specs: dict[str, DatasetSpec], lake: str, staging_subdir: str, progress_total: int = 0,
-                 existing: Optional[dict[str, dict[str, str]]] = None):
+    def __init__(self, specs: dict[str, DatasetSpec], lake: str, staging_subdir: str, progress_total: int = 0):
         super().__init__()
         self._specs = specs
         self._lake = lake
         self._subdir = staging_subdir
         self._progress_total = progress_total
-        self._existing = existing or {}
 
     def expand(self, tasks):
-        identities = tasks | "AssignIdentities" >> AssignIdentities(self._specs, self._existing)
         return (
             tasks
             | "ReadShardRecords" >> beam.ParDo(ReadShardRecordsFn(self._progress_total))
-            | "UnifyEpisodes" >> beam.ParDo(UnifyEpisodesFn(self._specs), identities=beam.pvalue.AsDict(identities))
+            | "UnifyEpisodes" >> beam.ParDo(UnifyEpisodesFn(self._specs))
             | "WriteLakePartitions" >> beam.ParDo(WriteLakePartitionsFn(self._lake, self._subdir))
         )
 
@@ -217,8 +223,11 @@ def run_ingest_pipeline(
     progress: bool = False,
     existing: Optional[dict[str, dict[str, str]]] = None,
 ) -> list[FileEntry]:
-    """Run the ingest on the given (or a new) pipeline; returns the staged files it wrote."""
+    """Run the ingest: the keys pass, the identities decided, then the unify pass on the given (or a
+    new) pipeline; returns the staged files it wrote."""
     tasks = list(tasks)
+    keys = read_episode_keys(tasks, specs, lake, staging_subdir, pipeline_args)
+    tasks = with_identities(tasks, keys, existing)
     total = sum(t.shard.expected_records for t in tasks) if progress else 0
     return run_to_staging(lake, staging_subdir, "Ingest", tasks,
-                          IngestShards(specs, lake, staging_subdir, total, existing), pipeline_args, pipeline)
+                          IngestShards(specs, lake, staging_subdir, total), pipeline_args, pipeline)

@@ -13,7 +13,7 @@ from schemas.lake import LAKE_SCHEMA_VERSION, TARGET_HZ
 from schemas.spec import DatasetSpec
 from transforms.identity import IDENTITY_SCHEME
 from transforms.images import JPEG_QUALITY
-from transforms.ingest import ShardTask
+from transforms.tasks import ShardTask
 from transforms.rlds import Source, resolve_source
 
 

@@ -16,6 +16,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from schemas.lake import LAKE_TABLES
+from schemas.names import check_name, inside
 
 
 @dataclass(frozen=True)
@@ -44,7 +45,10 @@ def lake_dir(root: str | Path) -> Path:
 
 
 def partition_dir(table: str, dataset: str) -> str:
-    return f"data/{table}/dataset={dataset}"
+    """data/<table>/dataset=<name>: the dataset name is checked, it must not reach outside."""
+    if table not in LAKE_TABLES:
+        raise ValueError(f"unknown lake table {table!r}")
+    return f"data/{table}/dataset={check_name('dataset', dataset)}"
 
 
 def write_partition_file(
@@ -56,7 +60,7 @@ def write_partition_file(
     arrow = pa.Table.from_pydict({f.name: columns[f.name] for f in schema}, schema=schema)
     name = hashlib.sha1(f"{table}|{dataset}|{name_key}".encode()).hexdigest()[:20]
     rel = f"{subdir}/{partition_dir(table, dataset)}/part-{name}.parquet"
-    path = Path(lake) / rel
+    path = inside(lake, rel)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp{os.getpid()}")
     # JPEG bytes and float16 vectors neither compress nor repeat, and their min/max say nothing:

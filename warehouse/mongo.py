@@ -3,11 +3,13 @@ a unique compound index on (dataset, episode_id, step_id), unordered bulk upsert
 
 from __future__ import annotations
 
+import os
 from typing import Iterable, Optional, Sequence
 
 import numpy as np
 
 from warehouse.retry import with_retries
+from warehouse.secrets import endpoint, reveal
 
 DEFAULT_DB = "rtcache"
 DEFAULT_COLLECTION = "steps"
@@ -18,18 +20,19 @@ def step_doc_id(dataset: str, episode_id: str, step_id: int) -> str:
 
 
 class MongoStore:
-    def __init__(self, uri: str, database: str = DEFAULT_DB, collection: str = DEFAULT_COLLECTION, timeout_ms: int = 3000):
+    def __init__(self, uri, database: str = DEFAULT_DB, collection: str = DEFAULT_COLLECTION, timeout_ms: Optional[int] = None):
+        """`uri`: a string or a SecretStr (warehouse/secrets.py); only its endpoint is ever kept."""
         import pymongo
 
-        self.uri = uri
-        self._endpoint = uri.split("@")[-1]  # never the credentials
-        self.client = pymongo.MongoClient(uri, serverSelectionTimeoutMS=timeout_ms, connectTimeoutMS=timeout_ms)
+        timeout_ms = timeout_ms or int(os.environ.get("RTCACHE_MONGO_TIMEOUT_MS", "3000"))
+        self.endpoint = endpoint(uri)  # never the credentials
+        self.client = pymongo.MongoClient(reveal(uri), serverSelectionTimeoutMS=timeout_ms, connectTimeoutMS=timeout_ms)
         self.coll = self.client[database][collection]
 
     def _call(self, fn, what: str):
         import pymongo.errors
 
-        return with_retries(fn, f"mongodb://{self._endpoint}", f"MongoDB ({what})",
+        return with_retries(fn, self.endpoint, f"MongoDB ({what})",
                             retry_on=(pymongo.errors.ConnectionFailure, pymongo.errors.ServerSelectionTimeoutError))
 
     def ensure_indexes(self) -> None:

@@ -3,8 +3,6 @@ published state per target (what version went where) in ROOT/publish.json; and v
 
 from __future__ import annotations
 
-import json
-import os
 import random
 from pathlib import Path
 from typing import Any, Iterator, Optional
@@ -13,12 +11,13 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from catalog.faults import kill_point
+from schemas.errors import RTCacheError
 from catalog.versions import Version
 from warehouse.lake import lake_dir
 from warehouse.mongo import MongoStore, step_doc_id
+from warehouse.secrets import endpoint
 from warehouse.qdrant import QdrantStore, QdrantTarget, point_id
-
-STATE_FILE = "publish.json"
+from warehouse.state import check_identity, read_state, record_state, state_version, target_endpoint, target_key
 
 
 def default_qdrant_path(root: str) -> str:
@@ -26,42 +25,7 @@ def default_qdrant_path(root: str) -> str:
 
 
 def qdrant_target(root: str, url: Optional[str] = None, path: Optional[str] = None) -> QdrantTarget:
-    return QdrantTarget(url=url) if url else QdrantTarget(path=path or default_qdrant_path(root))
-
-
-def read_state(root: str) -> dict[str, Any]:
-    p = Path(root) / STATE_FILE
-    return json.loads(p.read_text()) if p.is_file() else {}
-
-
-def record_state(root: str, key: str, value: dict[str, Any]) -> None:
-    """Read-modify-write of the state file under its own lock (appends may publish concurrently)."""
-    import fcntl
-
-    Path(root).mkdir(parents=True, exist_ok=True)
-    with open(Path(root) / f".{STATE_FILE}.lock", "a+") as lock:
-        fcntl.flock(lock.fileno(), fcntl.LOCK_EX)
-        try:
-            state = read_state(root)
-            old = state.get(key)
-            # never move a target back: a slower concurrent publish of an older version loses
-            if isinstance(old, dict) and old.get("version") and value.get("version") and \
-                    int(old["version"].lstrip("v")) > int(value["version"].lstrip("v")):
-                return
-            state[key] = value
-            p = Path(root) / STATE_FILE
-            tmp = p.with_suffix(f".tmp{os.getpid()}")
-            tmp.write_text(json.dumps(state, indent=1))
-            os.replace(tmp, p)
-        finally:
-            fcntl.flock(lock.fileno(), fcntl.LOCK_UN)
-
-
-def published_version(root: str) -> Optional[str]:
-    """The lake version most recently published anywhere (searches default to it)."""
-    versions = [v.get("version") for v in read_state(root).values() if isinstance(v, dict)]
-    versions = [v for v in versions if v]
-    return max(versions, key=lambda v: int(v.lstrip("v"))) if versions else None
+    return QdrantTarget(url=url) if url else QdrantTarget(path=str(Path(path or default_qdrant_path(root)).resolve()))
 
 
 def _embedding_batches(root: str, version: Version, encoder: str, batch: int = 256,
@@ -77,10 +41,17 @@ def _embedding_batches(root: str, version: Version, encoder: str, batch: int = 2
             yield rows, vec.values.to_numpy(zero_copy_only=False).reshape(len(rows), -1)
 
 
-def publish_qdrant(root: str, version: Version, target: QdrantTarget, only: Optional[set[str]] = None) -> dict[str, Any]:
-    """Upsert the version's embeddings (or only those in the files `only` names: an append's)."""
+def publish_qdrant(root: str, version: Version, target: QdrantTarget, only: Optional[set[str]] = None,
+                   claim: bool = False) -> dict[str, Any]:
+    """Upsert the version's embeddings (or only those in the files `only` names: an append's).
+    The store must be this root's (state.check_identity), unless `claim`: an explicit publish
+    takes the store over."""
     store = QdrantStore(target)
     try:
+        recorded = read_state(root).get(target_key(root, target))
+        if not claim:
+            check_identity(root, target, store.identity(), recorded)
+        store_id = store.claim(str(Path(root).resolve()))
         out = {}
         for encoder, art in version.artifacts.get("embeddings", {}).items():
             name = store.ensure_collection(encoder, int(art["dim"]))
@@ -90,8 +61,8 @@ def publish_qdrant(root: str, version: Version, target: QdrantTarget, only: Opti
                 n += len(rows)
                 kill_point("publish:qdrant-batch")
             out[encoder] = {"collection": name, "points": n}
-        return {"endpoint": target.endpoint, "version": version.id, "collections": out,
-                "incremental": only is not None}
+        return {"endpoint": target_endpoint(root, target), "version": version.id, "collections": out,
+                "incremental": only is not None, "store_id": store_id}
     finally:
         store.close()
 
@@ -127,26 +98,10 @@ def publish_mongo_files(root: str, version: Version, uri: str, database: str, co
         store.ensure_indexes()
         docs = step_documents_from_files(root, version, steps_files, cameras)
         store.upsert_steps(docs)
-        return {"endpoint": uri.split("@")[-1], "database": database, "collection": collection, "version": version.id,
+        return {"endpoint": store.endpoint, "database": database, "collection": collection, "version": version.id,
                 "documents": len(docs), "incremental": True}
     finally:
         store.close()
-
-
-def qdrant_targets_from_state(root: str) -> list[QdrantTarget]:
-    """Qdrant targets this root was published to (an append keeps them in sync). MongoDB URIs are
-    never stored (they may hold credentials): give them again."""
-    out = []
-    for key, value in sorted(read_state(root).items()):
-        if key.startswith("qdrant:") and isinstance(value, dict):
-            ep = value["endpoint"]
-            out.append(QdrantTarget(path=ep[len("local:"):]) if ep.startswith("local:") else QdrantTarget(url=ep))
-    return out
-
-
-def state_version(root: str, key: str) -> Optional[str]:
-    value = read_state(root).get(key)
-    return value.get("version") if isinstance(value, dict) else None
 
 
 def publish_mongo(root: str, version: Version, uri: str, database: str, collection: str) -> dict[str, Any]:
@@ -163,7 +118,7 @@ def publish_mongo(root: str, version: Version, uri: str, database: str, collecti
             docs = step_documents(con, version, dataset)
             store.upsert_steps(docs)
             n += len(docs)
-        return {"endpoint": uri.split("@")[-1], "database": database, "collection": collection, "version": version.id, "documents": n}
+        return {"endpoint": store.endpoint, "database": database, "collection": collection, "version": version.id, "documents": n}
     finally:
         con.close()
         store.close()
@@ -184,6 +139,16 @@ def verify(root: str, version: Version, target: Optional[QdrantTarget], mongo: O
         store = QdrantStore(target)
         try:
             from warehouse.qdrant import collection_name
+
+            recorded = read_state(root).get(target_key(root, target))
+            try:
+                check_identity(root, target, store.identity(), recorded)
+                identity_ok, problem = True, None
+            except RTCacheError as exc:
+                identity_ok, problem = False, str(exc)
+            ok &= identity_ok
+            checks.append({"store": "qdrant", "dataset": None, "camera": None, "check": "identity",
+                           "store_id": (recorded or {}).get("store_id"), "problem": problem, "ok": identity_ok})
 
             for enc, ds, cam, n in emb:
                 name = collection_name(enc)
@@ -225,14 +190,16 @@ def _incremental(held: Optional[str], version: Version, appended) -> bool:
     return appended is not None and held is not None and held == version.parent
 
 
-def sync_qdrant(root: str, version: Version, target: QdrantTarget, appended: Optional[list[str]] = None) -> dict[str, Any]:
+def sync_qdrant(root: str, version: Version, target: QdrantTarget, appended: Optional[list[str]] = None,
+                claim: bool = False) -> dict[str, Any]:
     """Bring one Qdrant target to `version`: nothing when it already holds it, only the `appended`
-    embeddings files when it holds the parent, everything otherwise (a catch-up)."""
-    key = "qdrant:" + target.endpoint
+    embeddings files when it holds the parent, everything otherwise (a catch-up). `claim`: an
+    explicit publish, which may take over a store this root does not own."""
+    key = target_key(root, target)
     held = state_version(root, key)
-    if held == version.id:
-        return {"endpoint": target.endpoint, "version": version.id, "skipped": "already holds this version"}
-    result = publish_qdrant(root, version, target, set(appended) if _incremental(held, version, appended) else None)
+    if held == version.id and not claim:
+        return {"endpoint": target_endpoint(root, target), "version": version.id, "skipped": "already holds this version"}
+    result = publish_qdrant(root, version, target, set(appended) if _incremental(held, version, appended) else None, claim)
     record_state(root, key, result)
     return result
 
@@ -240,11 +207,10 @@ def sync_qdrant(root: str, version: Version, target: QdrantTarget, appended: Opt
 def sync_mongo(root: str, version: Version, uri: str, database: str, collection: str,
                appended_steps: Optional[list[str]] = None, cameras: Optional[dict[str, list[str]]] = None) -> dict[str, Any]:
     """The same rule for a MongoDB collection (the appended steps files when it holds the parent)."""
-    endpoint = uri.split("@")[-1]
-    key = f"mongodb:{endpoint}/{database}/{collection}"
+    key = f"mongodb:{endpoint(uri)}/{database}/{collection}"
     held = state_version(root, key)
     if held == version.id:
-        return {"endpoint": endpoint, "version": version.id, "skipped": "already holds this version"}
+        return {"endpoint": endpoint(uri), "version": version.id, "skipped": "already holds this version"}
     if _incremental(held, version, appended_steps):
         result = publish_mongo_files(root, version, uri, database, collection, appended_steps, cameras or {})
     else:

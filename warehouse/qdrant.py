@@ -14,14 +14,26 @@ from typing import Iterable, Optional, Sequence
 
 import numpy as np
 
-from warehouse.retry import with_retries
+from warehouse.retry import StoreUnavailable, with_retries
 
 log = logging.getLogger("rtcache.qdrant")
 POINT_NAMESPACE = uuid.UUID("6f1c9b52-5a0e-4b8e-9a57-7d2f0c1e4a11")  # fixed: ids are stable across runs
+# Every store RT-Cache publishes to carries its identity: one point in this collection, holding the
+# store's id and the root that owns it, so a root never writes into a store that is not its own.
+IDENTITY_COLLECTION = "rtcache_store"
+IDENTITY_POINT = str(uuid.uuid5(POINT_NAMESPACE, "store-identity"))
 
 
 def point_id(dataset: str, episode_id: str, step_id: int, camera: str) -> str:
     return str(uuid.uuid5(POINT_NAMESPACE, f"{dataset}/{episode_id}/{step_id}/{camera}"))
+
+
+def redacted_url(url: str) -> str:
+    """A server URL as it may be shown: no user or password."""
+    from urllib.parse import urlsplit, urlunsplit
+
+    parts = urlsplit(url)
+    return urlunsplit(parts._replace(netloc=parts.netloc.rsplit("@", 1)[-1]))
 
 
 def collection_name(encoder: str) -> str:
@@ -35,7 +47,9 @@ class QdrantTarget:
 
     @property
     def endpoint(self) -> str:
-        return self.url or f"local:{self.path}"
+        """How the target is named in publish.json and reports: a URL without credentials, or
+        `local:<path>` (relative to the root when the store lives inside it: see publish.py)."""
+        return redacted_url(self.url) if self.url else f"local:{self.path}"
 
     @property
     def is_server(self) -> bool:
@@ -47,12 +61,16 @@ class QdrantStore:
         from qdrant_client import QdrantClient
 
         self.target = target
-        if target.url:
-            self.client = QdrantClient(url=target.url, api_key=os.environ.get("RTCACHE_QDRANT_API_KEY") or None,
-                                       timeout=timeout_s, check_compatibility=False)
-        else:
-            os.makedirs(target.path, exist_ok=True)
-            self.client = QdrantClient(path=target.path)
+        try:
+            if target.url:
+                self.client = QdrantClient(url=target.url, api_key=os.environ.get("RTCACHE_QDRANT_API_KEY") or None,
+                                           timeout=timeout_s, check_compatibility=False)
+            else:
+                os.makedirs(target.path, exist_ok=True)
+                self.client = QdrantClient(path=target.path)
+        except Exception as exc:  # a held lock, a bad URL, a folder we cannot write: one line naming it
+            cause = " ".join(str(exc).split())[:200] or type(exc).__name__
+            raise StoreUnavailable(f"Qdrant at {target.endpoint} cannot be opened: {cause}") from None
 
     def _call(self, fn, what: str):
         return with_retries(fn, self.target.endpoint, f"Qdrant ({what})")
@@ -131,6 +149,26 @@ class QdrantStore:
         from qdrant_client import models
 
         self._call(lambda: self.client.delete(name, points_selector=models.PointIdsList(points=list(ids))), "delete")
+
+    def identity(self) -> Optional[dict]:
+        """{store_id, owner_root} of this store, or None when RT-Cache never published to it."""
+        if not self._call(lambda: self.client.collection_exists(IDENTITY_COLLECTION), "collection_exists"):
+            return None
+        got = self._call(lambda: self.client.retrieve(IDENTITY_COLLECTION, ids=[IDENTITY_POINT], with_payload=True), "retrieve")
+        return dict(got[0].payload) if got else None
+
+    def claim(self, owner_root: str) -> str:
+        """Make `owner_root` this store's owner (keeping its id, or giving it one); returns the id."""
+        from qdrant_client import models
+
+        current = self.identity()
+        store_id = (current or {}).get("store_id") or str(uuid.uuid4())
+        if current is None and not self._call(lambda: self.client.collection_exists(IDENTITY_COLLECTION), "collection_exists"):
+            self._call(lambda: self.client.create_collection(
+                IDENTITY_COLLECTION, vectors_config=models.VectorParams(size=1, distance=models.Distance.DOT)), "create_collection")
+        point = models.PointStruct(id=IDENTITY_POINT, vector=[1.0], payload={"store_id": store_id, "owner_root": owner_root})
+        self._call(lambda: self.client.upsert(IDENTITY_COLLECTION, points=[point], wait=True), "upsert")
+        return store_id
 
     def close(self) -> None:
         self.client.close()

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import logging
+import os
 import time
-from typing import Callable, TypeVar
+from typing import Callable, Optional, TypeVar
 
 from schemas.errors import RTCacheError
 
@@ -16,8 +17,10 @@ class StoreUnavailable(RTCacheError):
     """A Qdrant or MongoDB endpoint could not be reached after retries."""
 
 
-def with_retries(fn: Callable[[], T], endpoint: str, what: str, attempts: int = 4, base_delay_s: float = 0.5,
+def with_retries(fn: Callable[[], T], endpoint: str, what: str, attempts: Optional[int] = None, base_delay_s: float = 0.5,
                  retry_on: tuple[type[BaseException], ...] = (Exception,)) -> T:
+    """fn(), retried with exponential backoff; attempts default to $RTCACHE_RETRY_ATTEMPTS (4)."""
+    attempts = attempts or max(1, int(os.environ.get("RTCACHE_RETRY_ATTEMPTS", "4")))
     delay = base_delay_s
     for attempt in range(1, attempts + 1):
         try:

@@ -1,0 +1,112 @@
+"""`rtcache gc`: remove what no version references (files left by a killed run, replaced partitions,
+superseded index sidecars) and the staging folders of runs that are gone.
+
+Safe beside running commands: it holds the commit lock while it looks and deletes, and files only
+enter lake/data under that lock (each commit moves its staged files in inside it), so an unlisted
+file under data/ is never one a commit is about to list. A staging folder is left alone while the
+process that made it is alive (its pid is in its name). Every version's files stay, old ones
+included: `--version` can still read them."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+from catalog.versions import VERSIONS_DIR, Version, commit_lock, list_versions
+from warehouse.lake import lake_dir
+
+_STAGING_PID = re.compile(r"^(?:fold-)?[0-9]+-([0-9]+)")
+_TMP_PID = re.compile(r"\.tmp([0-9]+)$")
+
+
+@dataclass
+class Garbage:
+    files: list[str] = field(default_factory=list)  # relative to the lake
+    folders: list[str] = field(default_factory=list)
+    bytes: int = 0
+
+
+def _strings(node: Any) -> Iterator[str]:
+    if isinstance(node, str):
+        yield node
+    elif isinstance(node, dict):
+        for k, v in node.items():
+            yield from _strings(k)
+            yield from _strings(v)
+    elif isinstance(node, (list, tuple)):
+        for v in node:
+            yield from _strings(v)
+
+
+def referenced(version: Version) -> set[str]:
+    """Lake-relative paths a version needs: its table files and every file its artifacts name."""
+    paths = {e.path for entries in version.tables.values() for e in entries}
+    paths |= {s for s in _strings(version.artifacts) if s.startswith("data/")}
+    return paths
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _dead_pid(name: str, pattern: re.Pattern) -> bool:
+    m = pattern.search(name)
+    return bool(m) and not _alive(int(m.group(1)))
+
+
+def find_garbage(root: str | Path) -> Garbage:
+    """What gc would remove (call under the commit lock)."""
+    lake = lake_dir(root)
+    keep: set[str] = set()
+    for v in list_versions(root):
+        keep |= referenced(v)
+    out = Garbage()
+    data = lake / "data"
+    for p in sorted(data.rglob("*")) if data.is_dir() else []:
+        rel = str(p.relative_to(lake))
+        if p.is_file() and rel not in keep:
+            out.files.append(rel)
+            out.bytes += p.stat().st_size
+    staging = lake / "staging"
+    for d in sorted(staging.iterdir()) if staging.is_dir() else []:
+        if d.is_dir() and _dead_pid(d.name, _STAGING_PID):
+            out.folders.append(str(d.relative_to(lake)))
+            out.bytes += sum(f.stat().st_size for f in d.rglob("*") if f.is_file())
+    versions = lake / VERSIONS_DIR
+    for p in sorted(versions.iterdir()) if versions.is_dir() else []:
+        if p.name.startswith(".") and _dead_pid(p.name, _TMP_PID):  # a manifest write killed mid-way
+            out.files.append(str(p.relative_to(lake)))
+            out.bytes += p.stat().st_size
+    return out
+
+
+def _prune_empty(folder: Path) -> None:
+    for d in sorted((p for p in folder.rglob("*") if p.is_dir()), key=lambda p: len(p.parts), reverse=True):
+        if not any(d.iterdir()):
+            d.rmdir()
+
+
+def collect(root: str | Path, dry_run: bool = False) -> dict[str, Any]:
+    """Remove the garbage (or, with dry_run, only list it)."""
+    lake = lake_dir(root)
+    with commit_lock(root):
+        g = find_garbage(root)
+        if not dry_run:
+            for rel in g.files:
+                (lake / rel).unlink(missing_ok=True)
+            for rel in g.folders:
+                shutil.rmtree(lake / rel, ignore_errors=True)
+            if (lake / "data").is_dir():
+                _prune_empty(lake / "data")
+    return {"dry_run": dry_run, "files": g.files, "folders": g.folders, "bytes": g.bytes,
+            "removed": 0 if dry_run else len(g.files) + len(g.folders)}
