@@ -2,8 +2,8 @@
 
 Each memory is a real lab dataset (fixture bridge episodes, built with `build_memory` and the tiny
 DINOv2+SigLIP encoder, 2176-d) plus synthetic background datasets whose embeddings, centroids and
-sampled local indexes are written straight into lake files (random unit vectors, float16, the real
-schemas) and committed as a version. The append itself is the real flow (`append_episodes`: unify,
+sampled local indexes (and their ANN segments) are written straight into lake files (random unit
+vectors, float16, the real schemas) and committed as a version. The append itself is the real flow (`append_episodes`: unify,
 embed the new frames, fold centroids and local indexes, commit), model load excluded (the encoder is
 warmed first). Publishing is off: embedded Qdrant local mode holds every point in RAM and is not a
 1M-point store; against a server an append upserts only its own points.
@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import os
 import shutil
 import sys
@@ -32,6 +33,7 @@ os.environ.setdefault("PREFECT_LOGGING_LEVEL", "ERROR")
 import numpy as np
 import pyarrow as pa
 
+from bench._lake import episodes_table, list16, steps_table
 from bench._report import print_result
 
 ENCODER = "dinov2-siglip"
@@ -45,43 +47,13 @@ def _vectors(rng, n, dim) -> np.ndarray:
     return v.astype(np.float16)
 
 
-def _list16(v: np.ndarray) -> pa.Array:
-    n, d = v.shape
-    return pa.ListArray.from_arrays(pa.array(np.arange(0, n * d + 1, d, dtype=np.int32)), pa.array(v.reshape(-1)))
-
-
-def synthetic_steps(ds: str, episodes: list[str], steps: list[int], rng) -> pa.Table:
-    """Steps rows for synthetic embedded frames (every embedding has its step: a commit checks it)."""
-    from schemas.lake import STEPS
-
-    n = len(episodes)
-    actions = rng.normal(0, 0.01, (n, 7)).astype(np.float32)
-    return pa.table({
-        "dataset": [ds] * n, "episode_id": episodes, "step_id": pa.array(steps, pa.int32()),
-        "t": pa.array(np.asarray(steps, np.float64) / 10.0), "action": pa.FixedSizeListArray.from_arrays(pa.array(actions.reshape(-1)), 7),
-        "is_first": pa.array(np.asarray(steps) == 0), "is_last": pa.array(np.asarray(steps) == 14),
-        "is_terminal": pa.array(np.zeros(n, bool)), "language_instruction": [""] * n, "state": pa.nulls(n, pa.list_(pa.float32())),
-    }, schema=STEPS)
-
-
-def synthetic_episodes(ds: str, frames: int, length: int) -> pa.Table:
-    from schemas.lake import EPISODES
-
-    ids = [f"{ds}-{i:06d}" for i in range((frames + length - 1) // length)]
-    n = len(ids)
-    return pa.table({"dataset": [ds] * n, "episode_id": ids, "n_steps": pa.array([length] * n, pa.int32()),
-                     "source_n_steps": pa.array([length] * n, pa.int32()), "source_hz": pa.array([10.0] * n, pa.float32()),
-                     "language_instruction": [""] * n, "source": ["synthetic"] * n, "split": ["train"] * n,
-                     "source_shard": ["synthetic"] * n, "record_index": pa.array(range(n), pa.int64()),
-                     "record_sha1": ids}, schema=EPISODES)
-
-
 def add_synthetic_background(root: str, frames: int, datasets: int, seed: int = 0) -> int:
     """Commit a version holding `frames` synthetic embedded frames over `datasets` datasets."""
     import pyarrow.parquet as pq
 
     from catalog.versions import VersionDraft, commit_version
     from schemas.lake import CENTROIDS, EMBEDDINGS, LOCAL_INDEX
+    from transforms.ann import AnnParams, write_dataset_segments
     from transforms.sampling import priority, write_mmap_sidecars
     from transforms.tasks import IndexParams
     from warehouse.lake import FileEntry, lake_dir
@@ -111,9 +83,9 @@ def add_synthetic_background(root: str, frames: int, datasets: int, seed: int = 
             eps = [f"{ds}-{(start + i) // 15:06d}" for i in range(n)]
             steps = [(start + i) % 15 for i in range(n)]
             t = pa.table({"dataset": [ds] * n, "episode_id": eps, "step_id": pa.array(steps, pa.int32()),
-                          "camera": ["front"] * n, "encoder": [ENCODER] * n, "vector": _list16(v)}, schema=EMBEDDINGS)
+                          "camera": ["front"] * n, "encoder": [ENCODER] * n, "vector": list16(v)}, schema=EMBEDDINGS)
             write("embeddings", ds, f"{start:09d}", t)
-            write("steps", ds, f"{start:09d}", synthetic_steps(ds, eps, steps, rng))
+            write("steps", ds, f"{start:09d}", steps_table(ds, eps, steps, rng, length=15))
             total += v.astype(np.float64).sum(0)
             pr = np.array([priority(0, ds, "front", e, s, "front") for e, s in zip(eps, steps)])
             keep = np.argsort(pr)[:S]
@@ -125,8 +97,8 @@ def add_synthetic_background(root: str, frames: int, datasets: int, seed: int = 
         write("local_index", ds, "l", pa.table({
             "dataset": [ds] * len(best), "camera": ["front"] * len(best), "encoder": [ENCODER] * len(best),
             "episode_id": [b[1] for b in best], "step_id": pa.array([b[2] for b in best], pa.int32()),
-            "priority": [b[0] for b in best], "vector": _list16(np.stack([b[3] for b in best]))}, schema=LOCAL_INDEX))
-        write("episodes", ds, "e", synthetic_episodes(ds, per, 15))
+            "priority": [b[0] for b in best], "vector": list16(np.stack([b[3] for b in best]))}, schema=LOCAL_INDEX))
+        write("episodes", ds, "e", episodes_table(ds, per, 15))
         records[ds] = {"hz": 10.0, "kind": "synthetic", "status": "ingested", "reason": None, "source": "synthetic",
                        "input_hash": f"synthetic-{seed}-{d}-{per}", "spec_hash": "", "episodes_in": per // 15,
                        "episodes_ingested": per // 15, "episodes_quarantined": 0, "episodes_filtered": 0,
@@ -144,6 +116,15 @@ def add_synthetic_background(root: str, frames: int, datasets: int, seed: int = 
         for ds, cams in sidecars.items():
             n = records[ds]["steps"]
             idx["datasets"][ds] = {c: {**x, "frames": n, "fraction": x["rows"] / n} for c, x in cams.items() if c != "_dataset"}
+        ann = art.get("ann", {}).get(ENCODER)
+        if ann is not None:  # the full-memory ANN segments, without their HNSW graphs: over random
+            # vectors 20 graphs take ~50 min to build here, setup rather than the append measured;
+            # a segment without a graph is scanned exactly (transforms/ann.py)
+            params = dataclasses.replace(AnnParams(**ann["params"]), min_rows=2**62)
+            for ds in records:
+                mine = sorted(e.path for e in files if e.table == "embeddings" and e.dataset == ds)
+                ann["datasets"][ds] = write_dataset_segments(lake, ENCODER, ds, mine, "synthetic", params)
+            ann["built_from"] = sorted(ann["built_from"] + emb_paths)
         tables = {t: list(es) for t, es in parent.tables.items()}
         for e in files:
             tables.setdefault(e.table, []).append(e)
@@ -174,13 +155,19 @@ def measure(work: Path, size: int, lab: Path, new: Path, models: Path) -> dict:
     r = append_episodes_flow(source=str(new), root=str(root), model_dir=str(models), publish=False)
     append_s = time.perf_counter() - t0
     assert r["created"] and r["new_episodes"] == 1, r
+    # the dataset filter prunes by partition: without it the sandboxed scan reads every vector of the
+    # memory before the semi-join (74 s at 1M, measured)
     row = query(root, f"""SELECT e.episode_id, e.step_id, e.camera, e.vector FROM embeddings e
-                          WHERE e.episode_id IN (SELECT episode_id FROM episodes WHERE source = '{r['source']}') LIMIT 1""").to_pylist()[0]
+                          WHERE e.dataset = 'bridge' AND e.episode_id IN (
+                              SELECT episode_id FROM episodes WHERE dataset = 'bridge' AND source = '{r['source']}') LIMIT 1""").to_pylist()[0]
     mem = Memory(str(root), ENCODER)
     hits, _ = mem.search(np.asarray(row["vector"], np.float32), k=10, m=3, mode="hierarchical", camera=row["camera"])
     found_s = time.perf_counter() - t0
     best = [h for h in hits if h.score >= hits[0].score - 1e-6]
     assert (row["episode_id"], row["step_id"]) in {(h.episode_id, h.step_id) for h in best}, "appended frame not retrieved"
+    hits, _ = mem.search(np.asarray(row["vector"], np.float32), k=10, m=3, mode="filtered", camera=row["camera"])
+    best = [h for h in hits if h.score >= hits[0].score - 1e-3]  # float16 HNSW distances
+    assert (row["episode_id"], row["step_id"]) in {(h.episode_id, h.step_id) for h in best}, "appended frame not in filtered search"
     steps = query(root, f"SELECT count(*) AS n FROM steps WHERE episode_id = '{row['episode_id']}'").to_pylist()[0]["n"]
     return {"frames": lab_frames + background, "datasets": datasets + 1, "append_s": append_s, "retrievable_s": found_s,
             "appended_steps": steps, "stages": r["timings_s"], "setup_s": setup_s}

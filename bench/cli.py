@@ -3,7 +3,9 @@ the libraries it stands on, measured in one run.
 
     .venv/bin/python bench/cli.py [--episodes 4] [--repeats 3] [--json]
 
-Commands (each a fresh `rtcache` process; the local Prefect server up unless said otherwise):
+Commands (each a fresh `rtcache` process; the local Prefect server up unless said otherwise). Each
+pipeline command is timed twice: through the warm runner (flows/runner.py: the default) and in-process
+(`RTCACHE_RUNNER=off`, every library imported by the command itself):
 
 | command | floor (a fresh Python process doing only the library work) |
 |---|---|
@@ -109,6 +111,28 @@ current_version(sys.argv[2])
 """
 
 
+def wait_for_runner(env: dict, timeout_s: float = 300.0) -> float:
+    """Seconds until the warm runner (started when the first command exited) serves commands."""
+    import json
+
+    t = time.perf_counter()
+    while time.perf_counter() - t < timeout_s:
+        out = subprocess.run(rtcache("server", "status", "--json"), env=env, cwd=REPO, capture_output=True, text=True)
+        st = json.loads(out.stdout or "{}").get("runner", {})
+        if st.get("running") and st.get("fresh"):
+            return time.perf_counter() - t
+        time.sleep(1.0)
+    raise SystemExit("bench/cli.py: the warm runner did not come up")
+
+
+def both(cmd_for, env: dict, repeats: int) -> tuple[float, float]:
+    """(warm runner, in-process) median wall of the command cmd_for(i) returns for run i."""
+    cold_env = {**env, "RTCACHE_RUNNER": "off"}
+    warm = statistics.median(wall(cmd_for(f"w{i}"), env) for i in range(repeats))
+    cold = statistics.median(wall(cmd_for(f"c{i}"), cold_env) for i in range(repeats))
+    return warm, cold
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--episodes", type=int, default=4)
@@ -118,9 +142,11 @@ def main(argv=None) -> int:
     work = Path(tempfile.mkdtemp(prefix="rtcache-bench-cli-"))
     home = work / "prefect-home"
     env = {**os.environ, "PREFECT_HOME": str(home), "TF_CPP_MIN_LOG_LEVEL": "3", "PYTHONPATH": str(REPO)}
-    env.pop("PREFECT_API_URL", None)
+    for k in ("PREFECT_API_URL", "RTCACHE_RUNNER"):
+        env.pop(k, None)
     root, fx, one, models = work / "root", work / "fx", work / "one", work / "models"
     out: dict = {}
+    r = a.repeats
     try:
         subprocess.run(rtcache("fixtures", "--out", str(fx), "--datasets", "jaco_play,bridge", "--episodes", str(a.episodes)),
                        env=env, cwd=REPO, check=True, capture_output=True)
@@ -128,43 +154,57 @@ def main(argv=None) -> int:
                        env=env, cwd=REPO, check=True, capture_output=True)
         subprocess.run(rtcache("models", "init-tiny", "--out", str(models)), env=env, cwd=REPO, check=True, capture_output=True)
         src, lab, single = fx / "jaco_play" / "0.1.0", fx / "bridge" / "0.1.0", one / "taco_play" / "0.1.0"
-        out["first_command_fresh_prefect_home_s"] = round(wall(rtcache("ingest", "--source", str(single), "--root", str(work / "first")), env), 3)
-        tfds_one = wall(py(FLOOR_TFDS) + [str(single), "1"], env, a.repeats)
-        tfds_src = wall(py(FLOOR_TFDS) + [str(src)], env, a.repeats)
+        first = wall(rtcache("ingest", "--source", str(single), "--root", str(work / "first")), env)
+        out["first_command_fresh_prefect_home_s"] = round(first, 3)
+        out["runner_ready_after_s"] = round(wait_for_runner(env), 1)
+        tfds_one = wall(py(FLOOR_TFDS) + [str(single), "1"], env, r)
+        tfds_src = wall(py(FLOOR_TFDS) + [str(src)], env, r)
         out["floor_tfds_read_one_episode_s"] = round(tfds_one, 3)
         out["floor_tfds_read_source_s"] = round(tfds_src, 3)
-        out["ratio_first_command_to_tfds"] = round(out["first_command_fresh_prefect_home_s"] / tfds_one, 2)
-        subprocess.run(rtcache("build", "--source", str(src), "--encoder", "dinov2-siglip", "--model-dir", str(models),
-                               "--sample-size", "200", "--no-publish", "--root", str(root)), env=env, cwd=REPO, check=True, capture_output=True)
-        noop = wall(rtcache("ingest", "--source", str(src), "--root", str(root)), env, a.repeats)
-        plan = wall(py(FLOOR_PLAN) + [str(src), str(root)], env, a.repeats)
-        out["noop_ingest_s"] = round(noop, 3)
-        out["ratio_noop_ingest_to_tfds"] = round(noop / tfds_src, 2)
-        out["planning_without_prefect_s"] = round(plan, 3)
-        out["orchestration_overhead_s"] = round(noop - plan, 3)
-        out["noop_build_s"] = round(wall(rtcache("build", "--source", str(src), "--encoder", "dinov2-siglip", "--model-dir", str(models),
-                                                  "--sample-size", "200", "--no-publish", "--root", str(root)), env, a.repeats), 3)
-        ingest_one = wall(rtcache("ingest", "--source", str(single), "--root", str(work / "one-root")), env)
-        out["ingest_one_episode_s"] = round(ingest_one, 3)
-        out["ratio_ingest_one_to_tfds"] = round(ingest_one / tfds_one, 2)
-        append_one = wall(rtcache("append", "--source", str(lab), "--model-dir", str(models), "--no-publish", "--root", str(root)), env)
-        out["append_one_source_s"] = round(append_one, 3)
-        out["ratio_append_to_tfds"] = round(append_one / wall(py(FLOOR_TFDS) + [str(lab)], env, a.repeats), 2)
-        out["noop_append_s"] = round(wall(rtcache("append", "--source", str(lab), "--model-dir", str(models), "--no-publish",
-                                                   "--root", str(root)), env, a.repeats), 3)
+        out["ratio_first_command_to_tfds"] = round(first / tfds_one, 2)
+        build = ["build", "--source", str(src), "--encoder", "dinov2-siglip", "--model-dir", str(models), "--sample-size", "200",
+                 "--no-publish", "--root", str(root)]
+        subprocess.run(rtcache(*build), env=env, cwd=REPO, check=True, capture_output=True)
+        warm, cold = both(lambda i: rtcache("ingest", "--source", str(src), "--root", str(root)), env, r)
+        plan = wall(py(FLOOR_PLAN) + [str(src), str(root)], env, r)
+        out.update(noop_ingest_s=round(warm, 3), noop_ingest_in_process_s=round(cold, 3),
+                   ratio_noop_ingest_to_tfds=round(warm / tfds_src, 2), planning_without_prefect_s=round(plan, 3),
+                   orchestration_overhead_s=round(warm - plan, 3), orchestration_overhead_in_process_s=round(cold - plan, 3))
+        warm, cold = both(lambda i: rtcache(*build), env, r)
+        out.update(noop_build_s=round(warm, 3), noop_build_in_process_s=round(cold, 3))
+        warm, cold = both(lambda i: rtcache("ingest", "--source", str(single), "--root", str(work / f"one-{i}")), env, r)
+        out.update(ingest_one_episode_s=round(warm, 3), ingest_one_episode_in_process_s=round(cold, 3),
+                   ratio_ingest_one_to_tfds=round(warm / tfds_one, 2))
+        appended = {}
+
+        def append_cmd(i):
+            dst = work / f"append-{i}"
+            if not dst.exists():  # each run appends onto its own copy of the built root
+                import shutil
+
+                shutil.copytree(root, dst)
+            appended[i] = dst
+            return rtcache("append", "--source", str(lab), "--model-dir", str(models), "--no-publish", "--root", str(dst))
+
+        warm, cold = both(append_cmd, env, r)
+        tfds_lab = wall(py(FLOOR_TFDS) + [str(lab)], env, r)
+        out.update(append_s=round(warm, 3), append_in_process_s=round(cold, 3), ratio_append_to_tfds=round(warm / tfds_lab, 2))
+        warm, cold = both(lambda i: rtcache("append", "--source", str(lab), "--model-dir", str(models), "--no-publish",
+                                            "--root", str(appended["w0"])), env, r)
+        out.update(noop_append_s=round(warm, 3), noop_append_in_process_s=round(cold, 3))
         manifest = sorted((root / "lake" / "versions").glob("*.json"))[-1]
-        q = wall(rtcache("query", "SELECT dataset, count(*) FROM steps GROUP BY ALL", "--root", str(root)), env, a.repeats)
-        qf = wall(py(FLOOR_QUERY) + [str(manifest), str(root / "lake")], env, a.repeats)
+        q = wall(rtcache("query", "SELECT dataset, count(*) FROM steps GROUP BY ALL", "--root", str(root)), env, r)
+        qf = wall(py(FLOOR_QUERY) + [str(manifest), str(root / "lake")], env, r)
         out.update(query_s=round(q, 3), floor_query_s=round(qf, 3), ratio_query_to_duckdb=round(q / qf, 2))
-        v = wall(rtcache("versions", "--root", str(root)), env, a.repeats)
-        vf = wall(py(FLOOR_VERSIONS) + [str(root / "lake" / "versions")], env, a.repeats)
+        v = wall(rtcache("versions", "--root", str(root)), env, r)
+        vf = wall(py(FLOOR_VERSIONS) + [str(root / "lake" / "versions")], env, r)
         out.update(versions_s=round(v, 3), floor_versions_s=round(vf, 3), ratio_versions_to_json=round(v / vf, 2))
         image = work / "query.png"
         subprocess.run(py("import sys, numpy as np; from PIL import Image; Image.fromarray((np.random.default_rng(0).random((64, 64, 3)) * 255).astype('uint8')).save(sys.argv[1])") + [str(image)],
                        env=env, check=True)
-        s = wall(rtcache("search", "--image", str(image), "--camera", "front", "--model-dir", str(models), "--root", str(root)), env, a.repeats)
-        npys = [str(p) for p in (root / "lake" / "data" / "index_mmap").rglob("front-*.npy")]
-        sf = wall(py(FLOOR_SEARCH) + [str(models), str(image), *npys], env, a.repeats)
+        s = wall(rtcache("search", "--image", str(image), "--camera", "front", "--model-dir", str(models), "--root", str(root)), env, r)
+        npys = [str(p) for p in (root / "lake" / "data" / "index_mmap").rglob("front-*.npy") if not p.name.endswith(".centres.npy")]
+        sf = wall(py(FLOOR_SEARCH) + [str(models), str(image), *npys], env, r)
         out.update(search_s=round(s, 3), floor_search_s=round(sf, 3), ratio_search_to_models=round(s / sf, 2))
         out["targets"] = {"orchestration_overhead_s": 2.0, "noop_ingest_s": 3.0, "noop_build_s": 3.0, "noop_append_s": 3.0,
                           "query_s": 1.0, "ratio_query_to_duckdb": 3.0}

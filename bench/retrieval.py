@@ -1,18 +1,27 @@
-"""Retrieval on a synthetic memory shaped like the real one: ~60 datasets of very unequal sizes, each a
-mixture of clusters, episodes of ~30 temporally correlated frames, 2176-d unit vectors.
+"""Retrieval on the lake's real path: a synthetic lake shaped like the real memory (datasets of very
+unequal sizes, tight and diverse, each a mixture of clusters, episodes of 30 temporally correlated
+frames, 2176-d float16 unit vectors, the real schemas with steps and episodes rows), indexed by the
+real index stage (`index_flow`: centroids, samples, sub-centroids, one usearch HNSW per block), then
+opened by a fresh process that measures what a controller that restarts waits for.
 
-    .venv/bin/python bench/retrieval.py [--n 100000] [--queries 200] [--sample-size 5000] [--m 3] [--json]
+    .venv/bin/python bench/retrieval.py [--sizes 100000,1000000,3000000] [--datasets 20] [--queries 200]
+                                        [--recall-queries 50] [--sample-size 5000] [--m 3] [--keep DIR] [--json]
 
-For each mode (exact, filtered, hierarchical) it prints p50/p99 single-query latency, recall@10 and
-recall@50 against exact search, build time and resident memory, in one run, using runtime/memory.py's
-search code over in-process arrays (float32). Queries are held-out frames drawn like the memory.
-`build_s` is the time to make the memory searchable (synthesis and loading included for every mode;
-`filtered` adds its IVF build: k-means lists over every dataset of at least 20k frames)."""
+Printed per size, all measured in one run: build (lake write, index stage) and disk; in the fresh
+process: open time, open + first filtered query, p50/p99 of the filtered index query (first pass:
+each query's pages mapped on first touch; warm: the same queries again) and of a whole
+search call (routing, k-NN, N=3 snippets from the lake; embedding excluded), hierarchical p50,
+recall@10/@50 of filtered and hierarchical against exact (a float16 scan of everything), routing
+accuracy (the query's own dataset in the top m) per router, and the process's peak RSS while
+serving (before exact mode; split into heap `rss_anon` and mapped file pages `rss_file`) and after
+exact mode (which maps every vector into the process). Queries are
+held-out frames drawn like the memory (a dataset chosen in proportion to its size)."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import sys
 import time
@@ -26,14 +35,17 @@ DIM = 2176
 
 
 def synth(n: int, n_datasets: int, seed: int):
+    """[(name, frames, cluster centres)] of datasets summing to ~n frames, and the generator to draw
+    their frames from (call `frames` in list order)."""
     rng = np.random.default_rng(seed)
     sizes = np.exp(rng.uniform(np.log(1000), np.log(100_000), n_datasets))
     sizes = np.maximum(200, (sizes / sizes.sum() * n).astype(int))
     datasets = []
     for d, size in enumerate(sizes):
         center = rng.normal(0, 1, DIM).astype(np.float32)
-        k = int(rng.integers(5, 20))
-        clusters = center + 0.6 * rng.normal(0, 1, (k, DIM)).astype(np.float32)
+        k = int(rng.integers(5, 40))
+        spread = float(rng.uniform(0.3, 2.0))  # tight datasets (one scene) beside diverse ones (many)
+        clusters = center + spread * rng.normal(0, 1, (k, DIM)).astype(np.float32)
         datasets.append((f"ds{d:02d}", int(size), clusters))
     return datasets, rng
 
@@ -52,88 +64,145 @@ def frames(rng, clusters, count: int, episode_len: int = 30):
     return out
 
 
+def memory_split() -> dict[str, float]:
+    """The process's resident memory now: heap and other private pages (RssAnon) and mapped file
+    pages (RssFile: page cache the kernel may drop and re-read, shared between processes)."""
+    out = {}
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(("RssAnon:", "RssFile:")):
+            key, kb = line.split(":")[0], int(line.split()[1])
+            out[{"RssAnon": "rss_anon", "RssFile": "rss_file"}[key]] = round(kb / 1e6, 2)
+    return out
+
+
 def rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser()
-    p.add_argument("--n", type=int, default=100_000)
-    p.add_argument("--datasets", type=int, default=60)
-    p.add_argument("--queries", type=int, default=200)
-    p.add_argument("--sample-size", type=int, default=5000)
-    p.add_argument("--m", type=int, default=3)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", action="store_true")
-    a = p.parse_args(argv)
-    from runtime.memory import Block, Memory
+def build_lake(root: Path, n: int, datasets: int, seed: int, sample_size: int) -> dict:
+    from bench._lake import ENCODER, commit_synthetic_lake, disk_bytes
+    from flows.index import index_flow
+    from flows.server import ensure_api
 
+    spec, rng = synth(n, datasets, seed)
+    t = time.perf_counter()
+    frames_n = commit_synthetic_lake(str(root), ((name, frames(rng, clusters, size)) for name, size, clusters in spec), seed)
+    write_s = time.perf_counter() - t
+    ensure_api()
+    t = time.perf_counter()
+    index_flow(root=str(root), encoder=ENCODER, sample_size=sample_size, seed=seed)
+    index_s = time.perf_counter() - t
+    ann = disk_bytes(root / "lake" / "data" / "ann")
+    return {"frames": frames_n, "write_lake_s": round(write_s, 1), "index_stage_s": round(index_s, 1),
+            "disk_gb": round(disk_bytes(root) / 1e9, 2), "ann_disk_gb": round(ann / 1e9, 2)}
+
+
+def serve(root: str, n: int, datasets: int, seed: int, queries: int, recall_queries: int, m: int) -> dict:
+    """The fresh process: open, first query, then the per-query figures."""
     t0 = time.perf_counter()
-    spec, rng = synth(a.n, a.datasets, a.seed)
-    full, local, queries = [], [], []
-    for name, size, clusters in spec:
-        v = frames(rng, clusters, size)
-        eps = [f"e{i // 30}" for i in range(size)]
-        full.append(Block(name, "front", eps, np.arange(size) % 30, v))
-        pick = np.sort(rng.choice(size, min(a.sample_size, size), replace=False))
-        local.append(Block(name, "front", [eps[i] for i in pick], (np.arange(size) % 30)[pick], v[pick]))
-    weights = np.array([s for _, s, _ in spec], float)
-    for qd in rng.choice(len(spec), a.queries, p=weights / weights.sum()):
-        queries.append(frames(rng, spec[qd][2], 1)[0])
-    mem = Memory.from_blocks("synthetic", full, local)
-    build_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    mem.build_ivf()
-    ivf_build_s = time.perf_counter() - t0
-
-    def run(mode, router="calibrated"):
-        lat, res = [], []
-        for q in queries:
-            t = time.perf_counter()
-            got, _ = mem.search(q, k=50, m=a.m, mode=mode, camera="front", router=router)
-            lat.append((time.perf_counter() - t) * 1e3)
-            res.append([(n.dataset, n.episode_id, n.step_id) for n in got])
-        return np.asarray(lat), res
-
-    out = {"n": int(sum(s for _, s, _ in spec)), "datasets": len(spec), "queries": a.queries, "m": a.m,
-           "sample_size": a.sample_size, "modes": {}}
-    exact_lat, truth = run("exact")
-    # routed modes with the calibrated router (the default) and the paper's plain centroid cosine
-    for mode, router in (("exact", None), ("filtered", "calibrated"), ("hierarchical", "calibrated"),
-                         ("filtered", "centroid"), ("hierarchical", "centroid")):
-        lat, res = (exact_lat, truth) if mode == "exact" else run(mode, router)
-        mode = mode if router in (None, "calibrated") else f"{mode}/centroid"
-        r10 = np.mean([len(set(r[:10]) & set(t[:10])) / 10 for r, t in zip(res, truth)])
-        r50 = np.mean([len(set(r[:50]) & set(t[:50])) / 50 for r, t in zip(res, truth)])
-        out["modes"][mode] = {"p50_ms": round(float(np.percentile(lat, 50)), 3), "p99_ms": round(float(np.percentile(lat, 99)), 3),
-                              "recall_at_10": round(float(r10), 4), "recall_at_50": round(float(r50), 4),
-                              "build_s": round(build_s + (ivf_build_s if mode == "filtered" else 0.0), 2),
-                              "memory_gb": round(rss_gb(), 2)}
-    # one whole `search` call (embedding excluded): retrieval + N=3 snippets from a record store
+    from bench._lake import ENCODER
+    from runtime.memory import ROUTERS, Memory
     from runtime.records import LakeRecordStore
     from runtime.search import SearchParams, search_vector
 
-    class SyntheticRecords(LakeRecordStore):
-        def __init__(self):
-            self._acts = rng.normal(0, 0.01, (30, 7)).astype(np.float32)
-
-        def actions(self, dataset, episode_id, start, n):
-            return self._acts[start : start + n]
-
-    recs = SyntheticRecords()
-    lat = []
-    for q in queries[:50]:
+    mem = Memory(root, ENCODER)
+    open_s = time.perf_counter() - t0
+    spec, _ = synth(n, datasets, seed)
+    qrng = np.random.default_rng(seed + 1)
+    weights = np.array([s for _, s, _ in spec], float)
+    owner = qrng.choice(len(spec), queries, p=weights / weights.sum())
+    qs = [frames(qrng, spec[d][2], 1)[0] for d in owner]
+    mem.search(qs[0], k=50, m=m, mode="filtered", camera="front")
+    first_s = time.perf_counter() - t0
+    out: dict = {"open_s": round(open_s, 3), "open_plus_first_filtered_s": round(first_s, 3)}
+    index_ms, filtered = [], []
+    for q in qs:
+        got, timing = mem.search(q, k=50, m=m, mode="filtered", camera="front")
+        index_ms.append(timing["knn"])
+        filtered.append([(x.dataset, x.episode_id, x.step_id) for x in got])
+    warm_ms = []
+    for q in qs:  # again, every page these queries touch now mapped into the process
+        warm_ms.append(mem.search(q, k=50, m=m, mode="filtered", camera="front")[1]["knn"])
+    records = LakeRecordStore(root)
+    whole, hier_ms, hier = [], [], []
+    for q in qs:
         t = time.perf_counter()
-        search_vector(mem, recs, q, SearchParams(k=50, m=a.m, n=3, mode="hierarchical", camera="front"))
-        lat.append((time.perf_counter() - t) * 1e3)
-    out["whole_search_hierarchical_p50_ms"] = round(float(np.percentile(lat, 50)), 3)
+        search_vector(mem, records, q, SearchParams(k=50, m=m, n=3, mode="filtered", camera="front"))
+        whole.append((time.perf_counter() - t) * 1e3)
+        t = time.perf_counter()
+        got, _ = mem.search(q, k=50, m=m, mode="hierarchical", camera="front")
+        hier_ms.append((time.perf_counter() - t) * 1e3)
+        hier.append([(x.dataset, x.episode_id, x.step_id) for x in got])
+    serving_rss = rss_gb()  # before exact mode, which reads every vector (file-backed pages count in RSS)
+    serving_mem = memory_split()
+    exact_ms, truth = [], []
+    for q in qs[:recall_queries]:
+        t = time.perf_counter()
+        got, _ = mem.search(q, k=50, mode="exact", camera="front")
+        exact_ms.append((time.perf_counter() - t) * 1e3)
+        truth.append([(x.dataset, x.episode_id, x.step_id) for x in got])
+
+    def recall(res, k):
+        return round(float(np.mean([len(set(r[:k]) & set(t[:k])) / k for r, t in zip(res, truth)])), 4)
+
+    pct = lambda xs, p: round(float(np.percentile(xs, p)), 3)
+    names = [spec[d][0] for d in owner]
+    out.update({
+        "filtered_index_p50_ms": pct(index_ms, 50), "filtered_index_p99_ms": pct(index_ms, 99),
+        "filtered_index_warm_p50_ms": pct(warm_ms, 50), "filtered_index_warm_p99_ms": pct(warm_ms, 99),
+        "whole_search_p50_ms": pct(whole, 50), "whole_search_p99_ms": pct(whole, 99),
+        "hierarchical_p50_ms": pct(hier_ms, 50), "exact_p50_ms": pct(exact_ms, 50),
+        "filtered_recall_at_10": recall(filtered, 10), "filtered_recall_at_50": recall(filtered, 50),
+        "hierarchical_recall_at_10": recall(hier, 10), "hierarchical_recall_at_50": recall(hier, 50),
+        "routing_accuracy": {r: round(float(np.mean([ds in mem.top_datasets(mem.check_query(q, "front"), m, "front", r)
+                                                      for q, ds in zip(qs, names)])), 4) for r in ROUTERS},
+        "peak_rss_gb_serving": round(serving_rss, 2), **{f"{k}_gb_serving": v for k, v in serving_mem.items()},
+        "peak_rss_gb_with_exact": round(rss_gb(), 2),
+    })
+    return out
+
+
+def main(argv=None) -> int:
+    import shutil
+    import subprocess
+    import tempfile
+
+    p = argparse.ArgumentParser()
+    p.add_argument("--sizes", default="100000,1000000,3000000")
+    p.add_argument("--datasets", type=int, default=20)
+    p.add_argument("--queries", type=int, default=200)
+    p.add_argument("--recall-queries", type=int, default=50, help="queries also run exactly (the ground truth)")
+    p.add_argument("--sample-size", type=int, default=5000)
+    p.add_argument("--m", type=int, default=3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--keep", default=None, help="keep each size's lake under DIR/<size>")
+    p.add_argument("--serve", default=None, help=argparse.SUPPRESS)  # the fresh process
+    p.add_argument("--n", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--json", action="store_true")
+    a = p.parse_args(argv)
+    if a.serve:
+        print(json.dumps(serve(a.serve, a.n, a.datasets, a.seed, a.queries, a.recall_queries, a.m)))
+        return 0
+    os.environ.setdefault("PREFECT_LOGGING_LEVEL", "ERROR")
+    results = []
+    for size in (int(x) for x in a.sizes.split(",")):
+        work = Path(a.keep) / str(size) if a.keep else Path(tempfile.mkdtemp(prefix=f"rtcache-retrieval-{size}-"))
+        try:
+            row = {"n": size, **build_lake(work, size, a.datasets, a.seed, a.sample_size)}
+            child = subprocess.run([sys.executable, __file__, "--serve", str(work), "--n", str(size), "--datasets", str(a.datasets),
+                                    "--seed", str(a.seed), "--queries", str(a.queries), "--recall-queries", str(a.recall_queries),
+                                    "--m", str(a.m)], capture_output=True, text=True)
+            if child.returncode:
+                raise SystemExit(f"the serving process failed:\n{child.stderr[-3000:]}")
+            row.update(json.loads(child.stdout.strip().splitlines()[-1]))
+        finally:
+            if not a.keep:
+                shutil.rmtree(work, ignore_errors=True)
+        results.append(row)
+        if not a.json:
+            print(f"n={row['n']}: " + "  ".join(f"{k}={v}" for k, v in row.items() if k != "n"), flush=True)
     if a.json:
-        print(json.dumps(out))
-    else:
-        print(f"n={out['n']} datasets={out['datasets']} queries={a.queries} m={a.m} S={a.sample_size}")
-        for mode, r in out["modes"].items():
-            print(f"{mode:>13}: " + "  ".join(f"{k}={v}" for k, v in r.items()))
-        print(f"whole search call (hierarchical, N=3 snippets, embedding excluded): p50 {out['whole_search_hierarchical_p50_ms']} ms")
+        print(json.dumps(results))
     return 0
 
 

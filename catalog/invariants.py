@@ -4,7 +4,9 @@ verify --lake` on an existing one:
 - files: every file the version lists exists, with the size the manifest recorded;
 - keys: `(dataset, episode_id)` unique in episodes, `(dataset, episode_id, step_id)` in steps,
   `(dataset, episode_id, step_id, camera)` in frames and, per encoder, in embeddings;
-- references: every step has its episode, every frame and every embedding its step.
+- references: every step has its episode, every frame and every embedding its step;
+- ANN segments (artifact "ann", transforms/ann.py): per encoder and dataset, the segments hold as
+  many rows as the embeddings files they were built from, and every segment file exists.
 
 A commit checks the keys of the datasets it touched only (an append's cost stays independent of
 the memory's size); `verify --lake` checks them all. DuckDB reads only the key columns."""
@@ -138,6 +140,29 @@ def footer_damage(lake: Path, tables: dict) -> list[FileDamage]:
     return out
 
 
+def ann_problems(lake: Path, tables: dict, artifacts: dict, datasets: Iterable[str]) -> tuple[list[Violation], list[FileDamage]]:
+    """Row counts (from the manifest, no file read) and file presence of the ANN segments of
+    `datasets`, against the embeddings files each encoder's segments were built from."""
+    violations, damage = [], []
+    wanted = set(datasets)
+    for encoder, ann in sorted(artifacts.get("ann", {}).items()):
+        built = set(ann.get("built_from", []))
+        listed = {e.path: e for e in tables.get("embeddings", [])}
+        if not built <= set(listed):  # re-embedded since: stale until `rtcache index`, not broken
+            continue
+        for ds in sorted(wanted):
+            expected = sum(listed[p].rows for p in built if listed[p].dataset == ds)
+            segs = [seg for segs in ann.get("datasets", {}).get(ds, {}).values() for seg in segs]
+            got = sum(int(seg["rows"]) for seg in segs)
+            if got != expected:
+                violations.append(Violation("ann", ds, f"rows in the {encoder} ANN segments for {expected} embeddings", got))
+            for seg in segs:
+                for key in ("vectors", "ids", "index"):
+                    if key in seg and not (lake / seg[key]).exists():
+                        damage.append(FileDamage(seg[key], ds, "ann", "missing"))
+    return violations, damage
+
+
 def verify_lake(lake: Path, version) -> dict:
     """Every check on every dataset of a version: damage by file, then key violations."""
     damage = file_damage(lake, version.tables)
@@ -146,6 +171,9 @@ def verify_lake(lake: Path, version) -> dict:
     intact = {ds for ds in {e.dataset for es in version.tables.values() for e in es}
               if not any(d.dataset == ds for d in damage)}
     violations = key_violations(lake, version.tables, intact)
+    ann_violations, ann_damage = ann_problems(lake, version.tables, version.artifacts, intact)
+    violations += ann_violations
+    damage += ann_damage
     return {
         "version": version.id, "ok": not damage and not violations,
         "damaged_files": [{"path": d.path, "table": d.table, "dataset": d.dataset, "problem": d.problem} for d in damage],

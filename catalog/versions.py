@@ -254,7 +254,7 @@ def commit_version(root: str | Path, build: Callable[[Optional[Version]], Option
 def check_draft(root: str | Path, parent: Optional[Version], draft: VersionDraft, tables: dict[str, list[FileEntry]]) -> None:
     """Refuse a draft that lists a missing or changed file, or breaks a key invariant of a dataset
     it touched (catalog/invariants.py); the current version stays as it was."""
-    from catalog.invariants import file_damage, key_violations, touched_datasets
+    from catalog.invariants import ann_problems, file_damage, key_violations, touched_datasets
 
     lake = lake_dir(root)
     damage = file_damage(lake, tables)
@@ -264,7 +264,15 @@ def check_draft(root: str | Path, parent: Optional[Version], draft: VersionDraft
         hint = f"; re-ingest it to repair the dataset (rtcache ingest --source {source})" if source else ""
         more = f" (and {len(damage) - 1} more damaged files)" if len(damage) > 1 else ""
         raise RTCacheError(f"refusing the commit: {first.message()}{more}{hint}")
-    violations = key_violations(lake, tables, touched_datasets(parent.tables if parent else {}, tables))
+    touched = touched_datasets(parent.tables if parent else {}, tables)
+    violations = key_violations(lake, tables, touched)
+    old_ann = parent.artifacts.get("ann", {}) if parent else {}
+    ann_changed = {ds for enc, ann in draft.artifacts.get("ann", {}).items() for ds, rec in ann.get("datasets", {}).items()
+                   if old_ann.get(enc, {}).get("datasets", {}).get(ds) != rec}
+    ann_violations, ann_damage = ann_problems(lake, tables, draft.artifacts, touched | ann_changed)
+    if ann_damage:
+        raise RTCacheError(f"refusing the commit: {ann_damage[0].message()}")
+    violations += ann_violations
     if violations:
         more = f" (and {len(violations) - 1} more violations)" if len(violations) > 1 else ""
         raise RTCacheError(f"refusing the commit: {violations[0].message()}{more}")

@@ -33,6 +33,7 @@ from flows.index import index_stats
 from transforms.encoders import EncoderInfo, resolve_encoder
 from transforms.fold import drop_episodes, fold_centroids, fold_local_index
 from transforms.plan import DatasetPlan, plan_ingest
+from transforms.ann import AnnParams, publish_segments, write_dataset_segments
 from transforms.sampling import write_mmap_sidecars
 from transforms.tasks import FramesTask, IndexParams
 from transforms.registry import resolve_specs
@@ -281,6 +282,14 @@ def commit_append_task(root: str, plan: DatasetPlan, staged: dict[str, list[File
             new_idx["built_from"] = sorted(set(new_idx.get("built_from", [])) | set(new_emb))
             new_idx.setdefault("datasets", {})[ds] = index_stats(lake, fold_pub, sidecars, p)[ds]
             new_idx["folded_appends"] = int(new_idx.get("folded_appends", 0)) + 1
+            ann = artifacts.get("ann", {}).get(info.name)
+            if ann is not None and new_emb:  # a segment of the new rows only: cost independent of the memory
+                params = AnnParams(**ann["params"])
+                segs = write_dataset_segments(lake, info.name, ds, new_emb, "append", params, fold_staging)
+                publish_segments(lake, fold_staging, segs)
+                for cam, recs in segs.items():
+                    ann["datasets"].setdefault(ds, {}).setdefault(cam, []).extend(recs)
+                ann["built_from"] = sorted(set(ann.get("built_from", [])) | set(new_emb))
         remove_staging(lake, fold_staging)
         tables: dict[str, list[FileEntry]] = {t: [e for e in entries if e.path not in drop] for t, entries in (parent.tables.items() if parent else [])}
         for e in published:

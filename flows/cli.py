@@ -21,6 +21,8 @@ def _quiet_environment(verbose: bool, orchestrated: bool) -> None:
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     if verbose:
+        for name in ("prefect", "apache_beam"):  # a warm runner's child inherits quiet loggers
+            logging.getLogger(name).setLevel(logging.INFO)
         return
     os.environ["PREFECT_LOGGING_LEVEL"] = "CRITICAL"
     os.environ.setdefault("TRANSFORMERS_VERBOSITY", "error")
@@ -342,16 +344,23 @@ def _verify_lake(args) -> int:
 
 
 def cmd_server(args) -> int:
-    from flows import server
+    from flows import runner, server
 
+    configured = os.environ.get("PREFECT_API_URL")
     if args.action == "start":
         server.ensure_api(lambda msg: print(msg, file=sys.stderr, flush=True))
+        if runner.enabled():
+            runner._start_later()  # the warm runner starts when this command exits
     elif args.action == "stop":
+        warm = runner.stop()
         stopped = server.stop()
-        _emit(args, {"stopped": stopped is not None, "prefect_home": str(server.prefect_home())},
-              f"stopped the local Prefect server at {stopped.ui}" if stopped else "no local Prefect server was running")
+        _emit(args, {"stopped": stopped is not None, "runner_stopped": warm, "prefect_home": str(server.prefect_home())},
+              (f"stopped the local Prefect server at {stopped.ui}" if stopped else "no local Prefect server was running")
+              + ("; stopped the warm runner" if warm else ""))
         return 0
     st = server.status()
+    st["api_url_from_environment"] = configured
+    st["runner"] = runner.status()
     if st.get("api_url_from_environment"):
         text = f"PREFECT_API_URL is set ({st['api_url_from_environment']}): rtcache reports to that server and starts none"
     elif st["running"]:
@@ -359,6 +368,10 @@ def cmd_server(args) -> int:
                 f"stops after {st['idle_stop_s']:.0f} s idle); log {st['log']}")
     else:
         text = f"not running (the next pipeline command starts it; PREFECT_HOME {st['prefect_home']})"
+    warm = st["runner"]
+    text += ("\nwarm runner: " + (f"pid {warm['pid']}, up {warm['uptime_s']:.0f} s, preload {warm['preload']}"
+                                   + ("" if warm["fresh"] else " (stale: the code changed; replaced after the next command)")
+                                   if warm["running"] else "not running" + ("" if warm["enabled"] else " (RTCACHE_RUNNER=off)")))
     _emit(args, st, text)
     return 0
 
@@ -476,8 +489,9 @@ def _pipeline_args(args) -> list[str]:
     return out
 
 
-ROUTER_HELP = ("first stage: calibrated (each dataset scored by (cos - mean) / spread of its own frames) "
-               "or centroid (plain cosine, the paper)")
+ROUTERS = ("subcentroid", "calibrated", "centroid")  # runtime/memory.py ROUTERS (not imported: numpy at parse time)
+ROUTER_HELP = ("first stage: subcentroid (each dataset scored by its best-matching k-means centre; default), "
+               "calibrated ((cos - mean) / spread of its own frames) or centroid (plain cosine, the paper)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -582,7 +596,7 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("--m", type=int, default=3)
     se.add_argument("--n", type=int, default=3)
     se.add_argument("--mode", choices=["hierarchical", "filtered", "exact"], default="hierarchical")
-    se.add_argument("--router", choices=["calibrated", "centroid"], default="calibrated", help=ROUTER_HELP)
+    se.add_argument("--router", choices=ROUTERS, default=ROUTERS[0], help=ROUTER_HELP)
     se.add_argument("--choice", choices=["best", "mean"], default="best")
     se.add_argument("--weighted", action="store_true", help="similarity-weighted mean")
     se.add_argument("--encoder", default="dinov2-siglip")
@@ -610,7 +624,7 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.add_argument("--model-dir", default=None)
     ctl.add_argument("--mode", choices=["hierarchical", "filtered", "exact"], default="hierarchical")
     ctl.add_argument("--m", type=int, default=3)
-    ctl.add_argument("--router", choices=["calibrated", "centroid"], default="calibrated", help=ROUTER_HELP)
+    ctl.add_argument("--router", choices=ROUTERS, default=ROUTERS[0], help=ROUTER_HELP)
     ctl.add_argument("--k", type=int, default=16)
     ctl.add_argument("--vinn-k", type=int, default=5)
     ctl.add_argument("--choice", choices=["best", "mean"], default="best")
@@ -654,12 +668,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
     args.root = os.path.abspath(args.root or default_root())
+    orchestrated = getattr(args, "orchestrated", False)
+    if orchestrated:
+        from flows.runner import run as run_warm
+
+        code = run_warm(argv)  # the warm runner (flows/runner.py); None: run here
+        if code is not None:
+            return code
     from schemas.errors import RTCacheError
 
     try:
-        orchestrated = getattr(args, "orchestrated", False)
         if orchestrated:
             from flows.server import ensure_api
 

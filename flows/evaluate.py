@@ -37,7 +37,7 @@ def evaluate_flow(
     vinn_k: int = 5,
     choice: str = "best",
     image_size: int = 128,
-    router: str = "calibrated",
+    router: str = "subcentroid",
 ) -> dict[str, Any]:
     """RT-Cache vs VINN on the simulated Panda: the JSON document of `rtcache eval --json`."""
     cfg = EvalConfig(protocol=protocol, views=list(views), objects=list(objects), trials=trials,

@@ -1,8 +1,10 @@
-"""The index flow: centroids and sampled local indexes from one encoder's embeddings of a version."""
+"""The index flow: centroids, sampled local indexes and the full-memory ANN segments from one
+encoder's embeddings of a version."""
 
 from __future__ import annotations
 
 import copy
+from dataclasses import asdict
 import os
 import time
 from typing import Any, Optional
@@ -14,6 +16,7 @@ from prefect.cache_policies import NO_CACHE
 from catalog.drafts import add_files
 from catalog.versions import Version, commit_version, get_version
 from schemas.errors import RTCacheError
+from transforms.ann import ANN_TABLES, AnnParams, segments_from_entries
 from transforms.sampling import write_mmap_sidecars
 from transforms.tasks import EmbeddingsTask, IndexParams
 from warehouse.lake import FileEntry, lake_dir, publish_staged, remove_staging
@@ -44,6 +47,9 @@ def index_up_to_date(version: Version, params: IndexParams) -> bool:
     fold their frames in and extend `built_from`), so rebuilding would reproduce it."""
     idx = version.artifacts.get("index", {}).get(params.encoder)
     if not idx:
+        return False
+    ann = version.artifacts.get("ann", {}).get(params.encoder)
+    if not ann:  # built before the ANN segments existed
         return False
     same = (idx["sample_size"], idx["sampling"], idx["seed"], idx.get("clusters")) == (
         params.sample_size, params.sampling, params.seed, params.clusters)
@@ -94,6 +100,8 @@ def commit_index_task(root: str, params: IndexParams, built_from: Version, files
         if parent is None or sorted(_embeddings_outputs(parent, params.encoder)) != source_outputs:
             raise RTCacheError(f"the embeddings of {params.encoder!r} changed since {built_from.id}; run `rtcache index` again")
         published = publish_staged(lake, files, staging)  # under the commit lock (see gc)
+        segments = segments_from_entries(e for e in published if e.table in ANN_TABLES)
+        published = [e for e in published if e.table not in ANN_TABLES]
         sidecars = write_mmap_sidecars(lake, published, params)
         stats.update(index_stats(lake, published, sidecars, params))
         old = set(parent.artifacts.get("index", {}).get(params.encoder, {}).get("outputs", []))
@@ -102,6 +110,10 @@ def commit_index_task(root: str, params: IndexParams, built_from: Version, files
             "sample_size": params.sample_size, "sampling": params.sampling, "seed": params.seed,
             "clusters": params.clusters, "built_from": source_outputs,
             "outputs": sorted(e.path for e in published), "datasets": stats,
+        }
+        artifacts.setdefault("ann", {})[params.encoder] = {
+            "params": asdict(AnnParams()), "kind": AnnParams().key(),
+            "built_from": source_outputs, "datasets": segments,
         }
         return add_files(parent, "index", published, artifacts, drop=lambda e: e.path in old)
 

@@ -43,6 +43,11 @@ IN_USE = "rtcache-server.inuse"
 IDLE_S = float(os.environ.get("RTCACHE_SERVER_IDLE_S", "1800"))
 START_TIMEOUT_S = float(os.environ.get("RTCACHE_SERVER_START_TIMEOUT_S", "300"))
 POLL_S = 2.0
+# Server loop services a CLI run never needs (schedules, workers, automations are for a server you run
+# yourself); off, the idle server costs ~0 CPU instead of ~5% of a core. Kept: the event persister
+# and the task-run recorder, which put task runs and their states in the UI.
+IDLE_SERVICES = ("scheduler", "late_runs", "foreman", "cancellation_cleanup", "pause_expirations", "repossessor",
+                 "cleanup_reconciler", "triggers", "event_logger")
 
 _in_use_fd: Optional[int] = None  # this process's shared lock on IN_USE, held until it exits
 
@@ -163,6 +168,10 @@ def ensure_api(say: Callable[[str], None] = lambda _: None) -> str:
         return url
     info = running() or start(say)
     os.environ["PREFECT_API_URL"] = info.url
+    if "prefect.context" in sys.modules:  # Prefect read its settings at import: make it see the URL
+        from prefect.context import refresh_global_settings_context
+
+        refresh_global_settings_context()
     home = prefect_home()
     if _in_use_fd is None:
         _in_use_fd = os.open(home / IN_USE, os.O_RDWR | os.O_CREAT, 0o644)
@@ -236,7 +245,8 @@ def _server_command(port: int) -> list[str]:
 def _supervise(port: int) -> int:
     home = prefect_home()
     env = {**os.environ, "PREFECT__SERVER_FINAL": "1", "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
-           "PREFECT_SERVER_API_HOST": "127.0.0.1", "PREFECT_SERVER_API_PORT": str(port)}
+           "PREFECT_SERVER_API_HOST": "127.0.0.1", "PREFECT_SERVER_API_PORT": str(port),
+           **{f"PREFECT_SERVER_SERVICES_{name.upper()}_ENABLED": "false" for name in IDLE_SERVICES}}
     env.pop("PREFECT_API_URL", None)
     server = subprocess.Popen(_server_command(port), env=env, stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent)
     info = ServerInfo(f"http://127.0.0.1:{port}/api", port, os.getpid(), server.pid, time.time(), str(home))

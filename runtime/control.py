@@ -45,7 +45,7 @@ class RTCacheController:
     name = "rtcache"
 
     def __init__(self, memory: Memory, records: LakeRecordStore, encoder, view: str, horizon: int = 3,
-                 mode: str = "hierarchical", m: int = 3, k: int = 16, choice: str = "best", router: str = "calibrated"):
+                 mode: str = "hierarchical", m: int = 3, k: int = 16, choice: str = "best", router: str = "subcentroid"):
         memory.check_camera(view)
         self.memory, self.records, self.encoder = memory, records, encoder
         self.params = SearchParams(k=k, m=m, n=horizon, mode=mode, camera=view, choice=choice, router=router)

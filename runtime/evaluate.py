@@ -44,7 +44,7 @@ class EvalConfig:
     k: int = 16
     vinn_k: int = 5
     choice: str = "best"
-    router: str = "calibrated"
+    router: str = "subcentroid"
     image_size: int = 128
 
     def check(self) -> None:

@@ -22,7 +22,7 @@ class SearchParams:
     camera: Optional[str] = None  # None: any camera
     choice: str = "best"  # best | mean
     weighted: bool = False
-    router: str = "calibrated"  # calibrated | centroid (the paper's eq. 3)
+    router: str = "subcentroid"  # subcentroid | calibrated | centroid (the paper's eq. 3): runtime/memory.py
 
 
 def load_query_image(path: str) -> np.ndarray:

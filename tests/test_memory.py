@@ -29,9 +29,10 @@ def memory_root(fixtures_dir, prefect_harness, tmp_path_factory):
     return root
 
 
-def test_calibrated_router_finds_a_diverse_dataset_that_the_centroid_cosine_misses():
+def test_calibrated_and_subcentroid_routers_find_a_diverse_dataset_that_the_centroid_cosine_misses():
     """A query that is a frame of a diverse dataset (short centroid) ranks it below a tight,
-    unrelated dataset by plain cosine; measured against each dataset's own spread it ranks first."""
+    unrelated dataset by plain cosine; measured against each dataset's own spread, or by its
+    best-matching sub-centroid, it ranks first."""
     from runtime.memory import Block, Memory
 
     rng = np.random.default_rng(0)
@@ -49,6 +50,7 @@ def test_calibrated_router_finds_a_diverse_dataset_that_the_centroid_cosine_miss
     q = diverse[0]
     assert mem.top_datasets(q, 1, "front", "centroid") == ["tight"]
     assert mem.top_datasets(q, 1, "front", "calibrated") == ["diverse"]
+    assert mem.top_datasets(q, 1, "front", "subcentroid") == ["diverse"]
     got, _ = mem.search(q, k=1, m=1, mode="hierarchical", camera="front")
     assert (got[0].dataset, got[0].episode_id) == ("diverse", "d0") and got[0].score > 0.99
     with pytest.raises(RTCacheError, match="unknown router"):
@@ -107,6 +109,44 @@ def test_hierarchical_matches_a_brute_force_reimplementation(memory_root, router
         assert [(n.dataset, n.episode_id, n.step_id) for n in got] == [e[1:] for e in expected]
         np.testing.assert_allclose([n.score for n in got], [e[0] for e in expected], atol=1e-5)
         assert {"centroids", "local_knn"} <= set(timing)
+
+
+def test_index_writes_ann_segments_that_open_memory_mapped_and_cover_every_frame_once(memory_root):
+    import pyarrow.parquet as pq
+
+    from catalog.versions import current_version
+    from runtime.memory import Memory
+
+    v = current_version(memory_root)
+    ann = v.artifacts["ann"]["pixels"]
+    frames = {(r["dataset"], r["camera"], r["episode_id"], r["step_id"]) for r in query(
+        memory_root, "SELECT dataset, camera, episode_id, step_id FROM embeddings").to_pylist()}
+    seen = []
+    for ds, cams in ann["datasets"].items():
+        for cam, segs in cams.items():
+            for seg in segs:
+                t = pq.read_table(memory_root / "lake" / seg["ids"])
+                seen += [(ds, cam, e, s) for e, s in zip(t.column("episode_id").to_pylist(), t.column("step_id").to_pylist())]
+                assert np.load(memory_root / "lake" / seg["vectors"], mmap_mode="r").shape == (seg["rows"], v.artifacts["embeddings"]["pixels"]["dim"])
+    assert len(seen) == len(set(seen)) and set(seen) == frames
+    mem = Memory(str(memory_root), "pixels")
+    segs = mem._all_segments()
+    assert all(isinstance(s.vectors, np.memmap) for ss in segs.values() for s in ss)  # mapped, not copied
+
+
+def test_verify_lake_names_a_missing_ann_file(memory_root, tmp_path):
+    import json
+
+    from catalog.versions import current_version
+    from conftest import run_cli
+
+    copy = tmp_path / "copy"
+    shutil.copytree(memory_root, copy)
+    assert run_cli(["verify", "--lake", "--root", str(copy), "--json"])[0] == 0
+    seg = next(iter(next(iter(current_version(copy).artifacts["ann"]["pixels"]["datasets"].values())).values()))[0]
+    (copy / "lake" / seg["vectors"]).unlink()
+    code, out, _ = run_cli(["verify", "--lake", "--root", str(copy), "--json"])
+    assert code == 1 and seg["vectors"] in [d["path"] for d in json.loads(out)["damaged_files"]]
 
 
 def test_exact_and_filtered_modes_and_camera_filter(memory_root):
@@ -306,26 +346,50 @@ def test_mongo_publish_is_idempotent_and_serves_snippets(memory_root, tmp_path, 
         pymongo.MongoClient(MONGO).drop_database(db)
 
 
-def test_filtered_ivf_on_a_large_block_keeps_recall():
+def test_filtered_hnsw_on_a_large_block_keeps_recall():
     from runtime.memory import Block, Memory
 
     rng = np.random.default_rng(0)
     centers = rng.normal(0, 1, (40, 64)).astype(np.float32)
-    big = centers[rng.integers(0, 40, 30000)] + 0.3 * rng.normal(0, 1, (30000, 64)).astype(np.float32)
+    big = centers[rng.integers(0, 40, 6000)] + 0.3 * rng.normal(0, 1, (6000, 64)).astype(np.float32)
     small = rng.normal(0, 1, (500, 64)).astype(np.float32) + 3
     unit = lambda v: v / np.linalg.norm(v, axis=1, keepdims=True)
-    blocks = [Block("big", "front", [f"e{i // 30}" for i in range(30000)], np.arange(30000) % 30, unit(big)),
+    blocks = [Block("big", "front", [f"e{i // 30}" for i in range(6000)], np.arange(6000) % 30, unit(big)),
               Block("small", "front", [f"e{i // 30}" for i in range(500)], np.arange(500) % 30, unit(small))]
     mem = Memory.from_blocks("synthetic", blocks, blocks)
+    assert mem._segments[("big", "front")][0].index is not None and mem._segments[("small", "front")][0].index is None
     queries = unit(centers[rng.integers(0, 40, 20)] + 0.3 * rng.normal(0, 1, (20, 64)).astype(np.float32))
     exact = [{(n.dataset, n.episode_id, n.step_id) for n in mem.search(q, k=20, mode="exact", camera="front")[0]} for q in queries]
-    mem.build_ivf()
-    assert ("big", "front") in mem._ivf and ("small", "front") not in mem._ivf
+    brute = Memory.from_blocks("synthetic", blocks, blocks, ann=False)
+    for q, want in zip(queries, exact):  # exact mode is exact: the same as a float32 scan
+        s = unit(big) @ q
+        top = {("big", f"e{i // 30}", int(i % 30)) for i in np.argsort(-s)[:20]}
+        assert want == top or len(want & top) >= 19  # float16 storage may swap a near-tie at the border
     got = [{(n.dataset, n.episode_id, n.step_id) for n in mem.search(q, k=20, m=2, mode="filtered", camera="front")[0]} for q in queries]
-    recall = np.mean([len(a & b) / 20 for a, b in zip(got, exact)])
-    assert recall >= 0.9
-    again = [{(n.dataset, n.episode_id, n.step_id) for n in mem.search(q, k=20, mode="exact", camera="front")[0]} for q in queries]
-    assert again == exact  # reordering rows for the IVF changes no exact result
+    assert np.mean([len(a & b) / 20 for a, b in zip(got, exact)]) >= 0.95
+    scanned = [{(n.dataset, n.episode_id, n.step_id) for n in brute.search(q, k=20, m=2, mode="filtered", camera="front")[0]} for q in queries]
+    assert scanned == exact  # without the graph, filtered over both datasets is the exact scan
+
+
+def test_subcentroid_router_keeps_a_tight_dataset_that_the_calibrated_router_drops():
+    """The issue's 1M case: a tight dataset (one lab scene) that a query matches well has z about 0
+    against its own spread; diffuse datasets (random frames) reach a higher z by noise. Its best
+    k-means centre still matches the query far better than any centre of a diffuse dataset."""
+    from runtime.memory import Block, Memory
+
+    rng = np.random.default_rng(1)
+    dim = 64
+    unit = lambda v: (v / np.linalg.norm(v, axis=-1, keepdims=True)).astype(np.float32)
+    scene = rng.normal(0, 1, dim)
+    tight = unit(scene + 0.5 * rng.normal(0, 1, (300, dim)))
+    blocks = [Block("lab", "front", [f"l{i}" for i in range(300)], np.arange(300), tight)]
+    for d in range(12):
+        blocks.append(Block(f"noise{d:02d}", "front", [f"n{i}" for i in range(300)], np.arange(300), unit(rng.normal(0, 1, (300, dim)))))
+    mem = Memory.from_blocks("synthetic", blocks, blocks)
+    queries = unit(scene + 0.5 * rng.normal(0, 1, (30, dim)))
+    hit = lambda router: np.mean(["lab" in mem.top_datasets(q, 3, "front", router) for q in queries])
+    assert hit("subcentroid") == 1.0
+    assert hit("calibrated") < 0.5
 
 
 QDRANT_URL = os.environ.get("RTCACHE_TEST_QDRANT_URL")

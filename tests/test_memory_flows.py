@@ -134,6 +134,23 @@ def test_append_then_search_finds_the_new_frames_and_qdrant_follows(memory, lab_
             assert (row["episode_id"], row["step_id"]) in {(h.episode_id, h.step_id) for h in best}, mode
 
 
+def _ann_rows(root) -> dict:
+    """{(dataset, camera): (set of (episode_id, step_id), number of segments)} of the ANN artifact;
+    asserts no row is in two segments."""
+    import pyarrow.parquet as pq
+
+    out = {}
+    for ds, cams in current_version(root).artifacts["ann"][ENCODER]["datasets"].items():
+        for cam, segs in cams.items():
+            rows: list = []
+            for seg in segs:
+                t = pq.read_table(root / "lake" / seg["ids"])
+                rows += list(zip(t.column("episode_id").to_pylist(), t.column("step_id").to_pylist()))
+            assert len(rows) == len(set(rows)), (ds, cam)
+            out[(ds, cam)] = (set(rows), len(segs))
+    return out
+
+
 def test_append_twice_is_idempotent(memory, lab_sources):
     first = _append(memory, lab_sources[0])
     n = len(list_versions(memory))
@@ -177,6 +194,10 @@ def test_centroids_and_local_index_after_appends_equal_a_rebuild(memory, lab_sou
     (copy / "lake" / "versions" / f"{v.seq:06d}.json").write_text(json.dumps(v.to_dict()))
     index_flow(root=str(copy), encoder=ENCODER, sample_size=S)
     assert query(copy, "SELECT dataset, camera, episode_id, step_id FROM local_index ORDER BY ALL").to_pylist() == sample
+    # the ANN segments (one per block from the build, one more per append) hold exactly the rebuild's rows
+    folded_ann, rebuilt_ann = _ann_rows(memory), _ann_rows(copy)
+    assert {k: rows for k, (rows, _) in folded_ann.items()} == {k: rows for k, (rows, _) in rebuilt_ann.items()}
+    assert all(n == 1 for _, n in rebuilt_ann.values()) and any(n > 1 for _, n in folded_ann.values())
     # and so are the router's statistics (the folded sample against the folded centroid)
     folded = current_version(memory).artifacts["index"][ENCODER]["datasets"]
     rebuilt = current_version(copy).artifacts["index"][ENCODER]["datasets"]

@@ -263,8 +263,6 @@ def test_a_commit_that_breaks_a_key_invariant_is_refused_and_verify_lake_reports
 
 def test_commit_refuses_duplicate_frame_and_embedding_keys(tmp_path):
     """The same check at the function level, on each keyed table (a bench's hand-written commit too)."""
-    import pyarrow as pa
-
     from catalog.versions import VersionDraft, commit_version
     from schemas.errors import RTCacheError
     from schemas.lake import LAKE_TABLES

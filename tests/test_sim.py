@@ -191,7 +191,7 @@ def test_tiny_protocol_runs_and_its_json_has_every_key(sim_root, tmp_path, capsy
     assert rtcache(argv[:-3]) == 0  # the human-readable table ends with the ceiling
     assert f"nearest-demo replay ceiling: front {ceiling['front', 'all']['success_rate']:.2f}" in capsys.readouterr().out
     # zero-shot hides the demos: RT-Cache must act from background data alone
-    assert doc["config"]["router"] == "calibrated" and doc["config"]["horizons"] == [3]
+    assert doc["config"]["router"] == "subcentroid" and doc["config"]["horizons"] == [3]
     # (with the paper's centroid router: every option reaches the flow)
     assert rtcache([*argv[:-3], "--protocol", "zero-shot", "--controllers", "rtcache", "--router", "centroid", "--json"]) == 0
     zero = json.loads(capsys.readouterr().out)

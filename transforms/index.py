@@ -1,8 +1,9 @@
 """Centroids (paper eq. 2) and sampled local indexes (paper Stage 2) from the lake's embeddings.
 
     embeddings files | ReadEmbeddings -+-> per (dataset, camera) and per dataset: CombinePerKey(mean)
-                                       \\-> sample: bottom-k by seeded hash (random) or k-means + even
-                                           draw per cluster (cluster)
+                     |                 \\-> sample: bottom-k by seeded hash (random) or k-means + even
+                     |                     draw per cluster (cluster)
+                     \\-> per dataset: its files -> one ANN segment per camera (transforms/ann.py)
 
 Samples are per (dataset, camera), so each holds frames of one viewpoint. Random sampling keeps, the S frames with the smallest seeded hash priority: a uniform
 sample without replacement that stays uniform when frames are appended later (new frames enter only
@@ -10,11 +11,13 @@ if their priority is among the S smallest), and is reproducible by seed."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Optional, Sequence
 
 import apache_beam as beam
 import numpy as np
 
+from transforms.ann import ANN_TABLES, AnnParams, write_dataset_segments
 from transforms.lakeio import TableRows, WriteLakePartitionsFn, run_to_staging
 from transforms.sampling import ALL_CAMERAS, priority, routing_stats, write_mmap_sidecars  # noqa: F401 (re-exported)
 from transforms.tasks import EmbeddingsTask, IndexParams
@@ -115,8 +118,28 @@ def cluster_sample(items: list, sample_size: int, clusters: int, seed: int) -> l
     return chosen
 
 
+class WriteAnnSegmentsFn(beam.DoFn):
+    """(dataset, embeddings paths) -> that dataset's ANN segment files (one per camera, staged),
+    emitted as FileEntry rows of the tables in ANN_TABLES (transforms/ann.py)."""
+
+    def __init__(self, lake: str, staging_subdir: str, encoder: str, params: AnnParams):
+        self._lake, self._subdir, self._encoder, self._params = lake, staging_subdir, encoder, params
+
+    def process(self, kv):
+        dataset, paths = kv
+        lake = Path(self._lake)
+        rel = [str(Path(p).resolve().relative_to(lake.resolve())) for p in sorted(paths)]
+        segments = write_dataset_segments(lake, self._encoder, dataset, rel, "index", self._params, self._subdir)
+        for cam, segs in segments.items():
+            for seg in segs:
+                for table, key in zip(ANN_TABLES, ("vectors", "ids", "index")):
+                    if key in seg:
+                        staged = f"{self._subdir}/{seg[key]}"
+                        yield FileEntry(table, dataset, staged, seg["rows"], (lake / staged).stat().st_size)
+
+
 class BuildIndex(beam.PTransform):
-    """Composite: embeddings files -> staged centroids and local-index files."""
+    """Composite: embeddings files -> staged centroids, local-index files and ANN segments."""
 
     def __init__(self, params: IndexParams, lake: str, staging_subdir: str):
         super().__init__()
@@ -148,11 +171,18 @@ class BuildIndex(beam.PTransform):
                 | "ClusterDraw" >> beam.Map(lambda kv: (kv[0], cluster_sample(list(kv[1]), p.sample_size, p.clusters, p.seed)))
             )
         samples = sampled | "SampleRows" >> beam.FlatMap(_sample_rows, p.encoder, p.key())
-        return (
+        table_files = (
             (centroids, samples)
             | "MergeIndexRows" >> beam.Flatten()
             | "WriteLakePartitions" >> beam.ParDo(WriteLakePartitionsFn(self._lake, self._subdir))
         )
+        ann_files = (
+            tasks
+            | "PathsByDataset" >> beam.Map(lambda t: (t.dataset, t.path))
+            | "GroupDatasetFiles" >> beam.GroupByKey()
+            | "WriteAnnSegments" >> beam.ParDo(WriteAnnSegmentsFn(self._lake, self._subdir, p.encoder, AnnParams()))
+        )
+        return (table_files, ann_files) | "AllStagedFiles" >> beam.Flatten()
 
 
 def run_index_pipeline(

@@ -10,6 +10,7 @@ from typing import Any, Optional, Sequence
 import numpy as np
 
 from schemas.names import check_name, inside
+from transforms.ann import subcentroids
 from transforms.tasks import IndexParams
 from warehouse.lake import FileEntry
 
@@ -40,7 +41,8 @@ def routing_stats(sample: np.ndarray, centroid: np.ndarray) -> dict[str, float]:
 def write_mmap_sidecars(lake: str | Path, version_files: Sequence[FileEntry], params: IndexParams) -> dict[str, Any]:
     """Per (dataset, camera) sample: a float16 .npy of vectors (memory-mappable by the runtime) and its
     ids beside it, ordered by priority, plus the routing statistics of the sample against the
-    centroid when the files hold it. Returns {dataset: {camera: {vectors, ids, rows, dim, route_*}}};
+    centroid when the files hold it, and the sample's k-means centres (the sub-centroid router's).
+    Returns {dataset: {camera: {vectors, ids, rows, dim, route_*}}};
     the dataset-wide routing statistics (all cameras' samples against the dataset centroid) are
     under the key "_dataset"."""
     import pyarrow as pa
@@ -75,7 +77,9 @@ def write_mmap_sidecars(lake: str | Path, version_files: Sequence[FileEntry], pa
             inside(lake, base).parent.mkdir(parents=True, exist_ok=True)
             np.save(lake / f"{base}.npy", arr)
             pq.write_table(sub.select(["episode_id", "step_id"]), lake / f"{base}.ids.parquet")
-            info = {"vectors": f"{base}.npy", "ids": f"{base}.ids.parquet", "rows": int(arr.shape[0]), "dim": dim}
+            np.save(lake / f"{base}.centres.npy", subcentroids(arr, params.seed))
+            info = {"vectors": f"{base}.npy", "ids": f"{base}.ids.parquet", "centres": f"{base}.centres.npy",
+                    "rows": int(arr.shape[0]), "dim": dim}
             if (ds, cam) in centroids:
                 info.update(routing_stats(arr, centroids[(ds, cam)]))
             out.setdefault(ds, {})[cam] = info

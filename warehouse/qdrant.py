@@ -81,8 +81,12 @@ class QdrantStore:
         name = collection_name(encoder)
         if not self._call(lambda: self.client.collection_exists(name), "collection_exists"):
             kwargs = {}
-            if self.target.is_server:
+            on_disk = False
+            if self.target.is_server:  # README "When the memory outgrows one machine"
+                on_disk = True  # float32 originals on disk, read only to rescore; int8 codes in RAM
                 kwargs = dict(
+                    shard_number=int(os.environ.get("RTCACHE_QDRANT_SHARDS", "1")),
+                    replication_factor=int(os.environ.get("RTCACHE_QDRANT_REPLICAS", "1")),
                     hnsw_config=models.HnswConfigDiff(m=32, ef_construct=128),
                     quantization_config=models.ScalarQuantization(
                         scalar=models.ScalarQuantizationConfig(type=models.ScalarType.INT8, quantile=0.99, always_ram=True)),
@@ -90,7 +94,8 @@ class QdrantStore:
             else:
                 log.info("Qdrant local mode: exact search; HNSW, int8 quantization and payload indexes are not applied")
             self._call(lambda: self.client.create_collection(
-                name, vectors_config=models.VectorParams(size=dim, distance=models.Distance.COSINE), **kwargs), "create_collection")
+                name, vectors_config=models.VectorParams(size=dim, distance=models.Distance.COSINE, on_disk=on_disk), **kwargs),
+                "create_collection")
             if self.target.is_server:  # local mode ignores keyword payload indexes (and warns)
                 for field in ("dataset", "camera"):
                     self._call(lambda f=field: self.client.create_payload_index(name, f, models.PayloadSchemaType.KEYWORD), "payload index")

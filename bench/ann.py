@@ -1,0 +1,126 @@
+"""The ANN library choice, measured: faiss IVF-SQ8 (with and without rescoring from float16) and
+usearch HNSW (int8 and float16 storage) side by side on one block of the retrieval bench's memory
+(one dataset of `--n` frames, 2176-d unit vectors, clustered episodes), one query thread, in one run.
+
+    .venv/bin/python bench/ann.py [--n 50000] [--queries 200] [--json]
+
+Per configuration: build time (2 threads), file size, open time (memory-mapped: faiss IO_FLAG_MMAP,
+usearch view=True), p50 query latency, recall@10 and @50 against an exact float32 scan. The memory
+uses the winner (transforms/ann.py); README "Publishing and retrieval" carries the figures."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.retrieval import DIM, frames, synth  # noqa: E402
+
+
+def recall(got, truth, k: int) -> float:
+    return round(float(np.mean([len(set(np.asarray(g)[:k].tolist()) & set(t[:k].tolist())) / k for g, t in zip(got, truth)])), 4)
+
+
+def timed(fn, queries) -> tuple[float, list]:
+    lat, got = [], []
+    for q in queries:
+        t = time.perf_counter()
+        got.append(fn(q))
+        lat.append((time.perf_counter() - t) * 1e3)
+    return round(float(np.median(lat)), 3), got
+
+
+def faiss_rows(x16, xf, queries, truth, work: str, rng) -> list[dict]:
+    import faiss
+
+    n = len(xf)
+    rows = []
+    for nlist in (int(np.sqrt(n)), int(4 * np.sqrt(n))):
+        faiss.omp_set_num_threads(2)
+        t = time.perf_counter()
+        index = faiss.IndexIVFScalarQuantizer(faiss.IndexFlatIP(DIM), DIM, nlist, faiss.ScalarQuantizer.QT_8bit, faiss.METRIC_INNER_PRODUCT)
+        index.train(xf[rng.choice(n, min(n, 40 * nlist), replace=False)])
+        index.add(xf)
+        build = time.perf_counter() - t
+        path = f"{work}/ivf{nlist}.faiss"
+        faiss.write_index(index, path)
+        t = time.perf_counter()
+        mapped = faiss.read_index(path, faiss.IO_FLAG_MMAP)
+        open_ms = (time.perf_counter() - t) * 1e3
+        faiss.omp_set_num_threads(1)
+        for nprobe in (4, 8, 16, 32):
+            mapped.nprobe = nprobe
+            for cands in (50, 200):
+                def one(q, cands=cands):
+                    _, ids = mapped.search(q[None], cands)
+                    ids = ids[0][ids[0] >= 0]
+                    if cands > 50:  # rescore from the stored float16 vectors
+                        ids = ids[np.argsort(-(x16[ids].astype(np.float32) @ q))[:50]]
+                    return ids
+                p50, got = timed(one, queries)
+                rows.append({"library": "faiss", "config": f"IVF-SQ8 nlist {nlist} nprobe {nprobe}" + (f" rescore {cands}" if cands > 50 else ""),
+                             "p50_ms": p50, "recall_at_10": recall(got, truth, 10), "recall_at_50": recall(got, truth, 50),
+                             "build_s": round(build, 1), "open_ms": round(open_ms, 1), "mb": round(os.path.getsize(path) / 1e6)})
+    return rows
+
+
+def usearch_rows(x16, queries, truth, work: str) -> list[dict]:
+    from usearch.index import Index
+
+    rows = []
+    for dtype in ("i8", "f16"):
+        for m in (16, 32):
+            t = time.perf_counter()
+            index = Index(ndim=DIM, metric="ip", dtype=dtype, connectivity=m, expansion_add=128)
+            index.add(np.arange(len(x16), dtype=np.uint64), x16, threads=2)
+            build = time.perf_counter() - t
+            path = f"{work}/hnsw-{dtype}-{m}.usearch"
+            index.save(path)
+            t = time.perf_counter()
+            view = Index.restore(path, view=True)
+            open_ms = (time.perf_counter() - t) * 1e3
+            for ef in (32, 64, 128):
+                view.expansion_search = ef
+                p50, got = timed(lambda q: view.search(q.astype(np.float16), 50, threads=1).keys, queries)
+                rows.append({"library": "usearch", "config": f"HNSW {dtype} M {m} ef {ef}", "p50_ms": p50,
+                             "recall_at_10": recall(got, truth, 10), "recall_at_50": recall(got, truth, 50),
+                             "build_s": round(build, 1), "open_ms": round(open_ms, 1), "mb": round(os.path.getsize(path) / 1e6)})
+    return rows
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("--n", type=int, default=50_000)
+    p.add_argument("--queries", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    a = p.parse_args(argv)
+    spec, rng = synth(a.n * 20, 20, a.seed)
+    _, _, clusters = spec[0]
+    x = frames(rng, clusters, a.n)
+    queries = frames(rng, clusters, a.queries)
+    x16 = x.astype(np.float16)
+    xf = x16.astype(np.float32)  # the stored values: the ground truth is exact over them
+    truth = np.argsort(-(queries @ xf.T), axis=1)[:, :50]
+    with tempfile.TemporaryDirectory() as work:
+        rows = faiss_rows(x16, xf, queries, truth, work, rng) + usearch_rows(x16, queries, truth, work)
+    if a.json:
+        print(json.dumps({"n": a.n, "queries": a.queries, "rows": rows}))
+        return 0
+    print(f"one block of {a.n} x {DIM}, {a.queries} queries, one query thread")
+    for r in rows:
+        print(f"{r['library']:>8} {r['config']:<40} p50 {r['p50_ms']:7.3f} ms  r@10 {r['recall_at_10']:.3f}  r@50 {r['recall_at_50']:.3f}"
+              f"  build {r['build_s']:5.1f} s  open {r['open_ms']:6.1f} ms  {r['mb']} MB")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,270 @@
+"""The full-memory ANN index: one set of immutable files per (dataset, camera) segment, written by the
+index stage (one segment per block) and by each append (one small segment per block it touches), and
+opened by the runtime with memory mapping.
+
+A segment's files, beside each other under data/ann/<encoder>/dataset=<name>/:
+
+    <camera>-<tag>.f16.npy      float16 [rows, dim] unit vectors: exact scan and rescoring
+    <camera>-<tag>.ids.parquet  episode_id, step_id of each row (same order)
+    <camera>-<tag>.usearch      usearch HNSW (inner product, float16) over the rows, keys = row
+                                numbers (only segments of >= ANN_MIN_ROWS rows; smaller ones are
+                                scanned exactly, which is as fast)
+
+Why one index per block and not one over everything with a filter: search stays camera-consistent
+and restricted to the routed datasets for free, an index is small enough to train on a seeded
+build in seconds, and an append writes a segment of its own rows only (its cost does not grow with
+the memory). Why usearch HNSW in float16: measured against faiss IVF-SQ8 (with float16 rescoring)
+and usearch int8 side by side (bench/ann.py; README "Vector search"): at 50k x 2176 per block it
+answers in 0.3 ms at recall@50 0.996 where IVF-SQ8 needs 2.6 ms for 0.947, and `Index.restore(view=
+True)` memory-maps the file (nothing read until a query walks the graph). The exact scan is usearch's
+SIMD float16 brute force over the memory-mapped .f16.npy (10x numpy's float32 conversion).
+
+Beam-free (numpy, pyarrow, usearch; faiss for k-means): the index pipeline, the append's fold and the runtime share it."""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+from schemas.names import check_name, inside
+
+SUBCENTROIDS = 32  # routing centres per block (k-means on its sample)
+# A segment's files as staged FileEntry rows (the index pipeline's output); after the commit they are
+# named by the version's artifacts ("ann"), not listed among its tables.
+ANN_TABLES = ("ann_vectors", "ann_ids", "ann_index")
+SUFFIXES = {"ann_vectors": (".f16.npy", "vectors"), "ann_ids": (".ids.parquet", "ids"), "ann_index": (".usearch", "index")}
+
+
+@dataclass(frozen=True)
+class AnnParams:
+    """How segments are indexed and searched; recorded in the artifact (part of the index's key)."""
+
+    connectivity: int = 32  # HNSW M
+    expansion_add: int = 128  # efConstruction
+    expansion_search: int = 64  # ef at query time
+    min_rows: int = 2048  # segments this large get an HNSW graph; smaller ones are scanned
+
+    def key(self) -> str:
+        return f"usearch-hnsw-f16|M{self.connectivity}|efc{self.expansion_add}|min{self.min_rows}"
+
+
+def build_hnsw(vectors: np.ndarray, params: AnnParams) -> Any:
+    """An HNSW over `vectors` (unit rows, stored as float16); row i has key i. Built with every core:
+    the graph may differ between builds (threads race to link), its answers to within recall."""
+    from usearch.index import Index
+
+    index = Index(ndim=int(vectors.shape[1]), metric="ip", dtype="f16", connectivity=params.connectivity,
+                  expansion_add=params.expansion_add, expansion_search=params.expansion_search)
+    index.add(np.arange(len(vectors), dtype=np.uint64), np.ascontiguousarray(vectors, np.float16), threads=0)
+    return index
+
+
+def subcentroids(vectors: np.ndarray, seed: int, k: int = SUBCENTROIDS) -> np.ndarray:
+    """Seeded spherical k-means centres (faiss) of a block's sample: the router scores a dataset by
+    its best-matching centre, which is right for tight datasets (one centre is enough) and diverse
+    ones (some centre is near any of its frames) alike."""
+    import faiss
+
+    x = np.ascontiguousarray(vectors, np.float32)
+    if len(x) == 0:
+        return np.zeros((0, x.shape[1] if x.ndim == 2 else 0), np.float32)
+    if len(x) <= k:  # a sample this small routes by its nearest frame
+        c = x
+    else:
+        km = faiss.Kmeans(x.shape[1], k, niter=20, seed=seed, spherical=True, min_points_per_centroid=1,
+                          max_points_per_centroid=1 << 20)
+        km.train(x)
+        c = km.centroids
+    return (c / np.maximum(np.linalg.norm(c, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+
+def segment_base(encoder: str, dataset: str, camera: str, key: str) -> str:
+    tag = hashlib.sha1(key.encode()).hexdigest()[:12]
+    return (f"data/ann/{check_name('encoder', encoder)}/dataset={check_name('dataset', dataset)}/"
+            f"{check_name('camera', camera)}-{tag}")
+
+
+def write_segment(lake: str | Path, base: str, vectors: np.ndarray, episode_ids: list[str], step_ids: np.ndarray,
+                  params: AnnParams) -> dict[str, Any]:
+    """Write one segment's files at lake/base.*; returns its artifact record (lake-relative paths)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    lake = Path(lake)
+    inside(lake, base).parent.mkdir(parents=True, exist_ok=True)
+    v16 = np.ascontiguousarray(vectors, np.float16)
+    np.save(lake / f"{base}.f16.npy", v16)
+    pq.write_table(pa.table({"episode_id": pa.array(episode_ids, pa.string()),
+                             "step_id": pa.array(np.asarray(step_ids), pa.int32())}), lake / f"{base}.ids.parquet")
+    info: dict[str, Any] = {"vectors": f"{base}.f16.npy", "ids": f"{base}.ids.parquet", "rows": int(len(v16)),
+                            "dim": int(v16.shape[1]) if v16.ndim == 2 else 0}
+    if len(v16) >= params.min_rows:
+        build_hnsw(v16, params).save(str(lake / f"{base}.usearch"))
+        info["index"] = f"{base}.usearch"
+    return info
+
+
+def block_rows(table) -> dict[str, tuple[np.ndarray, list[str], np.ndarray]]:
+    """An embeddings-shaped Arrow table split by camera, each sorted by (episode_id, step_id): the
+    same rows in the same order whatever the file layout, so a rebuild gives the same segment."""
+    import pyarrow.compute as pc
+
+    out = {}
+    for cam in sorted(set(table.column("camera").to_pylist())):
+        sub = table.filter(pc.equal(table["camera"], cam)).sort_by([("episode_id", "ascending"), ("step_id", "ascending")])
+        vec = sub.column("vector").combine_chunks()
+        dim = len(vec[0]) if len(vec) else 0
+        arr = vec.values.to_numpy(zero_copy_only=False).reshape(-1, dim)
+        out[cam] = (arr, sub.column("episode_id").to_pylist(), np.asarray(sub.column("step_id").to_numpy(), np.int32))
+    return out
+
+
+def write_dataset_segments(lake: str | Path, encoder: str, dataset: str, paths: list[str], key: str,
+                           params: AnnParams, out_prefix: str = "") -> dict[str, list[dict[str, Any]]]:
+    """One segment per camera of `dataset` from its embeddings files (lake-relative `paths`), written
+    under `out_prefix` (a staging folder; paths in the record are those after publishing)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    lake = Path(lake)
+    table = pa.concat_tables([pq.read_table(lake / p, columns=["episode_id", "step_id", "camera", "vector"]) for p in paths])
+    out: dict[str, list[dict[str, Any]]] = {}
+    for cam, (vec, eps, steps) in block_rows(table).items():
+        base = segment_base(encoder, dataset, cam, f"{params.key()}|{key}|{'|'.join(sorted(paths))}")
+        staged = f"{out_prefix}/{base}" if out_prefix else base
+        info = write_segment(lake, staged, vec, eps, steps, params)
+        out[cam] = [{k: (v[len(out_prefix) + 1 :] if out_prefix and isinstance(v, str) and v.startswith(out_prefix + "/") else v)
+                     for k, v in info.items()}]
+    return out
+
+
+def segments_from_entries(entries) -> dict[str, dict[str, list[dict[str, Any]]]]:
+    """{dataset: {camera: [segment record]}} from the published FileEntry rows of ANN_TABLES."""
+    by_base: dict[tuple[str, str], dict[str, Any]] = {}
+    for e in entries:
+        if e.table not in SUFFIXES:
+            continue
+        suffix, key = SUFFIXES[e.table]
+        base = e.path[: -len(suffix)]
+        rec = by_base.setdefault((e.dataset, base), {"rows": int(e.rows)})
+        rec[key] = e.path
+    out: dict[str, dict[str, list[dict[str, Any]]]] = {}
+    for (ds, base), rec in sorted(by_base.items()):
+        camera = base.rsplit("/", 1)[1].rsplit("-", 1)[0]
+        out.setdefault(ds, {}).setdefault(camera, []).append(rec)
+    return out
+
+
+def segment_files(record: dict[str, Any]) -> list[str]:
+    return [record[k] for k in ("vectors", "ids", "index") if k in record]
+
+
+def publish_segments(lake: str | Path, staging: str, segments: dict[str, list[dict]]) -> None:
+    """Move one dataset's staged segment files ({camera: [record]}) to their lake paths (called
+    under the commit lock)."""
+    import os
+
+    lake = Path(lake)
+    for segs in segments.values():
+        for seg in segs:
+            for rel in segment_files(seg):
+                src, dst = lake / staging / rel, inside(lake, rel)
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                if src.exists():
+                    os.replace(src, dst)
+                elif not dst.exists():
+                    raise FileNotFoundError(f"staged ANN file vanished: {src}")
+
+
+# --- the runtime's side ------------------------------------------------------------------------------
+
+class Segment:
+    """One segment opened for search: vectors memory-mapped (nothing copied into the heap at open),
+    the HNSW viewed from its file when there is one, ids read on first use."""
+
+    def __init__(self, lake: Path, record: dict[str, Any], params: AnnParams):
+        self.vectors = np.load(lake / record["vectors"], mmap_mode="r")
+        self._ids_path = lake / record["ids"]
+        self._index_path = lake / record["index"] if "index" in record else None
+        self._index = None
+        self._ids: Optional[tuple[list[str], np.ndarray]] = None
+        self._f32: Optional[np.ndarray] = None
+        self.params = params
+
+    @classmethod
+    def in_memory(cls, vectors: np.ndarray, episode_ids: list[str], step_ids: np.ndarray,
+                  params: Optional[AnnParams] = None) -> "Segment":
+        """A segment over arrays in this process (an HNSW built here when `params` is given and the
+        segment is large enough)."""
+        self = cls.__new__(cls)
+        self.vectors = np.ascontiguousarray(vectors, np.float16)
+        self._ids_path = self._index_path = None
+        self._ids = (list(episode_ids), np.asarray(step_ids))
+        self.params = params or AnnParams()
+        self._f32 = None
+        self._index = build_hnsw(self.vectors, params) if params and len(vectors) >= params.min_rows else None
+        return self
+
+    def __len__(self) -> int:
+        return int(self.vectors.shape[0])
+
+    @property
+    def index(self):
+        if self._index is None and self._index_path is not None:
+            from usearch.index import Index
+
+            self._index = Index.restore(str(self._index_path), view=True)
+            self._index.expansion_search = self.params.expansion_search
+        return self._index
+
+    def ids(self) -> tuple[list[str], np.ndarray]:
+        if self._ids is None:
+            import pyarrow.parquet as pq
+
+            t = pq.read_table(self._ids_path)
+            self._ids = (t.column("episode_id").to_pylist(), np.asarray(t.column("step_id").to_numpy()))
+        return self._ids
+
+    def _small(self) -> np.ndarray:
+        """A small segment's rows as unit float32, kept: numpy's float16 conversion costs ~6 ns an
+        element here, so a segment below min_rows is converted once, not at every query."""
+        if self._f32 is None:
+            v = np.asarray(self.vectors, np.float32)
+            self._f32 = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
+        return self._f32
+
+    def exact(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(scores, rows) of the k best rows. A large segment: usearch's float16 brute force over the
+        mapped vectors, then the k found rows scored in float32; a small one: its float32 copy."""
+        k = min(k, len(self))
+        if k == 0:
+            return np.zeros(0, np.float32), np.zeros(0, np.int64)
+        if len(self) < self.params.min_rows:
+            s = self._small() @ np.asarray(q, np.float32)
+            rows = np.argpartition(-s, k - 1)[:k] if len(s) > k else np.arange(len(s))
+            return s[rows], rows
+        from usearch.index import MetricKind, search
+
+        m = search(self.vectors, np.asarray(q, np.float16), k, MetricKind.IP, exact=True, threads=0)
+        return self._rescore(q, m.keys)
+
+    def search(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(scores, rows): through the HNSW when the segment has one (scores from its float16
+        distances), else exact."""
+        index = self.index
+        if index is None:
+            return self.exact(q, k)
+        m = index.search(np.asarray(q, np.float16), min(k, len(self)), threads=1)
+        return 1.0 - np.asarray(m.distances, np.float32), np.asarray(m.keys, np.int64)
+
+    def _rescore(self, q: np.ndarray, keys) -> tuple[np.ndarray, np.ndarray]:
+        """Scores of the found rows in float32 (the stored float16 vectors, renormalised, against the
+        float32 query): exact mode's scores equal a float32 scan's."""
+        rows = np.sort(np.asarray(keys, np.int64))  # ascending: one forward pass over the mapped file
+        v = np.asarray(self.vectors[rows], np.float32)
+        v /= np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
+        return v @ np.asarray(q, np.float32), rows
