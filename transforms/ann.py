@@ -15,7 +15,7 @@ and restricted to the routed datasets for free, an index is small enough to trai
 build in seconds, and an append writes a segment of its own rows only (its cost does not grow with
 the memory). Why usearch HNSW in float16: measured against faiss IVF-SQ8 (with float16 rescoring)
 and usearch int8 side by side (bench/ann.py; README "Vector search"): at 50k x 2176 per block it
-answers in 0.3 ms at recall@50 0.996 where IVF-SQ8 needs 2.6 ms for 0.947, and `Index.restore(view=
+answers in 0.32 ms at recall@50 0.996 where IVF-SQ8 gives 0.942 in 1.7 ms, and `Index.restore(view=
 True)` memory-maps the file (nothing read until a query walks the graph). The exact scan is usearch's
 SIMD float16 brute force over the memory-mapped .f16.npy (10x numpy's float32 conversion).
 
