@@ -11,10 +11,9 @@ A segment's files, beside each other under data/ann/<encoder>/dataset=<name>/:
                                 scanned exactly, which is as fast)
 
 Why one index per block and not one over everything with a filter: search stays camera-consistent
-and restricted to the routed datasets for free, an index is small enough to train on a seeded
-build in seconds, and an append writes a segment of its own rows only (its cost does not grow with
+and restricted to the routed datasets for free, a block's graph builds in seconds, and an append writes a segment of its own rows only (its cost does not grow with
 the memory). Why usearch HNSW in float16: measured against faiss IVF-SQ8 (with float16 rescoring)
-and usearch int8 side by side (bench/ann.py; README "Vector search"): at 50k x 2176 per block it
+and usearch int8 side by side (bench/ann.py; README "Publishing and retrieval"): at 50k x 2176 per block it
 answers in 0.32 ms at recall@50 0.996 where IVF-SQ8 gives 0.942 in 1.7 ms, and `Index.restore(view=
 True)` memory-maps the file (nothing read until a query walks the graph). The exact scan is usearch's
 SIMD float16 brute force over the memory-mapped .f16.npy (10x numpy's float32 conversion).
