@@ -4,8 +4,7 @@ segments of one encoder in one lake version, searched three ways.
 - `hierarchical` (the paper's Stage 2-3): route to the top m datasets -> k-NN in each one's sampled
   local index -> pool -> top K.
 - `filtered`: route to the top m datasets, then k-NN over all their frames: each (dataset, camera)
-  segment's faiss IVF-SQ8 (rescored from its float16 vectors) or an exact scan of a small segment
-  (here), or Qdrant with a dataset filter; no recall is lost to sampling.
+  segment's usearch HNSW (float16) or an exact scan of a small segment (here), or Qdrant with a dataset filter; no recall is lost to sampling.
 - `exact`: a scan of every memory-mapped float16 vector (usearch's SIMD brute force); the ground truth.
 Camera-consistent by default: only frames (and centroids) of the query's camera role.
 
