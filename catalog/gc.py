@@ -9,13 +9,13 @@ included: `--version` can still read them."""
 
 from __future__ import annotations
 
-import os
 import re
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
+from catalog.processes import pid_alive
 from catalog.versions import VERSIONS_DIR, Version, commit_lock, list_versions
 from warehouse.lake import lake_dir
 
@@ -49,19 +49,9 @@ def referenced(version: Version) -> set[str]:
     return paths
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def _dead_pid(name: str, pattern: re.Pattern) -> bool:
     m = pattern.search(name)
-    return bool(m) and not _alive(int(m.group(1)))
+    return bool(m) and not pid_alive(int(m.group(1)))
 
 
 def find_garbage(root: str | Path) -> Garbage:

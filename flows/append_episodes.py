@@ -33,7 +33,7 @@ from flows.index import index_stats
 from transforms.encoders import EncoderInfo, resolve_encoder
 from transforms.fold import drop_episodes, fold_centroids, fold_local_index
 from transforms.plan import DatasetPlan, plan_ingest
-from transforms.ann import AnnParams, publish_segments, write_dataset_segments
+from transforms.ann import AnnParams, staged_entries, write_dataset_segments
 from transforms.sampling import write_mmap_sidecars
 from transforms.tasks import FramesTask, IndexParams
 from transforms.registry import resolve_specs
@@ -286,7 +286,7 @@ def commit_append_task(root: str, plan: DatasetPlan, staged: dict[str, list[File
             if ann is not None and new_emb:  # a segment of the new rows only: cost independent of the memory
                 params = AnnParams(**ann["params"])
                 segs = write_dataset_segments(lake, info.name, ds, new_emb, "append", params, fold_staging)
-                publish_segments(lake, fold_staging, segs)
+                publish_staged(lake, staged_entries(lake, fold_staging, ds, segs), fold_staging)
                 for cam, recs in segs.items():
                     ann["datasets"].setdefault(ds, {}).setdefault(cam, []).extend(recs)
                 ann["built_from"] = sorted(set(ann.get("built_from", [])) | set(new_emb))

@@ -112,7 +112,7 @@ def commit_index_task(root: str, params: IndexParams, built_from: Version, files
             "outputs": sorted(e.path for e in published), "datasets": stats,
         }
         artifacts.setdefault("ann", {})[params.encoder] = {
-            "params": asdict(AnnParams()), "kind": AnnParams().key(),
+            "params": asdict(AnnParams()),
             "built_from": source_outputs, "datasets": segments,
         }
         return add_files(parent, "index", published, artifacts, drop=lambda e: e.path in old)

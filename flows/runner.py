@@ -38,6 +38,8 @@ import time
 from pathlib import Path
 from typing import Optional
 
+from catalog.processes import pid_alive
+
 SOCKET = "rtcache-runner.sock"
 STATE = "rtcache-runner.json"
 STARTING = "rtcache-runner.starting"
@@ -77,16 +79,6 @@ def read_state(home: Optional[Path] = None) -> Optional[dict]:
         return None
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-        return True
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-
-
 def enabled() -> bool:
     return (os.environ.get("RTCACHE_RUNNER", "on").lower() not in ("off", "0", "false", "no")
             and not os.environ.get(CHILD))
@@ -102,15 +94,15 @@ def _starting_pid(home: Path) -> Optional[int]:
         pid = int((home / STARTING).read_text())
     except (OSError, ValueError):
         return None
-    return pid if _alive(pid) else None
+    return pid if pid_alive(pid) else None
 
 
 def _spawn() -> None:
     home = _home()
     st = read_state(home)
-    if (st and _alive(st["pid"]) and st.get("fingerprint") == fingerprint()) or _starting_pid(home):
+    if (st and pid_alive(st["pid"]) and st.get("fingerprint") == fingerprint()) or _starting_pid(home):
         return
-    if st and _alive(st["pid"]):  # a stale runner (the code changed): replace it
+    if st and pid_alive(st["pid"]):  # a stale runner (the code changed): replace it
         os.kill(st["pid"], signal.SIGTERM)
     home.mkdir(parents=True, exist_ok=True)
     log = open(home / LOG, "ab")
@@ -135,7 +127,7 @@ def run(argv: list[str]) -> Optional[int]:
         return None
     home = _home()
     st = read_state(home)
-    if not st or not _alive(st["pid"]) or st.get("fingerprint") != fingerprint():
+    if not st or not pid_alive(st["pid"]) or st.get("fingerprint") != fingerprint():
         _start_later()
         return None
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -355,11 +347,11 @@ def stop(home: Optional[Path] = None, timeout_s: float = 20.0) -> bool:
     """Stop the runner (and one still preloading); True when one was running."""
     home = home or _home()
     st = read_state(home)
-    pids = [p for p in ((st or {}).get("pid"), _starting_pid(home)) if p and _alive(p)]
+    pids = [p for p in ((st or {}).get("pid"), _starting_pid(home)) if p and pid_alive(p)]
     for pid in pids:
         os.kill(pid, signal.SIGTERM)
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and any(_alive(p) for p in pids):
+    while time.monotonic() < deadline and any(pid_alive(p) for p in pids):
         time.sleep(0.1)
     (home / STARTING).unlink(missing_ok=True)
     return bool(pids)
@@ -368,7 +360,7 @@ def stop(home: Optional[Path] = None, timeout_s: float = 20.0) -> bool:
 def status(home: Optional[Path] = None) -> dict:
     home = home or _home()
     st = read_state(home)
-    up = bool(st and _alive(st["pid"]))
+    up = bool(st and pid_alive(st["pid"]))
     out = {"enabled": enabled(), "running": up, "log": str(home / LOG)}
     if up:
         out.update(pid=st["pid"], fresh=st.get("fingerprint") == fingerprint(), preload=st.get("preload"),

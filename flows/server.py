@@ -34,6 +34,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Optional
 
+from catalog.processes import pid_alive
 from schemas.errors import RTCacheError
 
 STATE = "rtcache-server.json"
@@ -70,16 +71,6 @@ def prefect_home() -> Path:
     return Path(os.environ.get("PREFECT_HOME") or Path.home() / ".prefect").expanduser()
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def healthy(url: str, timeout_s: float = 2.0) -> bool:
     try:
         with urllib.request.urlopen(url + "/health", timeout=timeout_s) as r:
@@ -99,7 +90,7 @@ def read_info(home: Optional[Path] = None) -> Optional[ServerInfo]:
 def running(home: Optional[Path] = None) -> Optional[ServerInfo]:
     """The server of this PREFECT_HOME when it is up and answering."""
     info = read_info(home)
-    if info and _alive(info.supervisor_pid) and healthy(info.url):
+    if info and pid_alive(info.supervisor_pid) and healthy(info.url):
         return info
     return None
 
@@ -184,12 +175,12 @@ def stop(home: Optional[Path] = None, timeout_s: float = 20.0) -> Optional[Serve
     """Stop the server of this PREFECT_HOME; returns what was stopped (None: nothing ran)."""
     home = home or prefect_home()
     info = read_info(home)
-    if info is None or not _alive(info.supervisor_pid):
+    if info is None or not pid_alive(info.supervisor_pid):
         (home / STATE).unlink(missing_ok=True)
         return None
     os.kill(info.supervisor_pid, signal.SIGTERM)
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and (_alive(info.supervisor_pid) or _alive(info.server_pid)):
+    while time.monotonic() < deadline and (pid_alive(info.supervisor_pid) or pid_alive(info.server_pid)):
         time.sleep(0.1)
     return info
 
@@ -197,7 +188,7 @@ def stop(home: Optional[Path] = None, timeout_s: float = 20.0) -> Optional[Serve
 def status(home: Optional[Path] = None) -> dict:
     home = home or prefect_home()
     info = read_info(home)
-    up = bool(info and _alive(info.supervisor_pid) and healthy(info.url))
+    up = bool(info and pid_alive(info.supervisor_pid) and healthy(info.url))
     out = {"running": up, "prefect_home": str(home), "log": str(home / LOG), "idle_stop_s": IDLE_S,
            "api_url_from_environment": os.environ.get("PREFECT_API_URL")}
     if info and up:

@@ -186,7 +186,7 @@ class Memory:
         t = pa.concat_tables(tables)
         for ds in sorted(set(t.column("dataset").to_pylist())):
             for cam, (vec, eps, steps) in block_rows(t.filter(pc.equal(t["dataset"], ds))).items():
-                self._segments[(ds, cam)] = [Segment.in_memory(_unit(vec), eps, steps)]
+                self._segments[(ds, cam)] = [Segment.in_memory(vec, eps, steps)]  # float16 as stored; scans renormalise
 
     def _local_block(self, ds: str, cam: str) -> Optional[Block]:
         import pyarrow.parquet as pq

@@ -87,22 +87,22 @@ def segment_base(encoder: str, dataset: str, camera: str, key: str) -> str:
             f"{check_name('camera', camera)}-{tag}")
 
 
-def write_segment(lake: str | Path, base: str, vectors: np.ndarray, episode_ids: list[str], step_ids: np.ndarray,
+def write_segment(out_dir: str | Path, base: str, vectors: np.ndarray, episode_ids: list[str], step_ids: np.ndarray,
                   params: AnnParams) -> dict[str, Any]:
-    """Write one segment's files at lake/base.*; returns its artifact record (lake-relative paths)."""
+    """Write one segment's files at out_dir/base.* (out_dir: the lake, or a staging folder in it);
+    returns its artifact record, paths relative to out_dir (the lake-relative paths once published)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    lake = Path(lake)
-    inside(lake, base).parent.mkdir(parents=True, exist_ok=True)
+    out_dir = Path(out_dir)
+    inside(out_dir, base).parent.mkdir(parents=True, exist_ok=True)
     v16 = np.ascontiguousarray(vectors, np.float16)
-    np.save(lake / f"{base}.f16.npy", v16)
+    np.save(out_dir / f"{base}.f16.npy", v16)
     pq.write_table(pa.table({"episode_id": pa.array(episode_ids, pa.string()),
-                             "step_id": pa.array(np.asarray(step_ids), pa.int32())}), lake / f"{base}.ids.parquet")
-    info: dict[str, Any] = {"vectors": f"{base}.f16.npy", "ids": f"{base}.ids.parquet", "rows": int(len(v16)),
-                            "dim": int(v16.shape[1]) if v16.ndim == 2 else 0}
+                             "step_id": pa.array(np.asarray(step_ids), pa.int32())}), out_dir / f"{base}.ids.parquet")
+    info: dict[str, Any] = {"vectors": f"{base}.f16.npy", "ids": f"{base}.ids.parquet", "rows": int(len(v16))}
     if len(v16) >= params.min_rows:
-        build_hnsw(v16, params).save(str(lake / f"{base}.usearch"))
+        build_hnsw(v16, params).save(str(out_dir / f"{base}.usearch"))
         info["index"] = f"{base}.usearch"
     return info
 
@@ -125,20 +125,27 @@ def block_rows(table) -> dict[str, tuple[np.ndarray, list[str], np.ndarray]]:
 def write_dataset_segments(lake: str | Path, encoder: str, dataset: str, paths: list[str], key: str,
                            params: AnnParams, out_prefix: str = "") -> dict[str, list[dict[str, Any]]]:
     """One segment per camera of `dataset` from its embeddings files (lake-relative `paths`), written
-    under `out_prefix` (a staging folder; paths in the record are those after publishing)."""
+    under lake/out_prefix (a staging folder; `staged_entries` lists them for publish_staged)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     lake = Path(lake)
     table = pa.concat_tables([pq.read_table(lake / p, columns=["episode_id", "step_id", "camera", "vector"]) for p in paths])
-    out: dict[str, list[dict[str, Any]]] = {}
-    for cam, (vec, eps, steps) in block_rows(table).items():
-        base = segment_base(encoder, dataset, cam, f"{params.key()}|{key}|{'|'.join(sorted(paths))}")
-        staged = f"{out_prefix}/{base}" if out_prefix else base
-        info = write_segment(lake, staged, vec, eps, steps, params)
-        out[cam] = [{k: (v[len(out_prefix) + 1 :] if out_prefix and isinstance(v, str) and v.startswith(out_prefix + "/") else v)
-                     for k, v in info.items()}]
-    return out
+    out_dir = lake / out_prefix if out_prefix else lake
+    return {cam: [write_segment(out_dir, segment_base(encoder, dataset, cam, f"{params.key()}|{key}|{'|'.join(sorted(paths))}"),
+                                vec, eps, steps, params)]
+            for cam, (vec, eps, steps) in block_rows(table).items()}
+
+
+def staged_entries(lake: str | Path, staging: str, dataset: str, segments: dict[str, list[dict[str, Any]]]) -> list:
+    """FileEntry rows (tables ANN_TABLES) of one dataset's segment files staged under lake/staging:
+    what publish_staged moves into place and `segments_from_entries` reads back."""
+    from warehouse.lake import FileEntry
+
+    lake = Path(lake)
+    return [FileEntry(table, dataset, f"{staging}/{seg[key]}", seg["rows"], (lake / staging / seg[key]).stat().st_size)
+            for segs in segments.values() for seg in segs
+            for table, (_, key) in SUFFIXES.items() if key in seg]
 
 
 def segments_from_entries(entries) -> dict[str, dict[str, list[dict[str, Any]]]]:
@@ -156,27 +163,6 @@ def segments_from_entries(entries) -> dict[str, dict[str, list[dict[str, Any]]]]
         camera = base.rsplit("/", 1)[1].rsplit("-", 1)[0]
         out.setdefault(ds, {}).setdefault(camera, []).append(rec)
     return out
-
-
-def segment_files(record: dict[str, Any]) -> list[str]:
-    return [record[k] for k in ("vectors", "ids", "index") if k in record]
-
-
-def publish_segments(lake: str | Path, staging: str, segments: dict[str, list[dict]]) -> None:
-    """Move one dataset's staged segment files ({camera: [record]}) to their lake paths (called
-    under the commit lock)."""
-    import os
-
-    lake = Path(lake)
-    for segs in segments.values():
-        for seg in segs:
-            for rel in segment_files(seg):
-                src, dst = lake / staging / rel, inside(lake, rel)
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                if src.exists():
-                    os.replace(src, dst)
-                elif not dst.exists():
-                    raise FileNotFoundError(f"staged ANN file vanished: {src}")
 
 
 # --- the runtime's side ------------------------------------------------------------------------------

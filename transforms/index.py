@@ -17,7 +17,7 @@ from typing import Optional, Sequence
 import apache_beam as beam
 import numpy as np
 
-from transforms.ann import ANN_TABLES, AnnParams, write_dataset_segments
+from transforms.ann import AnnParams, staged_entries, write_dataset_segments
 from transforms.lakeio import TableRows, WriteLakePartitionsFn, run_to_staging
 from transforms.sampling import ALL_CAMERAS, priority, routing_stats, write_mmap_sidecars  # noqa: F401 (re-exported)
 from transforms.tasks import EmbeddingsTask, IndexParams
@@ -130,12 +130,7 @@ class WriteAnnSegmentsFn(beam.DoFn):
         lake = Path(self._lake)
         rel = [str(Path(p).resolve().relative_to(lake.resolve())) for p in sorted(paths)]
         segments = write_dataset_segments(lake, self._encoder, dataset, rel, "index", self._params, self._subdir)
-        for cam, segs in segments.items():
-            for seg in segs:
-                for table, key in zip(ANN_TABLES, ("vectors", "ids", "index")):
-                    if key in seg:
-                        staged = f"{self._subdir}/{seg[key]}"
-                        yield FileEntry(table, dataset, staged, seg["rows"], (lake / staged).stat().st_size)
+        yield from staged_entries(lake, self._subdir, dataset, segments)
 
 
 class BuildIndex(beam.PTransform):
