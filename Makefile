@@ -8,7 +8,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DEMO_DIR ?= demo-data
 
-.PHONY: venv demo test bench clean
+.PHONY: venv demo test lint bench clean
 
 venv: $(STAMP)
 
@@ -23,8 +23,14 @@ $(STAMP): requirements.txt requirements-lock.txt pyproject.toml
 demo: $(STAMP)
 	$(PY) -m flows.demo --out $(DEMO_DIR)
 
-test: $(STAMP)
+test: lint $(STAMP)
 	$(PY) -m pytest $(PYTEST_ARGS)
+
+# the layer rules (import-linter contracts in pyproject.toml), then ruff's lint and format checks
+lint: $(STAMP)
+	$(VENV)/bin/lint-imports --no-cache
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 bench: $(STAMP)
 	$(PY) bench/ingest.py

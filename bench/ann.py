@@ -46,7 +46,9 @@ def faiss_rows(x16, xf, queries, truth, work: str, rng) -> list[dict]:
     for nlist in (int(np.sqrt(n)), int(4 * np.sqrt(n))):
         faiss.omp_set_num_threads(2)
         t = time.perf_counter()
-        index = faiss.IndexIVFScalarQuantizer(faiss.IndexFlatIP(DIM), DIM, nlist, faiss.ScalarQuantizer.QT_8bit, faiss.METRIC_INNER_PRODUCT)
+        index = faiss.IndexIVFScalarQuantizer(
+            faiss.IndexFlatIP(DIM), DIM, nlist, faiss.ScalarQuantizer.QT_8bit, faiss.METRIC_INNER_PRODUCT
+        )
         index.train(xf[rng.choice(n, min(n, 40 * nlist), replace=False)])
         index.add(xf)
         build = time.perf_counter() - t
@@ -59,16 +61,27 @@ def faiss_rows(x16, xf, queries, truth, work: str, rng) -> list[dict]:
         for nprobe in (4, 8, 16, 32):
             mapped.nprobe = nprobe
             for cands in (50, 200):
-                def one(q, cands=cands):
+
+                def one(q, cands=cands, mapped=mapped):
                     _, ids = mapped.search(q[None], cands)
                     ids = ids[0][ids[0] >= 0]
                     if cands > 50:  # rescore from the stored float16 vectors
                         ids = ids[np.argsort(-(x16[ids].astype(np.float32) @ q))[:50]]
                     return ids
+
                 p50, got = timed(one, queries)
-                rows.append({"library": "faiss", "config": f"IVF-SQ8 nlist {nlist} nprobe {nprobe}" + (f" rescore {cands}" if cands > 50 else ""),
-                             "p50_ms": p50, "recall_at_10": recall(got, truth, 10), "recall_at_50": recall(got, truth, 50),
-                             "build_s": round(build, 1), "open_ms": round(open_ms, 1), "mb": round(os.path.getsize(path) / 1e6)})
+                rows.append(
+                    {
+                        "library": "faiss",
+                        "config": f"IVF-SQ8 nlist {nlist} nprobe {nprobe}" + (f" rescore {cands}" if cands > 50 else ""),
+                        "p50_ms": p50,
+                        "recall_at_10": recall(got, truth, 10),
+                        "recall_at_50": recall(got, truth, 50),
+                        "build_s": round(build, 1),
+                        "open_ms": round(open_ms, 1),
+                        "mb": round(os.path.getsize(path) / 1e6),
+                    }
+                )
     return rows
 
 
@@ -89,10 +102,19 @@ def usearch_rows(x16, queries, truth, work: str) -> list[dict]:
             open_ms = (time.perf_counter() - t) * 1e3
             for ef in (32, 64, 128):
                 view.expansion_search = ef
-                p50, got = timed(lambda q: view.search(q.astype(np.float16), 50, threads=1).keys, queries)
-                rows.append({"library": "usearch", "config": f"HNSW {dtype} M {m} ef {ef}", "p50_ms": p50,
-                             "recall_at_10": recall(got, truth, 10), "recall_at_50": recall(got, truth, 50),
-                             "build_s": round(build, 1), "open_ms": round(open_ms, 1), "mb": round(os.path.getsize(path) / 1e6)})
+                p50, got = timed(lambda q, view=view: view.search(q.astype(np.float16), 50, threads=1).keys, queries)
+                rows.append(
+                    {
+                        "library": "usearch",
+                        "config": f"HNSW {dtype} M {m} ef {ef}",
+                        "p50_ms": p50,
+                        "recall_at_10": recall(got, truth, 10),
+                        "recall_at_50": recall(got, truth, 50),
+                        "build_s": round(build, 1),
+                        "open_ms": round(open_ms, 1),
+                        "mb": round(os.path.getsize(path) / 1e6),
+                    }
+                )
     return rows
 
 
@@ -117,8 +139,10 @@ def main(argv=None) -> int:
         return 0
     print(f"one block of {a.n} x {DIM}, {a.queries} queries, one query thread")
     for r in rows:
-        print(f"{r['library']:>8} {r['config']:<40} p50 {r['p50_ms']:7.3f} ms  r@10 {r['recall_at_10']:.3f}  r@50 {r['recall_at_50']:.3f}"
-              f"  build {r['build_s']:5.1f} s  open {r['open_ms']:6.1f} ms  {r['mb']} MB")
+        print(
+            f"{r['library']:>8} {r['config']:<40} p50 {r['p50_ms']:7.3f} ms  r@10 {r['recall_at_10']:.3f}  r@50 {r['recall_at_50']:.3f}"
+            f"  build {r['build_s']:5.1f} s  open {r['open_ms']:6.1f} ms  {r['mb']} MB"
+        )
     return 0
 
 

@@ -16,7 +16,6 @@ of the append until a search returns the appended frame (target < 2 s at 1M).
 from __future__ import annotations
 
 import argparse
-import copy
 import dataclasses
 import os
 import shutil
@@ -51,12 +50,13 @@ def add_synthetic_background(root: str, frames: int, datasets: int, seed: int = 
     """Commit a version holding `frames` synthetic embedded frames over `datasets` datasets."""
     import pyarrow.parquet as pq
 
+    from catalog.artifacts import DatasetRecord
     from catalog.versions import VersionDraft, commit_version
+    from lake.files import FileEntry, lake_dir
     from schemas.lake import CENTROIDS, EMBEDDINGS, LOCAL_INDEX
     from transforms.ann import AnnParams, write_dataset_segments
     from transforms.sampling import priority, write_mmap_sidecars
     from transforms.tasks import IndexParams
-    from warehouse.lake import FileEntry, lake_dir
 
     lake = lake_dir(root)
     rng = np.random.default_rng(seed)
@@ -82,8 +82,17 @@ def add_synthetic_background(root: str, frames: int, datasets: int, seed: int = 
             v = _vectors(rng, n, dim)
             eps = [f"{ds}-{(start + i) // 15:06d}" for i in range(n)]
             steps = [(start + i) % 15 for i in range(n)]
-            t = pa.table({"dataset": [ds] * n, "episode_id": eps, "step_id": pa.array(steps, pa.int32()),
-                          "camera": ["front"] * n, "encoder": [ENCODER] * n, "vector": list16(v)}, schema=EMBEDDINGS)
+            t = pa.table(
+                {
+                    "dataset": [ds] * n,
+                    "episode_id": eps,
+                    "step_id": pa.array(steps, pa.int32()),
+                    "camera": ["front"] * n,
+                    "encoder": [ENCODER] * n,
+                    "vector": list16(v),
+                },
+                schema=EMBEDDINGS,
+            )
             write("embeddings", ds, f"{start:09d}", t)
             write("steps", ds, f"{start:09d}", steps_table(ds, eps, steps, rng, length=15))
             total += v.astype(np.float64).sum(0)
@@ -92,39 +101,83 @@ def add_synthetic_background(root: str, frames: int, datasets: int, seed: int = 
             best += [(pr[i], eps[i], steps[i], v[i]) for i in keep]
         best = sorted(best, key=lambda x: x[:3])[:S]
         mean = (total / per).tolist()
-        write("centroids", ds, "c", pa.table({"dataset": [ds, ds], "camera": ["front", None], "encoder": [ENCODER] * 2,
-                                                "count": [per, per], "vector": [mean, mean]}, schema=CENTROIDS))
-        write("local_index", ds, "l", pa.table({
-            "dataset": [ds] * len(best), "camera": ["front"] * len(best), "encoder": [ENCODER] * len(best),
-            "episode_id": [b[1] for b in best], "step_id": pa.array([b[2] for b in best], pa.int32()),
-            "priority": [b[0] for b in best], "vector": list16(np.stack([b[3] for b in best]))}, schema=LOCAL_INDEX))
+        write(
+            "centroids",
+            ds,
+            "c",
+            pa.table(
+                {
+                    "dataset": [ds, ds],
+                    "camera": ["front", None],
+                    "encoder": [ENCODER] * 2,
+                    "count": [per, per],
+                    "vector": [mean, mean],
+                },
+                schema=CENTROIDS,
+            ),
+        )
+        write(
+            "local_index",
+            ds,
+            "l",
+            pa.table(
+                {
+                    "dataset": [ds] * len(best),
+                    "camera": ["front"] * len(best),
+                    "encoder": [ENCODER] * len(best),
+                    "episode_id": [b[1] for b in best],
+                    "step_id": pa.array([b[2] for b in best], pa.int32()),
+                    "priority": [b[0] for b in best],
+                    "vector": list16(np.stack([b[3] for b in best])),
+                },
+                schema=LOCAL_INDEX,
+            ),
+        )
         write("episodes", ds, "e", episodes_table(ds, per, 15))
-        records[ds] = {"hz": 10.0, "kind": "synthetic", "status": "ingested", "reason": None, "source": "synthetic",
-                       "input_hash": f"synthetic-{seed}-{d}-{per}", "spec_hash": "", "episodes_in": per // 15,
-                       "episodes_ingested": per // 15, "episodes_quarantined": 0, "episodes_filtered": 0,
-                       "steps": per, "frames": 0}  # embeddings without frames (no JPEGs written)
+        records[ds] = DatasetRecord(
+            hz=10.0,
+            kind="synthetic",
+            status="ingested",
+            reason=None,
+            source="synthetic",
+            input_hash=f"synthetic-{seed}-{d}-{per}",
+            spec_hash="",
+            episodes_in=per // 15,
+            episodes_ingested=per // 15,
+            steps=per,
+            frames=0,
+        )  # embeddings without frames (no JPEGs)
 
     def build(parent):
-        art = copy.deepcopy(parent.artifacts)
-        idx = art["index"][ENCODER]
-        params = IndexParams(ENCODER, idx["sample_size"], idx["sampling"], idx["seed"], idx.get("clusters", 16))
+        art = parent.artifacts
+        idx = art.index[ENCODER]
+        params = IndexParams(ENCODER, idx.sample_size, idx.sampling, idx.seed, idx.clusters)
         sidecars = write_mmap_sidecars(lake, files, params)
         emb_paths = [e.path for e in files if e.table == "embeddings"]
-        art["embeddings"][ENCODER]["outputs"] = sorted(art["embeddings"][ENCODER]["outputs"] + emb_paths)
-        idx["outputs"] = sorted(idx["outputs"] + [e.path for e in files if e.table != "embeddings"])
-        idx["built_from"] = sorted(idx["built_from"] + emb_paths)
+        emb = art.embeddings[ENCODER]
+        art = art.with_embeddings(ENCODER, dataclasses.replace(emb, outputs=tuple(sorted([*emb.outputs, *emb_paths]))))
+        stats = dict(idx.datasets)
         for ds, cams in sidecars.items():
-            n = records[ds]["steps"]
-            idx["datasets"][ds] = {c: {**x, "frames": n, "fraction": x["rows"] / n} for c, x in cams.items() if c != "_dataset"}
-        ann = art.get("ann", {}).get(ENCODER)
+            n = records[ds].steps
+            stats[ds] = {c: {**x, "frames": n, "fraction": x["rows"] / n} for c, x in cams.items() if c != "_dataset"}
+        art = art.with_index(
+            ENCODER,
+            dataclasses.replace(
+                idx,
+                outputs=tuple(sorted([*idx.outputs, *(e.path for e in files if e.table != "embeddings")])),
+                built_from=tuple(sorted([*idx.built_from, *emb_paths])),
+                datasets=stats,
+            ),
+        )
+        ann = art.ann.get(ENCODER)
         if ann is not None:  # the full-memory ANN segments, without their HNSW graphs: over random
             # vectors 20 graphs take ~50 min to build here, setup rather than the append measured;
             # a segment without a graph is scanned exactly (transforms/ann.py)
-            params = dataclasses.replace(AnnParams(**ann["params"]), min_rows=2**62)
+            params = dataclasses.replace(AnnParams(**ann.params), min_rows=2**62)
             for ds in records:
                 mine = sorted(e.path for e in files if e.table == "embeddings" and e.dataset == ds)
-                ann["datasets"][ds] = write_dataset_segments(lake, ENCODER, ds, mine, "synthetic", params)
-            ann["built_from"] = sorted(ann["built_from"] + emb_paths)
+                ann = ann.with_segments(ds, write_dataset_segments(lake, ENCODER, ds, mine, "synthetic", params), mine)
+            art = art.with_ann(ENCODER, ann)
         tables = {t: list(es) for t, es in parent.tables.items()}
         for e in files:
             tables.setdefault(e.table, []).append(e)
@@ -139,8 +192,7 @@ def measure(work: Path, size: int, lab: Path, new: Path, models: Path) -> dict:
     from flows.append_episodes import append_episodes_flow
     from flows.build_memory import build_memory_flow
     from runtime.memory import Memory
-    from transforms.embed import load_encoder
-    from transforms.encoders import resolve_encoder
+    from transforms.encoders import load_encoder, resolve_encoder
 
     root = work / f"root-{size}"
     shutil.rmtree(root, ignore_errors=True)
@@ -157,9 +209,12 @@ def measure(work: Path, size: int, lab: Path, new: Path, models: Path) -> dict:
     assert r["created"] and r["new_episodes"] == 1, r
     # the dataset filter prunes by partition: without it the sandboxed scan reads every vector of the
     # memory before the semi-join (74 s at 1M, measured)
-    row = query(root, f"""SELECT e.episode_id, e.step_id, e.camera, e.vector FROM embeddings e
+    row = query(
+        root,
+        f"""SELECT e.episode_id, e.step_id, e.camera, e.vector FROM embeddings e
                           WHERE e.dataset = 'bridge' AND e.episode_id IN (
-                              SELECT episode_id FROM episodes WHERE dataset = 'bridge' AND source = '{r['source']}') LIMIT 1""").to_pylist()[0]
+                              SELECT episode_id FROM episodes WHERE dataset = 'bridge' AND source = '{r["source"]}') LIMIT 1""",
+    ).to_pylist()[0]
     mem = Memory(str(root), ENCODER)
     hits, _ = mem.search(np.asarray(row["vector"], np.float32), k=10, m=3, mode="hierarchical", camera=row["camera"])
     found_s = time.perf_counter() - t0
@@ -167,10 +222,19 @@ def measure(work: Path, size: int, lab: Path, new: Path, models: Path) -> dict:
     assert (row["episode_id"], row["step_id"]) in {(h.episode_id, h.step_id) for h in best}, "appended frame not retrieved"
     hits, _ = mem.search(np.asarray(row["vector"], np.float32), k=10, m=3, mode="filtered", camera=row["camera"])
     best = [h for h in hits if h.score >= hits[0].score - 1e-3]  # float16 HNSW distances
-    assert (row["episode_id"], row["step_id"]) in {(h.episode_id, h.step_id) for h in best}, "appended frame not in filtered search"
+    assert (row["episode_id"], row["step_id"]) in {(h.episode_id, h.step_id) for h in best}, (
+        "appended frame not in filtered search"
+    )
     steps = query(root, f"SELECT count(*) AS n FROM steps WHERE episode_id = '{row['episode_id']}'").to_pylist()[0]["n"]
-    return {"frames": lab_frames + background, "datasets": datasets + 1, "append_s": append_s, "retrievable_s": found_s,
-            "appended_steps": steps, "stages": r["timings_s"], "setup_s": setup_s}
+    return {
+        "frames": lab_frames + background,
+        "datasets": datasets + 1,
+        "append_s": append_s,
+        "retrievable_s": found_s,
+        "appended_steps": steps,
+        "stages": r["timings_s"],
+        "setup_s": setup_s,
+    }
 
 
 def main(argv=None) -> int:

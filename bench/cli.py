@@ -148,10 +148,20 @@ def main(argv=None) -> int:
     out: dict = {}
     r = a.repeats
     try:
-        subprocess.run(rtcache("fixtures", "--out", str(fx), "--datasets", "jaco_play,bridge", "--episodes", str(a.episodes)),
-                       env=env, cwd=REPO, check=True, capture_output=True)
-        subprocess.run(rtcache("fixtures", "--out", str(one), "--datasets", "taco_play", "--episodes", "1", "--seed", "7"),
-                       env=env, cwd=REPO, check=True, capture_output=True)
+        subprocess.run(
+            rtcache("fixtures", "--out", str(fx), "--datasets", "jaco_play,bridge", "--episodes", str(a.episodes)),
+            env=env,
+            cwd=REPO,
+            check=True,
+            capture_output=True,
+        )
+        subprocess.run(
+            rtcache("fixtures", "--out", str(one), "--datasets", "taco_play", "--episodes", "1", "--seed", "7"),
+            env=env,
+            cwd=REPO,
+            check=True,
+            capture_output=True,
+        )
         subprocess.run(rtcache("models", "init-tiny", "--out", str(models)), env=env, cwd=REPO, check=True, capture_output=True)
         src, lab, single = fx / "jaco_play" / "0.1.0", fx / "bridge" / "0.1.0", one / "taco_play" / "0.1.0"
         first = wall(rtcache("ingest", "--source", str(single), "--root", str(work / "first")), env)
@@ -162,19 +172,39 @@ def main(argv=None) -> int:
         out["floor_tfds_read_one_episode_s"] = round(tfds_one, 3)
         out["floor_tfds_read_source_s"] = round(tfds_src, 3)
         out["ratio_first_command_to_tfds"] = round(first / tfds_one, 2)
-        build = ["build", "--source", str(src), "--encoder", "dinov2-siglip", "--model-dir", str(models), "--sample-size", "200",
-                 "--no-publish", "--root", str(root)]
+        build = [
+            "build",
+            "--source",
+            str(src),
+            "--encoder",
+            "dinov2-siglip",
+            "--model-dir",
+            str(models),
+            "--sample-size",
+            "200",
+            "--no-publish",
+            "--root",
+            str(root),
+        ]
         subprocess.run(rtcache(*build), env=env, cwd=REPO, check=True, capture_output=True)
         warm, cold = both(lambda i: rtcache("ingest", "--source", str(src), "--root", str(root)), env, r)
         plan = wall(py(FLOOR_PLAN) + [str(src), str(root)], env, r)
-        out.update(noop_ingest_s=round(warm, 3), noop_ingest_in_process_s=round(cold, 3),
-                   ratio_noop_ingest_to_tfds=round(warm / tfds_src, 2), planning_without_prefect_s=round(plan, 3),
-                   orchestration_overhead_s=round(warm - plan, 3), orchestration_overhead_in_process_s=round(cold - plan, 3))
+        out.update(
+            noop_ingest_s=round(warm, 3),
+            noop_ingest_in_process_s=round(cold, 3),
+            ratio_noop_ingest_to_tfds=round(warm / tfds_src, 2),
+            planning_without_prefect_s=round(plan, 3),
+            orchestration_overhead_s=round(warm - plan, 3),
+            orchestration_overhead_in_process_s=round(cold - plan, 3),
+        )
         warm, cold = both(lambda i: rtcache(*build), env, r)
         out.update(noop_build_s=round(warm, 3), noop_build_in_process_s=round(cold, 3))
         warm, cold = both(lambda i: rtcache("ingest", "--source", str(single), "--root", str(work / f"one-{i}")), env, r)
-        out.update(ingest_one_episode_s=round(warm, 3), ingest_one_episode_in_process_s=round(cold, 3),
-                   ratio_ingest_one_to_tfds=round(warm / tfds_one, 2))
+        out.update(
+            ingest_one_episode_s=round(warm, 3),
+            ingest_one_episode_in_process_s=round(cold, 3),
+            ratio_ingest_one_to_tfds=round(warm / tfds_one, 2),
+        )
         appended = {}
 
         def append_cmd(i):
@@ -189,8 +219,13 @@ def main(argv=None) -> int:
         warm, cold = both(append_cmd, env, r)
         tfds_lab = wall(py(FLOOR_TFDS) + [str(lab)], env, r)
         out.update(append_s=round(warm, 3), append_in_process_s=round(cold, 3), ratio_append_to_tfds=round(warm / tfds_lab, 2))
-        warm, cold = both(lambda i: rtcache("append", "--source", str(lab), "--model-dir", str(models), "--no-publish",
-                                            "--root", str(appended["w0"])), env, r)
+        warm, cold = both(
+            lambda i: rtcache(
+                "append", "--source", str(lab), "--model-dir", str(models), "--no-publish", "--root", str(appended["w0"])
+            ),
+            env,
+            r,
+        )
         out.update(noop_append_s=round(warm, 3), noop_append_in_process_s=round(cold, 3))
         manifest = sorted((root / "lake" / "versions").glob("*.json"))[-1]
         q = wall(rtcache("query", "SELECT dataset, count(*) FROM steps GROUP BY ALL", "--root", str(root)), env, r)
@@ -200,14 +235,30 @@ def main(argv=None) -> int:
         vf = wall(py(FLOOR_VERSIONS) + [str(root / "lake" / "versions")], env, r)
         out.update(versions_s=round(v, 3), floor_versions_s=round(vf, 3), ratio_versions_to_json=round(v / vf, 2))
         image = work / "query.png"
-        subprocess.run(py("import sys, numpy as np; from PIL import Image; Image.fromarray((np.random.default_rng(0).random((64, 64, 3)) * 255).astype('uint8')).save(sys.argv[1])") + [str(image)],
-                       env=env, check=True)
-        s = wall(rtcache("search", "--image", str(image), "--camera", "front", "--model-dir", str(models), "--root", str(root)), env, r)
-        npys = [str(p) for p in (root / "lake" / "data" / "index_mmap").rglob("front-*.npy") if not p.name.endswith(".centres.npy")]
+        subprocess.run(
+            py(
+                "import sys, numpy as np; from PIL import Image; Image.fromarray((np.random.default_rng(0).random((64, 64, 3)) * 255).astype('uint8')).save(sys.argv[1])"
+            )
+            + [str(image)],
+            env=env,
+            check=True,
+        )
+        s = wall(
+            rtcache("search", "--image", str(image), "--camera", "front", "--model-dir", str(models), "--root", str(root)), env, r
+        )
+        npys = [
+            str(p) for p in (root / "lake" / "data" / "index_mmap").rglob("front-*.npy") if not p.name.endswith(".centres.npy")
+        ]
         sf = wall(py(FLOOR_SEARCH) + [str(models), str(image), *npys], env, r)
         out.update(search_s=round(s, 3), floor_search_s=round(sf, 3), ratio_search_to_models=round(s / sf, 2))
-        out["targets"] = {"orchestration_overhead_s": 2.0, "noop_ingest_s": 3.0, "noop_build_s": 3.0, "noop_append_s": 3.0,
-                          "query_s": 1.0, "ratio_query_to_duckdb": 3.0}
+        out["targets"] = {
+            "orchestration_overhead_s": 2.0,
+            "noop_ingest_s": 3.0,
+            "noop_build_s": 3.0,
+            "noop_append_s": 3.0,
+            "query_s": 1.0,
+            "ratio_query_to_duckdb": 3.0,
+        }
     finally:
         subprocess.run(rtcache("server", "stop"), env=env, cwd=REPO, capture_output=True)
         if not os.environ.get("RTCACHE_BENCH_KEEP"):

@@ -36,8 +36,7 @@ def full_size_embed_ms(frame, repeats: int = 3) -> float:
     """Median wall time (ms) to embed one frame with the full-size architectures, randomly initialised,
     timed inside the same one-BLAS-thread context as the decisions."""
     from runtime.control import one_blas_thread
-    from transforms.embed import load_encoder
-    from transforms.encoders import resolve_encoder, write_full_size_random_models
+    from transforms.encoders import load_encoder, resolve_encoder, write_full_size_random_models
 
     d = tempfile.mkdtemp(prefix="rtcache-full-size-")
     try:
@@ -62,32 +61,41 @@ def main(argv=None) -> int:
     p.add_argument("--model-dir", default=None)
     p.add_argument("--trials", type=int, default=3)
     p.add_argument("--horizon", type=int, default=3)
-    p.add_argument("--full-size-compute", action="store_true",
-                   help="also report completion times with the full-size key's measured embedding cost")
+    p.add_argument(
+        "--full-size-compute",
+        action="store_true",
+        help="also report completion times with the full-size key's measured embedding cost",
+    )
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     from prefect.testing.utilities import prefect_test_harness
 
-    from runtime.control import RTCacheController, VINNController
-    from runtime.demos import DEMO_DATASET
-    from runtime.evaluate import EvalConfig, default_model_dir, load_runtime, prepare_memory, run_episode, trial_conditions
-    from runtime.sim import OBJECTS, VIEWS, PandaScene
+    from flows.evaluation.config import EvalConfig
+    from flows.evaluation.memory import eval_model_dir, load_runtime, prepare_memory
+    from runtime.factory import make_controller
+    from sim.conditions import trial_conditions
+    from sim.rollout import run_episode
+    from sim.scene import OBJECTS, VIEWS, PandaScene
 
     root = a.root or tempfile.mkdtemp(prefix="rtcache-bench-control-")
     cfg = EvalConfig(encoder=a.encoder, model_dir=a.model_dir)
-    cfg.model_dir = default_model_dir(root, cfg.encoder, cfg.model_dir)
+    cfg.model_dir = eval_model_dir(root, cfg.encoder, cfg.model_dir)
     with prefect_test_harness(server_startup_timeout=120):
         prepare_memory(root, cfg.encoder, cfg.model_dir)
     memory, records, encoder = load_runtime(root, cfg)
     scene = PandaScene(128)
     successes: dict[str, list] = {"rtcache": [], "vinn": []}
     seen: list = []  # the first episode's frames: the full-size timing embeds one of them
-    totals = {"rtcache": {"render": 0.0, "embed": 0.0, "retrieve": 0.0, "fetch_snippet": 0.0, "decisions": 0, "episodes": 0},
-              "vinn": {"render": 0.0, "embed": 0.0, "retrieve": 0.0, "fetch_snippet": 0.0, "decisions": 0, "episodes": 0}}
+    totals = {
+        "rtcache": {"render": 0.0, "embed": 0.0, "retrieve": 0.0, "fetch_snippet": 0.0, "decisions": 0, "episodes": 0},
+        "vinn": {"render": 0.0, "embed": 0.0, "retrieve": 0.0, "fetch_snippet": 0.0, "decisions": 0, "episodes": 0},
+    }
     try:
         for view in VIEWS:
-            ctrls = [RTCacheController(memory, records, encoder, view, a.horizon),
-                     VINNController(root, memory.version.id, encoder, cfg.encoder, view, DEMO_DATASET)]
+            ctrls = [
+                make_controller(cfg.controller_spec("rtcache", view, a.horizon), memory, records, encoder),
+                make_controller(cfg.controller_spec("vinn", view), memory, records, encoder),
+            ]
             for obj in OBJECTS:
                 for t in range(a.trials):
                     cond = trial_conditions(0, view, obj, t)
@@ -126,7 +134,8 @@ def main(argv=None) -> int:
             out[f"{name}_median_completion_s_full_size_compute"] = round(statistics.median(times), 3) if times else None
         if successes["rtcache"] and successes["vinn"]:
             out["ratio_median_completion_full_size_compute"] = round(
-                out["rtcache_median_completion_s_full_size_compute"] / out["vinn_median_completion_s_full_size_compute"], 3)
+                out["rtcache_median_completion_s_full_size_compute"] / out["vinn_median_completion_s_full_size_compute"], 3
+            )
     print_result(out, a.json)
     return 0
 

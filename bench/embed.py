@@ -40,9 +40,12 @@ def main(argv=None) -> int:
     p.add_argument("--model-dir", default=None)
     p.add_argument("--device", default="auto")
     p.add_argument("--repeats", type=int, default=4, help="alternating runs of each side; the best of each is kept")
-    p.add_argument("--full-size", action="store_true",
-                   help="randomly initialised models of the real architectures (ViT-L/14 at 224 px, so400m at 384 px): "
-                        "real compute, meaningless vectors; use few --episodes, CPU forward is seconds a frame")
+    p.add_argument(
+        "--full-size",
+        action="store_true",
+        help="randomly initialised models of the real architectures (ViT-L/14 at 224 px, so400m at 384 px): "
+        "real compute, meaningless vectors; use few --episodes, CPU forward is seconds a frame",
+    )
     p.add_argument("--datasets", type=int, default=len(DATASETS), help="how many of the fixture datasets to use")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
@@ -53,11 +56,11 @@ def main(argv=None) -> int:
     import pyarrow.parquet as pq
 
     from catalog.versions import current_version
+    from lake.files import lake_dir
     from transforms.embed import FramesTask, load_encoder, run_embed_pipeline
     from transforms.encoders import resolve_encoder, write_tiny_models
     from transforms.fixtures import write_fixtures
     from transforms.images import decode_rgb
-    from warehouse.lake import lake_dir
 
     work = Path(tempfile.mkdtemp(prefix="rtcache-bench-embed-"))
     model_dir = a.model_dir or str(work / "models")
@@ -121,15 +124,24 @@ def main(argv=None) -> int:
     forward_s, pipeline_s = min(forward_runs), min(pipeline_runs)
 
     result = {
-        "encoder": info.name, "dim": info.dim, "tiny_random_weights": info.tiny, "full_size_random_weights": a.full_size,
+        "encoder": info.name,
+        "dim": info.dim,
+        "tiny_random_weights": info.tiny,
+        "full_size_random_weights": a.full_size,
         "device": enc.device,
-        "frames": len(frames), "batch_size": a.batch_size, "image_size": a.image_size,
-        "repeats": a.repeats, "pipeline_runs_s": [round(x, 3) for x in pipeline_runs],
+        "frames": len(frames),
+        "batch_size": a.batch_size,
+        "image_size": a.image_size,
+        "repeats": a.repeats,
+        "pipeline_runs_s": [round(x, 3) for x in pipeline_runs],
         "forward_runs_s": [round(x, 3) for x in forward_runs],
-        "pipeline_s": round(pipeline_s, 3), "forward_s": round(forward_s, 3),
-        "pipeline_frames_per_s": round(len(frames) / pipeline_s, 1), "forward_frames_per_s": round(len(frames) / forward_s, 1),
+        "pipeline_s": round(pipeline_s, 3),
+        "forward_s": round(forward_s, 3),
+        "pipeline_frames_per_s": round(len(frames) / pipeline_s, 1),
+        "forward_frames_per_s": round(len(frames) / forward_s, 1),
         "pipeline_fixed_s": round(min(fixed_runs), 3),
-        "ratio_pipeline_to_forward": round(pipeline_s / forward_s, 3), "target_ratio": 1.3,
+        "ratio_pipeline_to_forward": round(pipeline_s / forward_s, 3),
+        "target_ratio": 1.3,
         # each repeat's pipeline over the forward measured just before it, median: less sensitive
         # to one side's best run landing in a quieter moment of a noisy machine than the other's
         "ratio_paired_median": round(statistics.median(p / f for p, f in zip(pipeline_runs, forward_runs)), 3),

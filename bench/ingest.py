@@ -23,8 +23,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _report import print_result  # noqa: E402
 
-DATASETS = ("fractal20220817_data", "bridge", "taco_play", "jaco_play", "stanford_hydra_dataset_converted_externally_to_rlds",
-            "austin_buds_dataset_converted_externally_to_rlds", "berkeley_cable_routing", "furniture_bench_dataset_converted_externally_to_rlds")
+DATASETS = (
+    "fractal20220817_data",
+    "bridge",
+    "taco_play",
+    "jaco_play",
+    "stanford_hydra_dataset_converted_externally_to_rlds",
+    "austin_buds_dataset_converted_externally_to_rlds",
+    "berkeley_cable_routing",
+    "furniture_bench_dataset_converted_externally_to_rlds",
+)
 
 
 def tfds_iterate(dirs: list[Path]) -> tuple[float, int]:
@@ -80,11 +88,18 @@ def main(argv=None) -> int:
     flow_s = time.perf_counter() - t0
 
     result = {
-        "datasets": len(dirs), "episodes": a.episodes * len(dirs), "source_steps": src_steps, "unified_steps": unified,
+        "datasets": len(dirs),
+        "episodes": a.episodes * len(dirs),
+        "source_steps": src_steps,
+        "unified_steps": unified,
         "image_size": a.image_size,
-        "tfds_iterate_s": round(tfds_s, 3), "cli_ingest_s": round(cli_s, 3), "flow_ingest_s": round(flow_s, 3),
-        "cli_source_steps_per_s": round(src_steps / cli_s, 1), "flow_source_steps_per_s": round(src_steps / flow_s, 1),
-        "ratio_cli_to_tfds": round(cli_s / tfds_s, 3), "ratio_flow_to_tfds": round(flow_s / tfds_s, 3),
+        "tfds_iterate_s": round(tfds_s, 3),
+        "cli_ingest_s": round(cli_s, 3),
+        "flow_ingest_s": round(flow_s, 3),
+        "cli_source_steps_per_s": round(src_steps / cli_s, 1),
+        "flow_source_steps_per_s": round(src_steps / flow_s, 1),
+        "ratio_cli_to_tfds": round(cli_s / tfds_s, 3),
+        "ratio_flow_to_tfds": round(flow_s / tfds_s, 3),
         "target_ratio": 1.5,
     }
     print_result(result, a.json)

@@ -93,8 +93,13 @@ def build_lake(root: Path, n: int, datasets: int, seed: int, sample_size: int) -
     index_flow(root=str(root), encoder=ENCODER, sample_size=sample_size, seed=seed)
     index_s = time.perf_counter() - t
     ann = disk_bytes(root / "lake" / "data" / "ann")
-    return {"frames": frames_n, "write_lake_s": round(write_s, 1), "index_stage_s": round(index_s, 1),
-            "disk_gb": round(disk_bytes(root) / 1e9, 2), "ann_disk_gb": round(ann / 1e9, 2)}
+    return {
+        "frames": frames_n,
+        "write_lake_s": round(write_s, 1),
+        "index_stage_s": round(index_s, 1),
+        "disk_gb": round(disk_bytes(root) / 1e9, 2),
+        "ann_disk_gb": round(ann / 1e9, 2),
+    }
 
 
 def serve(root: str, n: int, datasets: int, seed: int, queries: int, recall_queries: int, m: int) -> dict:
@@ -145,20 +150,38 @@ def serve(root: str, n: int, datasets: int, seed: int, queries: int, recall_quer
     def recall(res, k):
         return round(float(np.mean([len(set(r[:k]) & set(t[:k])) / k for r, t in zip(res, truth)])), 4)
 
-    pct = lambda xs, p: round(float(np.percentile(xs, p)), 3)
+    def pct(xs, p):
+        return round(float(np.percentile(xs, p)), 3)
+
     names = [spec[d][0] for d in owner]
-    out.update({
-        "filtered_index_p50_ms": pct(index_ms, 50), "filtered_index_p99_ms": pct(index_ms, 99),
-        "filtered_index_warm_p50_ms": pct(warm_ms, 50), "filtered_index_warm_p99_ms": pct(warm_ms, 99),
-        "whole_search_p50_ms": pct(whole, 50), "whole_search_p99_ms": pct(whole, 99),
-        "hierarchical_p50_ms": pct(hier_ms, 50), "exact_p50_ms": pct(exact_ms, 50),
-        "filtered_recall_at_10": recall(filtered, 10), "filtered_recall_at_50": recall(filtered, 50),
-        "hierarchical_recall_at_10": recall(hier, 10), "hierarchical_recall_at_50": recall(hier, 50),
-        "routing_accuracy": {r: round(float(np.mean([ds in mem.top_datasets(mem.check_query(q, "front"), m, "front", r)
-                                                      for q, ds in zip(qs, names)])), 4) for r in ROUTERS},
-        "peak_rss_gb_serving": round(serving_rss, 2), **{f"{k}_gb_serving": v for k, v in serving_mem.items()},
-        "peak_rss_gb_with_exact": round(rss_gb(), 2),
-    })
+    out.update(
+        {
+            "filtered_index_p50_ms": pct(index_ms, 50),
+            "filtered_index_p99_ms": pct(index_ms, 99),
+            "filtered_index_warm_p50_ms": pct(warm_ms, 50),
+            "filtered_index_warm_p99_ms": pct(warm_ms, 99),
+            "whole_search_p50_ms": pct(whole, 50),
+            "whole_search_p99_ms": pct(whole, 99),
+            "hierarchical_p50_ms": pct(hier_ms, 50),
+            "exact_p50_ms": pct(exact_ms, 50),
+            "filtered_recall_at_10": recall(filtered, 10),
+            "filtered_recall_at_50": recall(filtered, 50),
+            "hierarchical_recall_at_10": recall(hier, 10),
+            "hierarchical_recall_at_50": recall(hier, 50),
+            "routing_accuracy": {
+                r: round(
+                    float(
+                        np.mean([ds in mem.top_datasets(mem.check_query(q, "front"), m, "front", r) for q, ds in zip(qs, names)])
+                    ),
+                    4,
+                )
+                for r in ROUTERS
+            },
+            "peak_rss_gb_serving": round(serving_rss, 2),
+            **{f"{k}_gb_serving": v for k, v in serving_mem.items()},
+            "peak_rss_gb_with_exact": round(rss_gb(), 2),
+        }
+    )
     return out
 
 
@@ -189,9 +212,28 @@ def main(argv=None) -> int:
         work = Path(a.keep) / str(size) if a.keep else Path(tempfile.mkdtemp(prefix=f"rtcache-retrieval-{size}-"))
         try:
             row = {"n": size, **build_lake(work, size, a.datasets, a.seed, a.sample_size)}
-            child = subprocess.run([sys.executable, __file__, "--serve", str(work), "--n", str(size), "--datasets", str(a.datasets),
-                                    "--seed", str(a.seed), "--queries", str(a.queries), "--recall-queries", str(a.recall_queries),
-                                    "--m", str(a.m)], capture_output=True, text=True)
+            child = subprocess.run(
+                [
+                    sys.executable,
+                    __file__,
+                    "--serve",
+                    str(work),
+                    "--n",
+                    str(size),
+                    "--datasets",
+                    str(a.datasets),
+                    "--seed",
+                    str(a.seed),
+                    "--queries",
+                    str(a.queries),
+                    "--recall-queries",
+                    str(a.recall_queries),
+                    "--m",
+                    str(a.m),
+                ],
+                capture_output=True,
+                text=True,
+            )
             if child.returncode:
                 raise SystemExit(f"the serving process failed:\n{child.stderr[-3000:]}")
             row.update(json.loads(child.stdout.strip().splitlines()[-1]))

@@ -3,7 +3,7 @@
 
     .venv/bin/python bench/sim_routing.py [--root DIR] [--encoder pixels] [--trials 10] [--m 3] [--json]
 
-The memory is the evaluation's (runtime/evaluate.py `prepare_memory`: Open-X fixtures as background,
+The memory is the evaluation's (flows/evaluation/memory.py `prepare_memory`: Open-X fixtures as background,
 the expert demos appended; reused when --root holds it). Queries are the frames a controller sees
 under the test conditions (`trial_conditions`, the evaluation's seeds): each trial's scene rendered
 from the view at every step of the expert's path to the goal (up to 30 actions)."""
@@ -31,17 +31,17 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
+    from flows.evaluation.memory import eval_model_dir, prepare_memory
     from flows.server import ensure_api
-    from runtime.demos import DEMO_DATASET
-    from runtime.evaluate import default_model_dir, prepare_memory, trial_conditions
     from runtime.memory import ROUTERS, Memory
-    from runtime.sim import MAX_ACTIONS, OBJECTS, VIEWS, PandaScene, expert_action
-    from transforms.embed import load_encoder
-    from transforms.encoders import resolve_encoder
+    from sim.conditions import trial_conditions
+    from sim.demos import DEMO_DATASET
+    from sim.scene import MAX_ACTIONS, OBJECTS, VIEWS, PandaScene, expert_action
+    from transforms.encoders import load_encoder, resolve_encoder
 
     root = a.root or tempfile.mkdtemp(prefix="rtcache-sim-routing-")
     ensure_api()
-    model_dir = default_model_dir(root, a.encoder, a.model_dir)
+    model_dir = eval_model_dir(root, a.encoder, a.model_dir)
     prepare_memory(root, a.encoder, model_dir)
     mem = Memory(root, a.encoder)
     enc = load_encoder(resolve_encoder(a.encoder, model_dir), "cpu")
@@ -69,16 +69,24 @@ def main(argv=None) -> int:
                             break
     finally:
         scene.close()
-    out = {"encoder": a.encoder, "m": a.m, "trials": a.trials, "datasets": len({d for d, _ in mem._cent_keys}),
-           "routing_accuracy": {r: {v: round(float(np.mean(h)), 4) for v, h in hv.items()} for r, hv in hits.items()},
-           "median_rank": {r: {v: float(np.median(x)) for v, x in rv.items()} for r, rv in ranks.items()},
-           "frames_per_view": {v: len(hits[ROUTERS[0]][v]) for v in VIEWS}}
+    out = {
+        "encoder": a.encoder,
+        "m": a.m,
+        "trials": a.trials,
+        "datasets": len({d for d, _ in mem._cent_keys}),
+        "routing_accuracy": {r: {v: round(float(np.mean(h)), 4) for v, h in hv.items()} for r, hv in hits.items()},
+        "median_rank": {r: {v: float(np.median(x)) for v, x in rv.items()} for r, rv in ranks.items()},
+        "frames_per_view": {v: len(hits[ROUTERS[0]][v]) for v in VIEWS},
+    }
     if a.json:
         print(json.dumps(out))
     else:
         print(f"sim memory ({out['datasets']} datasets, encoder {a.encoder}), m={a.m}, frames per view {out['frames_per_view']}")
         for r in ROUTERS:
-            print(f"{r:>12}: " + "  ".join(f"{v} {out['routing_accuracy'][r][v]:.3f} (median rank {out['median_rank'][r][v]:g})" for v in VIEWS))
+            print(
+                f"{r:>12}: "
+                + "  ".join(f"{v} {out['routing_accuracy'][r][v]:.3f} (median rank {out['median_rank'][r][v]:g})" for v in VIEWS)
+            )
     return 0
 
 

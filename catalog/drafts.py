@@ -3,14 +3,14 @@ partitions; every other dataset is carried over unchanged."""
 
 from __future__ import annotations
 
-import copy
 import hashlib
 import json
 from pathlib import Path
 from typing import Any, Callable, Iterable, Optional
 
+from catalog.artifacts import Artifacts, DatasetRecord
 from catalog.versions import Version, VersionDraft
-from warehouse.lake import FileEntry
+from lake.files import FileEntry
 
 
 def dummy_frames(lake, files: Iterable[FileEntry]) -> int:
@@ -19,51 +19,53 @@ def dummy_frames(lake, files: Iterable[FileEntry]) -> int:
     import pyarrow.parquet as pq
 
     total = 0
-    for e in files:
-        if e.table == "frames" and e.rows:
-            total += int(pc.sum(pq.read_table(Path(lake) / e.path, columns=["dummy"]).column("dummy")).as_py() or 0)
+    for entry in files:
+        if entry.table == "frames" and entry.rows:
+            total += int(pc.sum(pq.read_table(Path(lake) / entry.path, columns=["dummy"]).column("dummy")).as_py() or 0)
     return total
 
 
 def dataset_record(
-    *, hz: float, kind: str, status: str, reason: Optional[str], source: str, input_hash: str,
-    spec_hash: str, episodes_in: int, files: Iterable[FileEntry], episodes_filtered: int = 0, frames_dummy: int = 0,
-) -> dict[str, Any]:
+    *,
+    hz: float,
+    kind: str,
+    status: str,
+    reason: Optional[str],
+    source: str,
+    input_hash: str,
+    spec_hash: str,
+    episodes_in: int,
+    files: Iterable[FileEntry],
+    episodes_filtered: int = 0,
+    frames_dummy: int = 0,
+) -> DatasetRecord:
     """A dataset's line in the manifest; counts come from the files actually written."""
     rows: dict[str, int] = {}
-    for e in files:
-        rows[e.table] = rows.get(e.table, 0) + e.rows
-    return {
-        "hz": hz,
-        "kind": kind,
-        "status": status,
-        "reason": reason,
-        "source": source,
-        "input_hash": input_hash,
-        "spec_hash": spec_hash,
-        "episodes_in": episodes_in,
-        "episodes_ingested": rows.get("episodes", 0),
-        "episodes_quarantined": rows.get("quarantine", 0),
-        "episodes_filtered": episodes_filtered,
-        "episodes_duplicate": rows.get("duplicates", 0),
-        "steps": rows.get("steps", 0),
-        "frames": rows.get("frames", 0),
-        "frames_dummy": frames_dummy,
-    }
-
-
-ACCOUNTED = ("episodes_ingested", "episodes_quarantined", "episodes_filtered", "episodes_duplicate")
-
-
-def accounted_episodes(record: dict[str, Any]) -> int:
-    """ingested + quarantined + filtered + duplicate: must equal episodes_in."""
-    return sum(int(record.get(k, 0)) for k in ACCOUNTED)
+    for entry in files:
+        rows[entry.table] = rows.get(entry.table, 0) + entry.rows
+    return DatasetRecord(
+        hz=hz,
+        kind=kind,
+        status=status,
+        reason=reason,
+        source=source,
+        input_hash=input_hash,
+        spec_hash=spec_hash,
+        episodes_in=episodes_in,
+        episodes_ingested=rows.get("episodes", 0),
+        episodes_quarantined=rows.get("quarantine", 0),
+        episodes_filtered=episodes_filtered,
+        episodes_duplicate=rows.get("duplicates", 0),
+        steps=rows.get("steps", 0),
+        frames=rows.get("frames", 0),
+        frames_dummy=frames_dummy,
+    )
 
 
 def replace_datasets(
     parent: Optional[Version],
     operation: str,
-    datasets: dict[str, dict[str, Any]],
+    datasets: dict[str, DatasetRecord],
     files: list[FileEntry],
     inputs: list[dict[str, Any]],
 ) -> VersionDraft:
@@ -78,47 +80,56 @@ def replace_datasets(
     tables: dict[str, list[FileEntry]] = {}
     if parent is not None:
         for table, entries in parent.tables.items():
-            tables[table] = [e for e in entries if e.dataset not in touched]
-    for e in files:
-        tables.setdefault(e.table, []).append(e)
+            tables[table] = [entry for entry in entries if entry.dataset not in touched]
+    for entry in files:
+        tables.setdefault(entry.table, []).append(entry)
     merged = {k: v for k, v in (parent.datasets.items() if parent else []) if k not in touched}
     merged.update(datasets)
     kept_inputs = [i for i in (parent.inputs if parent else []) if i.get("dataset") not in touched]
-    artifacts = drop_dataset_artifacts(parent.artifacts if parent else {}, touched)
+    artifacts = parent.artifacts.without_datasets(touched) if parent else Artifacts()
     return VersionDraft(operation, merged, tables, kept_inputs + inputs, config_hash(merged), artifacts)
 
 
-def drop_dataset_artifacts(artifacts: dict[str, Any], datasets: set[str]) -> dict[str, Any]:
-    """Artifacts with every trace of `datasets` removed (their frames were replaced: re-derive them)."""
-    out = copy.deepcopy(artifacts)
-
-    def kept(path: str) -> bool:
-        return not any(f"/dataset={d}/" in path for d in datasets)
-
-    for enc in out.get("embeddings", {}).values():
-        enc["files"] = {f: d for f, d in enc.get("files", {}).items() if d not in datasets}
-        enc["outputs"] = [p for p in enc.get("outputs", []) if kept(p)]
-    for idx in out.get("index", {}).values():
-        idx["datasets"] = {d: v for d, v in idx.get("datasets", {}).items() if d not in datasets}
-        idx["outputs"] = [p for p in idx.get("outputs", []) if kept(p)]
-        idx["built_from"] = [p for p in idx.get("built_from", []) if kept(p)]
-    return out
-
-
 def add_files(
-    parent: Version, operation: str, files: list[FileEntry], artifacts: dict[str, Any],
+    parent: Version,
+    operation: str,
+    files: list[FileEntry],
+    artifacts: Artifacts,
     drop: Optional[Callable[[FileEntry], bool]] = None,
 ) -> VersionDraft:
     """The parent plus new files (and minus those `drop` selects), with updated artifacts."""
     tables: dict[str, list[FileEntry]] = {}
     for table, entries in parent.tables.items():
-        tables[table] = [e for e in entries if not (drop and drop(e))]
-    for e in files:
-        tables.setdefault(e.table, []).append(e)
+        tables[table] = [entry for entry in entries if not (drop and drop(entry))]
+    for entry in files:
+        tables.setdefault(entry.table, []).append(entry)
     return VersionDraft(operation, dict(parent.datasets), tables, list(parent.inputs), parent.config_hash, artifacts)
 
 
-def config_hash(datasets: dict[str, dict[str, Any]]) -> str:
+def config_hash(datasets: dict[str, DatasetRecord]) -> str:
     """Hash of the specs (adapter config) of every dataset in a version."""
-    blob = json.dumps(sorted((name, d.get("spec_hash", "")) for name, d in datasets.items()))
+    blob = json.dumps(sorted((name, record.spec_hash) for name, record in datasets.items()))
     return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def extend_dataset(
+    parent: Optional[Version],
+    operation: str,
+    dataset: str,
+    record: DatasetRecord,
+    files: list[FileEntry],
+    source_input: dict[str, Any],
+    artifacts: Artifacts,
+    drop: Iterable[str] = (),
+) -> VersionDraft:
+    """The parent plus one dataset's new files (an append): its record replaced, its source added to
+    the inputs, and the `drop` paths (index files the new ones replace) removed."""
+    dropped = set(drop)
+    tables = {
+        t: [entry for entry in entries if entry.path not in dropped] for t, entries in (parent.tables.items() if parent else [])
+    }
+    for entry in files:
+        tables.setdefault(entry.table, []).append(entry)
+    datasets = {**(parent.datasets if parent else {}), dataset: record}
+    inputs = [*(parent.inputs if parent else []), source_input]
+    return VersionDraft(operation, datasets, tables, inputs, config_hash(datasets), artifacts)

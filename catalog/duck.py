@@ -19,18 +19,16 @@ from typing import Any, Optional
 import duckdb
 import pyarrow as pa
 
+from catalog.sql import sql_string_list
 from catalog.versions import Version, get_version, list_versions, require_readable
+from lake.files import lake_dir
 from schemas.errors import RTCacheError
 from schemas.lake import DATASETS, LAKE_TABLES
-from warehouse.lake import lake_dir
-
-
-def _sql_list(paths: list[str]) -> str:
-    return "[" + ", ".join("'" + p.replace("'", "''") + "'" for p in paths) + "]"
 
 
 def _duckdb_compatible(schema: pa.Schema) -> pa.Schema:
     """DuckDB reads float16 Parquet as FLOAT but cannot register float16 Arrow: widen for empty views."""
+
     def widen(t: pa.DataType) -> pa.DataType:
         if pa.types.is_float16(t):
             return pa.float32()
@@ -45,63 +43,98 @@ def _duckdb_compatible(schema: pa.Schema) -> pa.Schema:
 
 def datasets_table(version: Version) -> pa.Table:
     rows = []
-    for name, d in version.datasets.items():
-        rows.append({f.name: d.get(f.name) if f.name != "dataset" else name for f in DATASETS})
+    for name, record in version.datasets.items():
+        fields_of = record.to_dict()
+        rows.append({f.name: fields_of.get(f.name) if f.name != "dataset" else name for f in DATASETS})
     return pa.Table.from_pylist(rows, schema=DATASETS)
 
 
-LOCAL_INDEX_STATS = pa.schema([
-    ("dataset", pa.string()), ("camera", pa.string()), ("encoder", pa.string()), ("sampling", pa.string()),
-    ("seed", pa.int64()), ("sample_size", pa.int64()), ("frames", pa.int64()), ("sampled", pa.int64()),
-    ("fraction", pa.float64()), ("note", pa.string()),
-])
+LOCAL_INDEX_STATS = pa.schema(
+    [
+        ("dataset", pa.string()),
+        ("camera", pa.string()),
+        ("encoder", pa.string()),
+        ("sampling", pa.string()),
+        ("seed", pa.int64()),
+        ("sample_size", pa.int64()),
+        ("frames", pa.int64()),
+        ("sampled", pa.int64()),
+        ("fraction", pa.float64()),
+        ("note", pa.string()),
+    ]
+)
 
 
 def local_index_stats_table(version: Version) -> pa.Table:
     """Per dataset (camera null) and camera: what fraction of its frames the local index holds."""
     rows = []
-    for enc, idx in version.artifacts.get("index", {}).items():
-        for ds, cams in idx.get("datasets", {}).items():
-            for cam, st in cams.items():
-                rows.append({"dataset": ds, "camera": None if cam == "_dataset" else cam, "encoder": enc,
-                             "sampling": idx["sampling"], "seed": idx["seed"], "sample_size": idx["sample_size"],
-                             "frames": st["frames"], "sampled": st["rows"], "fraction": st["fraction"], "note": st.get("note")})
+    for enc, idx in version.artifacts.index.items():
+        for ds, cams in idx.datasets.items():
+            for cam, stats in cams.items():
+                rows.append(
+                    {
+                        "dataset": ds,
+                        "camera": None if cam == "_dataset" else cam,
+                        "encoder": enc,
+                        "sampling": idx.sampling,
+                        "seed": idx.seed,
+                        "sample_size": idx.sample_size,
+                        "frames": stats["frames"],
+                        "sampled": stats["rows"],
+                        "fraction": stats["fraction"],
+                        "note": stats.get("note"),
+                    }
+                )
     return pa.Table.from_pylist(rows, schema=LOCAL_INDEX_STATS)
 
 
 def versions_table(root: str | Path) -> pa.Table:
     rows = [
-        {"id": v.id, "seq": v.seq, "parent": v.parent, "created": v.created, "content_hash": v.content_hash,
-         "operation": v.operation}
+        {
+            "id": v.id,
+            "seq": v.seq,
+            "parent": v.parent,
+            "created": v.created,
+            "content_hash": v.content_hash,
+            "operation": v.operation,
+        }
         for v in list_versions(root)
     ]
-    schema = pa.schema([("id", pa.string()), ("seq", pa.int64()), ("parent", pa.string()), ("created", pa.string()),
-                        ("content_hash", pa.string()), ("operation", pa.string())])
+    schema = pa.schema(
+        [
+            ("id", pa.string()),
+            ("seq", pa.int64()),
+            ("parent", pa.string()),
+            ("created", pa.string()),
+            ("content_hash", pa.string()),
+            ("operation", pa.string()),
+        ]
+    )
     return pa.Table.from_pylist(rows, schema=schema)
 
 
 def connect(root: str | Path, version: Optional[str] = None) -> tuple[duckdb.DuckDBPyConnection, Version]:
     """An in-memory DuckDB connection whose views show the given (default: current) version."""
-    v = require_readable(get_version(root, version))
+    readable = require_readable(get_version(root, version))
     con = duckdb.connect(":memory:")
     lake = lake_dir(root)
     for table, schema in LAKE_TABLES.items():
-        files = [str(lake / e.path) for e in v.files(table)]
+        files = [str(lake / e.path) for e in readable.files(table)]
         missing = [f for f in files if not Path(f).is_file()]
         if missing:
-            raise RTCacheError(f"{missing[0]}: file of version {v.id} is missing from the lake")
+            raise RTCacheError(f"{missing[0]}: file of version {readable.id} is missing from the lake")
         if files:
-            con.execute(f"CREATE VIEW {table} AS SELECT * FROM read_parquet({_sql_list(files)}, hive_partitioning = false)")
+            con.execute(f"CREATE VIEW {table} AS SELECT * FROM read_parquet({sql_string_list(files)}, hive_partitioning = false)")
         else:
             con.register(f"_empty_{table}", _duckdb_compatible(schema).empty_table())
             con.execute(f"CREATE VIEW {table} AS SELECT * FROM _empty_{table}")
-    con.register("_datasets", datasets_table(v))
+    con.register("_datasets", datasets_table(readable))
     con.execute("CREATE VIEW datasets AS SELECT * FROM _datasets")
-    con.register("_local_index_stats", local_index_stats_table(v))
+    con.register("_local_index_stats", local_index_stats_table(readable))
     con.execute("CREATE VIEW local_index_stats AS SELECT * FROM _local_index_stats")
     con.register("_versions", versions_table(root))
     con.execute("CREATE VIEW versions AS SELECT * FROM _versions")
-    return con, v
+    return con, readable
 
 
 SANDBOX = {
@@ -144,18 +177,18 @@ def _arrow_table(lake: Path, files: list, schema: pa.Schema):
 
 def sandboxed(root: str | Path, version: Optional[str] = None) -> tuple[duckdb.DuckDBPyConnection, Version]:
     """A connection for untrusted SQL over one version: registered Arrow tables, no file access."""
-    v = require_readable(get_version(root, version))
+    readable = require_readable(get_version(root, version))
     lake = lake_dir(root)
-    missing = [str(lake / e.path) for t in LAKE_TABLES for e in v.files(t) if not (lake / e.path).is_file()]
+    missing = [str(lake / e.path) for t in LAKE_TABLES for e in readable.files(t) if not (lake / e.path).is_file()]
     if missing:
-        raise RTCacheError(f"{missing[0]}: file of version {v.id} is missing from the lake (rtcache verify --lake)")
+        raise RTCacheError(f"{missing[0]}: file of version {readable.id} is missing from the lake (rtcache verify --lake)")
     con = duckdb.connect(":memory:", config=dict(SANDBOX))
     for table, schema in LAKE_TABLES.items():
-        con.register(table, _arrow_table(lake, v.files(table), schema))
-    con.register("datasets", datasets_table(v))
-    con.register("local_index_stats", local_index_stats_table(v))
+        con.register(table, _arrow_table(lake, readable.files(table), schema))
+    con.register("datasets", datasets_table(readable))
+    con.register("local_index_stats", local_index_stats_table(readable))
     con.register("versions", versions_table(root))
-    return con, v
+    return con, readable
 
 
 def query(root: str | Path, sql: str, version: Optional[str] = None) -> pa.Table:

@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
-from catalog.processes import pid_alive
 from catalog.versions import VERSIONS_DIR, Version, commit_lock, list_versions
-from warehouse.lake import lake_dir
+from lake.files import lake_dir
+from lake.processes import pid_alive
 
 _STAGING_PID = re.compile(r"^(?:fold-)?[0-9]+-([0-9]+)")
 _TMP_PID = re.compile(r"\.tmp([0-9]+)$")
@@ -45,7 +45,7 @@ def _strings(node: Any) -> Iterator[str]:
 def referenced(version: Version) -> set[str]:
     """Lake-relative paths a version needs: its table files and every file its artifacts name."""
     paths = {e.path for entries in version.tables.values() for e in entries}
-    paths |= {s for s in _strings(version.artifacts) if s.startswith("data/")}
+    paths |= {s for s in _strings(version.artifacts.to_dict()) if s.startswith("data/")}
     return paths
 
 
@@ -58,25 +58,25 @@ def find_garbage(root: str | Path) -> Garbage:
     """What gc would remove (call under the commit lock)."""
     lake = lake_dir(root)
     keep: set[str] = set()
-    for v in list_versions(root):
-        keep |= referenced(v)
+    for version in list_versions(root):
+        keep |= referenced(version)
     out = Garbage()
     data = lake / "data"
-    for p in sorted(data.rglob("*")) if data.is_dir() else []:
-        rel = str(p.relative_to(lake))
-        if p.is_file() and rel not in keep:
+    for path in sorted(data.rglob("*")) if data.is_dir() else []:
+        rel = str(path.relative_to(lake))
+        if path.is_file() and rel not in keep:
             out.files.append(rel)
-            out.bytes += p.stat().st_size
+            out.bytes += path.stat().st_size
     staging = lake / "staging"
-    for d in sorted(staging.iterdir()) if staging.is_dir() else []:
-        if d.is_dir() and _dead_pid(d.name, _STAGING_PID):
-            out.folders.append(str(d.relative_to(lake)))
-            out.bytes += sum(f.stat().st_size for f in d.rglob("*") if f.is_file())
+    for folder in sorted(staging.iterdir()) if staging.is_dir() else []:
+        if folder.is_dir() and _dead_pid(folder.name, _STAGING_PID):
+            out.folders.append(str(folder.relative_to(lake)))
+            out.bytes += sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
     versions = lake / VERSIONS_DIR
-    for p in sorted(versions.iterdir()) if versions.is_dir() else []:
-        if p.name.startswith(".") and _dead_pid(p.name, _TMP_PID):  # a manifest write killed mid-way
-            out.files.append(str(p.relative_to(lake)))
-            out.bytes += p.stat().st_size
+    for path in sorted(versions.iterdir()) if versions.is_dir() else []:
+        if path.name.startswith(".") and _dead_pid(path.name, _TMP_PID):  # a manifest write killed mid-way
+            out.files.append(str(path.relative_to(lake)))
+            out.bytes += path.stat().st_size
     return out
 
 
@@ -90,13 +90,18 @@ def collect(root: str | Path, dry_run: bool = False) -> dict[str, Any]:
     """Remove the garbage (or, with dry_run, only list it)."""
     lake = lake_dir(root)
     with commit_lock(root):
-        g = find_garbage(root)
+        garbage = find_garbage(root)
         if not dry_run:
-            for rel in g.files:
+            for rel in garbage.files:
                 (lake / rel).unlink(missing_ok=True)
-            for rel in g.folders:
+            for rel in garbage.folders:
                 shutil.rmtree(lake / rel, ignore_errors=True)
             if (lake / "data").is_dir():
                 _prune_empty(lake / "data")
-    return {"dry_run": dry_run, "files": g.files, "folders": g.folders, "bytes": g.bytes,
-            "removed": 0 if dry_run else len(g.files) + len(g.folders)}
+    return {
+        "dry_run": dry_run,
+        "files": garbage.files,
+        "folders": garbage.folders,
+        "bytes": garbage.bytes,
+        "removed": 0 if dry_run else len(garbage.files) + len(garbage.folders),
+    }

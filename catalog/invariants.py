@@ -17,6 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Optional
 
+from catalog.sql import sql_string_list
+
 KEYS = {
     "episodes": ("dataset", "episode_id"),
     "steps": ("dataset", "episode_id", "step_id"),
@@ -57,22 +59,18 @@ def file_damage(lake: Path, tables: dict, datasets: Optional[set[str]] = None) -
     """Listed files that are missing or whose size is not the recorded one."""
     out = []
     for table, entries in sorted(tables.items()):
-        for e in entries:
-            if datasets is not None and e.dataset not in datasets:
+        for entry in entries:
+            if datasets is not None and entry.dataset not in datasets:
                 continue
-            p = Path(lake) / e.path
+            file_path = Path(lake) / entry.path
             try:
-                size = p.stat().st_size
+                size = file_path.stat().st_size
             except FileNotFoundError:
-                out.append(FileDamage(str(p), e.dataset, table, "missing"))
+                out.append(FileDamage(str(file_path), entry.dataset, table, "missing"))
                 continue
-            if size != e.bytes:
-                out.append(FileDamage(str(p), e.dataset, table, f"{size} bytes, the manifest recorded {e.bytes}"))
+            if size != entry.bytes:
+                out.append(FileDamage(str(file_path), entry.dataset, table, f"{size} bytes, the manifest recorded {entry.bytes}"))
     return out
-
-
-def _sql_list(paths: list[str]) -> str:
-    return "[" + ", ".join("'" + p.replace("'", "''") + "'" for p in paths) + "]"
 
 
 def key_violations(lake: Path, tables: dict, datasets: Iterable[str]) -> list[Violation]:
@@ -86,24 +84,32 @@ def key_violations(lake: Path, tables: dict, datasets: Iterable[str]) -> list[Vi
         for table, cols in KEYS.items():
             files = [str(Path(lake) / e.path) for e in tables.get(table, []) if e.dataset in datasets and e.rows]
             if files:
-                con.execute(f"CREATE VIEW {table} AS SELECT {', '.join(cols)} FROM "
-                            f"read_parquet({_sql_list(files)}, hive_partitioning = false)")
+                con.execute(
+                    f"CREATE VIEW {table} AS SELECT {', '.join(cols)} FROM "
+                    f"read_parquet({sql_string_list(files)}, hive_partitioning = false)"
+                )
                 present.add(table)
         out = []
         for table, cols in KEYS.items():
             if table in present:
-                rows = con.execute(f"SELECT dataset, count(*) FROM (SELECT {', '.join(cols)} FROM {table} GROUP BY ALL "
-                                   f"HAVING count(*) > 1) GROUP BY dataset ORDER BY dataset").fetchall()
+                rows = con.execute(
+                    f"SELECT dataset, count(*) FROM (SELECT {', '.join(cols)} FROM {table} GROUP BY ALL "
+                    f"HAVING count(*) > 1) GROUP BY dataset ORDER BY dataset"
+                ).fetchall()
                 out += [Violation(table, ds, f"duplicate keys ({', '.join(cols)})", int(n)) for ds, n in rows]
         for child, parent, cols in REFERENCES:
             if child not in present:
                 continue
             if parent in present:
-                rows = con.execute(f"SELECT dataset, count(*) FROM (SELECT DISTINCT {', '.join(cols)} FROM {child}) c "
-                                   f"ANTI JOIN {parent} p USING ({', '.join(cols)}) GROUP BY dataset ORDER BY dataset").fetchall()
+                rows = con.execute(
+                    f"SELECT dataset, count(*) FROM (SELECT DISTINCT {', '.join(cols)} FROM {child}) c "
+                    f"ANTI JOIN {parent} p USING ({', '.join(cols)}) GROUP BY dataset ORDER BY dataset"
+                ).fetchall()
             else:
-                rows = con.execute(f"SELECT dataset, count(*) FROM (SELECT DISTINCT {', '.join(cols)} FROM {child}) "
-                                   f"GROUP BY dataset ORDER BY dataset").fetchall()
+                rows = con.execute(
+                    f"SELECT dataset, count(*) FROM (SELECT DISTINCT {', '.join(cols)} FROM {child}) "
+                    f"GROUP BY dataset ORDER BY dataset"
+                ).fetchall()
             out += [Violation(child, ds, f"keys without their {parent} row", int(n)) for ds, n in rows]
         return out
     finally:
@@ -126,33 +132,35 @@ def footer_damage(lake: Path, tables: dict) -> list[FileDamage]:
 
     out = []
     for table, entries in sorted(tables.items()):
-        for e in entries:
-            p = Path(lake) / e.path
-            if not p.is_file():
+        for entry in entries:
+            file_path = Path(lake) / entry.path
+            if not file_path.is_file():
                 continue
             try:
-                rows = pq.ParquetFile(p).metadata.num_rows
+                rows = pq.ParquetFile(file_path).metadata.num_rows
             except Exception as exc:  # any reader error is the file's damage
-                out.append(FileDamage(str(p), e.dataset, table, f"unreadable Parquet: {str(exc).splitlines()[0][:120]}"))
+                out.append(
+                    FileDamage(str(file_path), entry.dataset, table, f"unreadable Parquet: {str(exc).splitlines()[0][:120]}")
+                )
                 continue
-            if rows != e.rows:
-                out.append(FileDamage(str(p), e.dataset, table, f"{rows} rows, the manifest recorded {e.rows}"))
+            if rows != entry.rows:
+                out.append(FileDamage(str(file_path), entry.dataset, table, f"{rows} rows, the manifest recorded {entry.rows}"))
     return out
 
 
-def ann_problems(lake: Path, tables: dict, artifacts: dict, datasets: Iterable[str]) -> tuple[list[Violation], list[FileDamage]]:
+def ann_problems(lake: Path, tables: dict, artifacts, datasets: Iterable[str]) -> tuple[list[Violation], list[FileDamage]]:
     """Row counts (from the manifest, no file read) and file presence of the ANN segments of
     `datasets`, against the embeddings files each encoder's segments were built from."""
     violations, damage = [], []
     wanted = set(datasets)
-    for encoder, ann in sorted(artifacts.get("ann", {}).items()):
-        built = set(ann.get("built_from", []))
+    for encoder, ann in sorted(artifacts.ann.items()):  # catalog/artifacts.py Artifacts
+        built = set(ann.built_from)
         listed = {e.path: e for e in tables.get("embeddings", [])}
         if not built <= set(listed):  # re-embedded since: stale until `rtcache index`, not broken
             continue
         for ds in sorted(wanted):
             expected = sum(listed[p].rows for p in built if listed[p].dataset == ds)
-            segs = [seg for segs in ann.get("datasets", {}).get(ds, {}).values() for seg in segs]
+            segs = ann.segments(ds)
             got = sum(int(seg["rows"]) for seg in segs)
             if got != expected:
                 violations.append(Violation("ann", ds, f"rows in the {encoder} ANN segments for {expected} embeddings", got))
@@ -168,14 +176,14 @@ def verify_lake(lake: Path, version) -> dict:
     damage = file_damage(lake, version.tables)
     damaged = {d.path for d in damage}
     damage += [d for d in footer_damage(lake, version.tables) if d.path not in damaged]
-    intact = {ds for ds in {e.dataset for es in version.tables.values() for e in es}
-              if not any(d.dataset == ds for d in damage)}
+    intact = {ds for ds in {e.dataset for es in version.tables.values() for e in es} if not any(d.dataset == ds for d in damage)}
     violations = key_violations(lake, version.tables, intact)
     ann_violations, ann_damage = ann_problems(lake, version.tables, version.artifacts, intact)
     violations += ann_violations
     damage += ann_damage
     return {
-        "version": version.id, "ok": not damage and not violations,
+        "version": version.id,
+        "ok": not damage and not violations,
         "damaged_files": [{"path": d.path, "table": d.table, "dataset": d.dataset, "problem": d.problem} for d in damage],
         "violations": [{"table": v.table, "dataset": v.dataset, "rule": v.rule, "count": v.count} for v in violations],
         "datasets_checked": sorted(intact),

@@ -2,7 +2,7 @@
 table. Writing the manifest (an atomic rename, under a lock) is the commit: until then nothing new is
 visible, and the newest manifest is the current version.
 
-Why not Iceberg: a lake version spans several tables (episodes, steps, frames, quarantine and, later,
+Why not Iceberg: a lake version spans several tables (episodes, steps, frames, quarantine,
 embeddings and indexes) that must change together, and pyiceberg commits one table at a time; a
 manifest over immutable Parquet gives multi-table atomic versions with no extra service or catalog."""
 
@@ -19,10 +19,11 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Iterator, Optional
 
-from catalog.faults import kill_point
+from catalog.artifacts import Artifacts, DatasetRecord
+from lake.faults import kill_point
+from lake.files import FileEntry, lake_dir
 from schemas.errors import RTCacheError
 from schemas.lake import LAKE_SCHEMA_VERSION, LAKE_TABLES
-from warehouse.lake import FileEntry, lake_dir
 
 VERSIONS_DIR = "versions"
 
@@ -39,10 +40,10 @@ class Version:
     operation: str
     config_hash: str
     inputs: list[dict[str, Any]]
-    datasets: dict[str, dict[str, Any]]
+    datasets: dict[str, DatasetRecord]
     tables: dict[str, list[FileEntry]]
     schema_version: str = LAKE_SCHEMA_VERSION
-    artifacts: dict[str, Any] = field(default_factory=dict)
+    artifacts: Artifacts = field(default_factory=Artifacts)
 
     def files(self, table: str) -> list[FileEntry]:
         return list(self.tables.get(table, []))
@@ -61,33 +62,33 @@ class Version:
             "config_hash": self.config_hash,
             "schema_version": self.schema_version,
             "inputs": self.inputs,
-            "datasets": self.datasets,
+            "datasets": {name: rec.to_dict() for name, rec in self.datasets.items()},
             "counts": self.counts(),
             "tables": {t: [e.to_dict() for e in entries] for t, entries in self.tables.items()},
-            "artifacts": self.artifacts,
+            "artifacts": self.artifacts.to_dict(),
         }
 
     def summary(self) -> dict[str, Any]:
         """What `rtcache versions` shows: lineage, hashes, inputs and counts (no file lists)."""
-        d = self.to_dict()
-        d.pop("tables")
-        return d
+        doc = self.to_dict()
+        doc.pop("tables")
+        return doc
 
     @staticmethod
-    def from_dict(d: dict[str, Any]) -> "Version":
+    def from_dict(doc: dict[str, Any]) -> "Version":
         return Version(
-            id=d["id"],
-            seq=int(d["seq"]),
-            parent=d.get("parent"),
-            created=d["created"],
-            content_hash=d["content_hash"],
-            operation=d.get("operation", ""),
-            config_hash=d.get("config_hash", ""),
-            inputs=d.get("inputs", []),
-            datasets=d.get("datasets", {}),
-            tables={t: [FileEntry.from_dict(e) for e in entries] for t, entries in d.get("tables", {}).items()},
-            schema_version=d.get("schema_version", "?"),
-            artifacts=d.get("artifacts", {}),
+            id=doc["id"],
+            seq=int(doc["seq"]),
+            parent=doc.get("parent"),
+            created=doc["created"],
+            content_hash=doc["content_hash"],
+            operation=doc.get("operation", ""),
+            config_hash=doc.get("config_hash", ""),
+            inputs=doc.get("inputs", []),
+            datasets={name: DatasetRecord.from_dict(rec) for name, rec in doc.get("datasets", {}).items()},
+            tables={t: [FileEntry.from_dict(e) for e in entries] for t, entries in doc.get("tables", {}).items()},
+            schema_version=doc.get("schema_version", "?"),
+            artifacts=Artifacts.from_dict(doc.get("artifacts")),
         )
 
 
@@ -106,7 +107,7 @@ def _versions_dir(root: str | Path) -> Path:
     return lake_dir(root) / VERSIONS_DIR
 
 
-def _read(path: Path) -> Version:
+def _read_manifest(path: Path) -> Version:
     try:
         data = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
@@ -130,35 +131,35 @@ def require_readable(version: Version) -> Version:
 
 def list_versions(root: str | Path) -> list[Version]:
     """All committed versions, oldest first."""
-    d = _versions_dir(root)
-    if not d.is_dir():
+    versions_dir = _versions_dir(root)
+    if not versions_dir.is_dir():
         return []
-    return [_read(p) for p in sorted(d.glob("[0-9]*.json"))]
+    return [_read_manifest(p) for p in sorted(versions_dir.glob("[0-9]*.json"))]
 
 
 def current_version(root: str | Path) -> Optional[Version]:
-    d = _versions_dir(root)
-    if not d.is_dir():
+    versions_dir = _versions_dir(root)
+    if not versions_dir.is_dir():
         return None
-    paths = sorted(d.glob("[0-9]*.json"))
-    return _read(paths[-1]) if paths else None
+    paths = sorted(versions_dir.glob("[0-9]*.json"))
+    return _read_manifest(paths[-1]) if paths else None
 
 
 def get_version(root: str | Path, ref: Optional[str] = None) -> Version:
     """A version by id (`v3`), sequence number, or content-hash prefix; the current one by default."""
     if ref is None:
-        v = current_version(root)
-        if v is None:
+        version = current_version(root)
+        if version is None:
             raise RTCacheError(f"{lake_dir(root)}: no lake version yet (run `rtcache ingest` first)")
-        return v
+        return version
     versions = list_versions(root)
-    for v in versions:
-        if ref in (v.id, str(v.seq)):
-            return v
-    matches = [v for v in versions if len(ref) >= 6 and v.content_hash.startswith(ref)]
+    for version in versions:
+        if ref in (version.id, str(version.seq)):
+            return version
+    matches = [version for version in versions if len(ref) >= 6 and version.content_hash.startswith(ref)]
     if matches:
         return matches[-1]
-    raise RTCacheError(f"{lake_dir(root)}: no version {ref!r} (have: {', '.join(v.id for v in versions) or 'none'})")
+    raise RTCacheError(f"{lake_dir(root)}: no version {ref!r} (have: {', '.join(version.id for version in versions) or 'none'})")
 
 
 @contextlib.contextmanager
@@ -166,11 +167,11 @@ def commit_lock(root: str | Path, timeout_s: float = 600.0) -> Iterator[None]:
     """An exclusive lock on the lake's commits; a second committer waits (up to timeout_s)."""
     lake = lake_dir(root)
     lake.mkdir(parents=True, exist_ok=True)
-    with open(lake / ".commit.lock", "a+") as f:
+    with open(lake / ".commit.lock", "a+") as lock:
         deadline = time.monotonic() + timeout_s
         while True:
             try:
-                fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
                 break
             except BlockingIOError:
                 if time.monotonic() > deadline:
@@ -179,21 +180,21 @@ def commit_lock(root: str | Path, timeout_s: float = 600.0) -> Iterator[None]:
         try:
             yield
         finally:
-            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+            fcntl.flock(lock.fileno(), fcntl.LOCK_UN)
 
 
 def _atomic_write(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
+    with open(tmp, "w") as out:
+        out.write(text)
+        out.flush()
+        os.fsync(out.fileno())
     os.replace(tmp, path)
-    fd = os.open(path.parent, os.O_RDONLY)
+    dir_fd = os.open(path.parent, os.O_RDONLY)
     try:
-        os.fsync(fd)
+        os.fsync(dir_fd)
     finally:
-        os.close(fd)
+        os.close(dir_fd)
 
 
 @dataclass
@@ -201,11 +202,11 @@ class VersionDraft:
     """What a commit wants to write, computed from the parent inside the commit lock."""
 
     operation: str
-    datasets: dict[str, dict[str, Any]]
+    datasets: dict[str, DatasetRecord]
     tables: dict[str, list[FileEntry]]
     inputs: list[dict[str, Any]]
     config_hash: str
-    artifacts: dict[str, Any] = field(default_factory=dict)
+    artifacts: Artifacts = field(default_factory=Artifacts)
 
 
 def commit_version(root: str | Path, build: Callable[[Optional[Version]], Optional[VersionDraft]]) -> tuple[Version, bool]:
@@ -221,7 +222,7 @@ def commit_version(root: str | Path, build: Callable[[Optional[Version]], Option
             if parent is None:
                 raise RTCacheError("nothing to commit")
             return parent, False
-        chash = content_hash({name: d["input_hash"] for name, d in draft.datasets.items()}, draft.artifacts)
+        chash = content_hash({name: rec.input_hash for name, rec in draft.datasets.items()}, draft.artifacts.to_dict())
         if parent is not None and parent.content_hash == chash:
             return parent, False
         seq = (parent.seq + 1) if parent else 1
@@ -244,10 +245,10 @@ def commit_version(root: str | Path, build: Callable[[Optional[Version]], Option
             tables=tables,
             artifacts=draft.artifacts,
         )
-        d = _versions_dir(root)
-        d.mkdir(parents=True, exist_ok=True)
+        versions_dir = _versions_dir(root)
+        versions_dir.mkdir(parents=True, exist_ok=True)
         kill_point("commit:before-manifest")
-        _atomic_write(d / f"{seq:06d}.json", json.dumps(version.to_dict(), indent=1))
+        _atomic_write(versions_dir / f"{seq:06d}.json", json.dumps(version.to_dict(), indent=1))
         return version, True
 
 
@@ -260,15 +261,20 @@ def check_draft(root: str | Path, parent: Optional[Version], draft: VersionDraft
     damage = file_damage(lake, tables)
     if damage:
         first = damage[0]
-        source = draft.datasets.get(first.dataset, {}).get("source")
+        record = draft.datasets.get(first.dataset)
+        source = record.source if record else None
         hint = f"; re-ingest it to repair the dataset (rtcache ingest --source {source})" if source else ""
         more = f" (and {len(damage) - 1} more damaged files)" if len(damage) > 1 else ""
         raise RTCacheError(f"refusing the commit: {first.message()}{more}{hint}")
     touched = touched_datasets(parent.tables if parent else {}, tables)
     violations = key_violations(lake, tables, touched)
-    old_ann = parent.artifacts.get("ann", {}) if parent else {}
-    ann_changed = {ds for enc, ann in draft.artifacts.get("ann", {}).items() for ds, rec in ann.get("datasets", {}).items()
-                   if old_ann.get(enc, {}).get("datasets", {}).get(ds) != rec}
+    old_ann = parent.artifacts.ann if parent else {}
+    ann_changed = {
+        ds
+        for enc, ann in draft.artifacts.ann.items()
+        for ds, segs in ann.datasets.items()
+        if enc not in old_ann or old_ann[enc].datasets.get(ds) != segs
+    }
     ann_violations, ann_damage = ann_problems(lake, tables, draft.artifacts, touched | ann_changed)
     if ann_damage:
         raise RTCacheError(f"refusing the commit: {ann_damage[0].message()}")
@@ -278,45 +284,70 @@ def check_draft(root: str | Path, parent: Optional[Version], draft: VersionDraft
         raise RTCacheError(f"refusing the commit: {violations[0].message()}{more}")
 
 
-def diff_versions(a: Version, b: Version) -> dict[str, Any]:
-    """What changed from version `a` to `b`: datasets (added, removed, counts that moved), inputs,
+def diff_versions(older: Version, newer: Version) -> dict[str, Any]:
+    """What changed from version `older` to `newer`: datasets (added, removed, counts that moved), inputs,
     files per table, and derived artifacts (encoders, index parameters)."""
-    keys = ("status", "episodes_in", "episodes_ingested", "episodes_quarantined", "episodes_filtered", "steps", "frames", "input_hash")
+    keys = (
+        "status",
+        "episodes_in",
+        "episodes_ingested",
+        "episodes_quarantined",
+        "episodes_filtered",
+        "steps",
+        "frames",
+        "input_hash",
+    )
     changed = {}
-    for name in sorted(set(a.datasets) & set(b.datasets)):
-        da, db = a.datasets[name], b.datasets[name]
-        delta = {k: {"from": da.get(k), "to": db.get(k)} for k in keys if da.get(k) != db.get(k)}
+    for name in sorted(set(older.datasets) & set(newer.datasets)):
+        record_a, record_b = older.datasets[name].to_dict(), newer.datasets[name].to_dict()
+        delta = {k: {"from": record_a.get(k), "to": record_b.get(k)} for k in keys if record_a.get(k) != record_b.get(k)}
         if delta:
             changed[name] = delta
     tables = {}
-    for t in sorted(set(a.tables) | set(b.tables)):
-        fa = {e.path: e for e in a.files(t)}
-        fb = {e.path: e for e in b.files(t)}
-        added, removed = sorted(set(fb) - set(fa)), sorted(set(fa) - set(fb))
+    for table in sorted(set(older.tables) | set(newer.tables)):
+        files_a = {e.path: e for e in older.files(table)}
+        files_b = {e.path: e for e in newer.files(table)}
+        added, removed = sorted(set(files_b) - set(files_a)), sorted(set(files_a) - set(files_b))
         if added or removed:
-            tables[t] = {"files_added": len(added), "files_removed": len(removed),
-                         "rows_from": sum(e.rows for e in fa.values()), "rows_to": sum(e.rows for e in fb.values())}
+            tables[table] = {
+                "files_added": len(added),
+                "files_removed": len(removed),
+                "rows_from": sum(e.rows for e in files_a.values()),
+                "rows_to": sum(e.rows for e in files_b.values()),
+            }
 
-    def input_keys(v: Version) -> set[tuple]:
-        return {(i.get("dataset"), i.get("path"), tuple(s.get("sha256") for s in i.get("shards", []))) for i in v.inputs}
+    def input_keys(version: Version) -> set[tuple]:
+        return {(i.get("dataset"), i.get("path"), tuple(s.get("sha256") for s in i.get("shards", []))) for i in version.inputs}
 
-    def artifact_view(v: Version) -> dict[str, Any]:
-        emb = {k: {"dim": x.get("dim"), "weights_hash": x.get("weights_hash"), "files": len(x.get("files", {}))}
-               for k, x in v.artifacts.get("embeddings", {}).items()}
-        idx = {k: {p: x.get(p) for p in ("sample_size", "sampling", "seed", "clusters")} | {"outputs": len(x.get("outputs", []))}
-               for k, x in v.artifacts.get("index", {}).items()}
+    def artifact_view(version: Version) -> dict[str, Any]:
+        emb = {
+            k: {"dim": x.dim, "weights_hash": x.weights_hash, "files": len(x.files)}
+            for k, x in version.artifacts.embeddings.items()
+        }
+        idx = {
+            k: {
+                "sample_size": x.sample_size,
+                "sampling": x.sampling,
+                "seed": x.seed,
+                "clusters": x.clusters,
+                "outputs": len(x.outputs),
+            }
+            for k, x in version.artifacts.index.items()
+        }
         return {"embeddings": emb, "index": idx}
 
-    ia, ib = input_keys(a), input_keys(b)
-    va, vb = artifact_view(a), artifact_view(b)
+    inputs_a, inputs_b = input_keys(older), input_keys(newer)
+    artifacts_a, artifacts_b = artifact_view(older), artifact_view(newer)
     return {
-        "from": a.id, "to": b.id, "content_hash": {"from": a.content_hash, "to": b.content_hash},
-        "config_hash_changed": a.config_hash != b.config_hash,
-        "datasets_added": sorted(set(b.datasets) - set(a.datasets)),
-        "datasets_removed": sorted(set(a.datasets) - set(b.datasets)),
+        "from": older.id,
+        "to": newer.id,
+        "content_hash": {"from": older.content_hash, "to": newer.content_hash},
+        "config_hash_changed": older.config_hash != newer.config_hash,
+        "datasets_added": sorted(set(newer.datasets) - set(older.datasets)),
+        "datasets_removed": sorted(set(older.datasets) - set(newer.datasets)),
         "datasets_changed": changed,
-        "inputs_added": [{"dataset": d, "path": p} for d, p, _ in sorted(ib - ia)],
-        "inputs_removed": [{"dataset": d, "path": p} for d, p, _ in sorted(ia - ib)],
+        "inputs_added": [{"dataset": d, "path": p} for d, p, _ in sorted(inputs_b - inputs_a)],
+        "inputs_removed": [{"dataset": d, "path": p} for d, p, _ in sorted(inputs_a - inputs_b)],
         "tables": tables,
-        "artifacts": {k: {"from": va[k], "to": vb[k]} for k in va if va[k] != vb[k]},
+        "artifacts": {k: {"from": artifacts_a[k], "to": artifacts_b[k]} for k in artifacts_a if artifacts_a[k] != artifacts_b[k]},
     }

@@ -12,6 +12,8 @@ import os
 import sys
 from typing import Any, Optional, Sequence
 
+from schemas import defaults
+
 
 def _quiet_environment(verbose: bool, orchestrated: bool) -> None:
     """Keep library chatter (Prefect, Beam, TensorFlow) off the user's terminal unless asked for.
@@ -41,6 +43,8 @@ def _quiet_environment(verbose: bool, orchestrated: bool) -> None:
 # file or option and the cause); 3 an internal error (a bug: RTCACHE_DEBUG=1 shows the trace).
 EXIT_MISMATCH, EXIT_BAD_INPUT, EXIT_INTERNAL = 1, 2, 3
 MAX_ERROR_CHARS = 500
+ENCODER_HELP = f"{defaults.DEFAULT_ENCODER} (default), clip, clip.<model name> (a CLIP model in --model-dir), pixels"
+MODEL_DIR_HELP = f"local model directory (default ${defaults.MODEL_DIR_ENV}, else the Hugging Face cache)"
 
 
 def one_line(exc: BaseException) -> str:
@@ -58,16 +62,30 @@ def _names(value: Optional[str]) -> Optional[list[str]]:
     return [x.strip() for x in value.split(",") if x.strip()] if value else None
 
 
+def _floats(value: str, option: str, count: int) -> list[float]:
+    import math
+
+    from schemas.errors import RTCacheError
+
+    try:
+        numbers = [float(x) for x in value.split(",")]
+    except ValueError:
+        raise RTCacheError(f"{option}: not {count} comma-separated numbers: {value[:40]!r}") from None
+    if len(numbers) != count or not all(math.isfinite(x) for x in numbers):
+        raise RTCacheError(f"{option}: not {count} finite comma-separated numbers: {value[:40]!r}")
+    return numbers
+
+
 def _positive_int(value, option: str) -> int:
     from schemas.errors import RTCacheError
 
     try:
-        n = int(value)
+        number = int(value)
     except (TypeError, ValueError):
         raise RTCacheError(f"{option}: not an integer: {str(value)[:40]!r}") from None
-    if n < 1:
+    if number < 1:
         raise RTCacheError(f"{option} must be at least 1")
-    return n
+    return number
 
 
 def _emit(args, payload: Any, text: str) -> None:
@@ -82,9 +100,9 @@ def _table_text(rows: list[dict], columns: Optional[Sequence[str]] = None, max_w
         return "(no rows)"
     cols = list(columns or rows[0].keys())
 
-    def cell(v):
-        s = "" if v is None else (f"<{len(v)} bytes>" if isinstance(v, (bytes, bytearray)) else str(v))
-        return s if len(s) <= max_width else s[: max_width - 1] + "…"
+    def cell(value):
+        text = "" if value is None else (f"<{len(value)} bytes>" if isinstance(value, (bytes, bytearray)) else str(value))
+        return text if len(text) <= max_width else text[: max_width - 1] + "…"
 
     cells = [[cell(r.get(c)) for c in cols] for r in rows]
     widths = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(cols)]
@@ -95,6 +113,7 @@ def _table_text(rows: list[dict], columns: Optional[Sequence[str]] = None, max_w
 
 # --- commands ---------------------------------------------------------------------------------------
 
+
 def cmd_fixtures(args) -> int:
     from transforms.fixtures import DEFAULT_DATASETS, DEFAULT_IMAGE_SIZE, FIXTURE_SPECS, spec_path, write_fixtures
 
@@ -103,9 +122,15 @@ def cmd_fixtures(args) -> int:
     quirks = _names(args.quirks) or []
     paths = write_fixtures(args.out, datasets, args.episodes, args.seed, size, quirks)
     specs = {n: str(spec_path(args.out, n)) for n in datasets if n in FIXTURE_SPECS}
-    payload = {"out": os.path.abspath(args.out), "datasets": {p.parent.name: str(p) for p in paths}, "specs": specs,
-               "episodes": args.episodes, "seed": args.seed, "image_size": args.image_size or DEFAULT_IMAGE_SIZE,
-               "quirks": quirks}
+    payload = {
+        "out": os.path.abspath(args.out),
+        "datasets": {p.parent.name: str(p) for p in paths},
+        "specs": specs,
+        "episodes": args.episodes,
+        "seed": args.seed,
+        "image_size": args.image_size or DEFAULT_IMAGE_SIZE,
+        "quirks": quirks,
+    }
     _emit(args, payload, "\n".join([f"wrote {p}" for p in paths] + [f"wrote {s} (the spec of {n})" for n, s in specs.items()]))
     return 0
 
@@ -114,14 +139,29 @@ def cmd_ingest(args) -> int:
     from flows.ingest import ingest_flow
 
     report = ingest_flow(
-        sources=list(args.source), specs=list(args.spec or []), root=args.root,
-        pipeline_args=_pipeline_args(args), progress=not args.json, splits=_names(args.split),
+        sources=list(args.source),
+        specs=list(args.spec or []),
+        root=args.root,
+        pipeline_args=_pipeline_args(args),
+        progress=not args.json,
+        splits=_names(args.split),
     )
     rows = [{"dataset": n, **d} for n, d in report["datasets"].items()]
-    head = (f"version {report['version']} (parent {report['parent']}), content hash {report['content_hash'][:16]}"
-            + ("" if report["created"] else " [unchanged: nothing new to commit]"))
-    cols = ["dataset", "status", "episodes_in", "episodes_ingested", "episodes_quarantined", "episodes_filtered",
-            "episodes_duplicate", "steps", "frames", "frames_dummy"]
+    head = f"version {report['version']} (parent {report['parent']}), content hash {report['content_hash'][:16]}" + (
+        "" if report["created"] else " [unchanged: nothing new to commit]"
+    )
+    cols = [
+        "dataset",
+        "status",
+        "episodes_in",
+        "episodes_ingested",
+        "episodes_quarantined",
+        "episodes_filtered",
+        "episodes_duplicate",
+        "steps",
+        "frames",
+        "frames_dummy",
+    ]
     _emit(args, report, head + "\n" + _table_text(rows, cols))
     return 0
 
@@ -141,24 +181,38 @@ def cmd_versions(args) -> int:
     from catalog.versions import diff_versions, get_version, list_versions
 
     if args.diff:
-        d = diff_versions(get_version(args.root, args.diff[0]), get_version(args.root, args.diff[1]))
-        lines = [f"{d['from']} -> {d['to']}: content hash {d['content_hash']['from'][:16]} -> {d['content_hash']['to'][:16]}"]
-        lines += [f"  dataset added: {n}" for n in d["datasets_added"]] + [f"  dataset removed: {n}" for n in d["datasets_removed"]]
-        for n, delta in d["datasets_changed"].items():
-            lines.append(f"  dataset {n}: " + ", ".join(f"{k} {v['from']} -> {v['to']}" for k, v in delta.items() if k != "input_hash")
-                         + (" (inputs changed)" if "input_hash" in delta else ""))
-        lines += [f"  input added: {i['dataset']} {i['path']}" for i in d["inputs_added"]]
-        lines += [f"  input removed: {i['dataset']} {i['path']}" for i in d["inputs_removed"]]
-        lines += [f"  {t}: +{x['files_added']} / -{x['files_removed']} files, rows {x['rows_from']} -> {x['rows_to']}" for t, x in d["tables"].items()]
-        lines += [f"  artifact {k} changed" for k in d["artifacts"]]
-        _emit(args, d, "\n".join(lines))
+        diff = diff_versions(get_version(args.root, args.diff[0]), get_version(args.root, args.diff[1]))
+        lines = [
+            f"{diff['from']} -> {diff['to']}: content hash {diff['content_hash']['from'][:16]} -> {diff['content_hash']['to'][:16]}"
+        ]
+        lines += [f"  dataset added: {name}" for name in diff["datasets_added"]] + [
+            f"  dataset removed: {name}" for name in diff["datasets_removed"]
+        ]
+        for name, delta in diff["datasets_changed"].items():
+            lines.append(
+                f"  dataset {name}: "
+                + ", ".join(f"{k} {v['from']} -> {v['to']}" for k, v in delta.items() if k != "input_hash")
+                + (" (inputs changed)" if "input_hash" in delta else "")
+            )
+        lines += [f"  input added: {i['dataset']} {i['path']}" for i in diff["inputs_added"]]
+        lines += [f"  input removed: {i['dataset']} {i['path']}" for i in diff["inputs_removed"]]
+        lines += [
+            f"  {t}: +{x['files_added']} / -{x['files_removed']} files, rows {x['rows_from']} -> {x['rows_to']}"
+            for t, x in diff["tables"].items()
+        ]
+        lines += [f"  artifact {k} changed" for k in diff["artifacts"]]
+        _emit(args, diff, "\n".join(lines))
         return 0
     versions = [v.summary() for v in list_versions(args.root)]
-    text = "\n".join(
-        f"{v['id']:>5}  parent {str(v['parent']):>5}  {v['created']}  {v['content_hash'][:16]}  config {v['config_hash'][:8]}  "
-        f"{v['operation']:<7} inputs {len(v['inputs'])}  " + ", ".join(f"{k}={n}" for k, n in v["counts"].items() if n)
-        for v in versions
-    ) or "(no versions)"
+    text = (
+        "\n".join(
+            f"{v['id']:>5}  parent {str(v['parent']):>5}  {v['created']}  {v['content_hash'][:16]}  config {v['config_hash'][:8]}  "
+            f"{v['operation']:<7} inputs {len(v['inputs'])}  "
+            + ", ".join(f"{table}={rows}" for table, rows in v["counts"].items() if rows)
+            for v in versions
+        )
+        or "(no versions)"
+    )
     _emit(args, versions, text)
     return 0
 
@@ -167,19 +221,33 @@ def cmd_build(args) -> int:
     from flows.build_memory import build_memory_flow
 
     url, path = _qdrant_args(args)
-    r = build_memory_flow(
-        sources=list(args.source), specs=list(args.spec or []), root=args.root, encoder=args.encoder,
-        model_dir=args.model_dir, sample_size=args.sample_size, sampling=args.sampling, seed=args.seed,
-        clusters=args.clusters, batch_size=args.batch_size, device=args.device, publish=not args.no_publish,
-        qdrant_url=url, qdrant_path=path, mongo_uri=_mongo_uri(args),
-        mongo_db=args.mongo_db, mongo_collection=args.mongo_collection, pipeline_args=_pipeline_args(args),
+    result = build_memory_flow(
+        sources=list(args.source),
+        specs=list(args.spec or []),
+        root=args.root,
+        encoder=args.encoder,
+        model_dir=args.model_dir,
+        sample_size=args.sample_size,
+        sampling=args.sampling,
+        seed=args.seed,
+        clusters=args.clusters,
+        batch_size=args.batch_size,
+        device=args.device,
+        publish=not args.no_publish,
+        qdrant_url=url,
+        qdrant_path=path,
+        mongo_uri=_mongo_uri(args),
+        mongo_db=args.mongo_db,
+        mongo_collection=args.mongo_collection,
+        pipeline_args=_pipeline_args(args),
         splits=_names(args.split),
     )
-    r.pop("report_markdown", None)
-    head = (f"version {r['version']} (parent {r['parent']}), content hash {r['content_hash'][:16]}"
-            + ("" if r["created"] else " [unchanged: nothing to rebuild]"))
-    stages = "stages (s): " + ", ".join(f"{k} {v:.2f}" for k, v in r["stages_s"].items())
-    _emit(args, r, head + "\n" + _table_text(r["datasets"]) + "\n" + stages)
+    result.pop("report_markdown", None)
+    head = f"version {result['version']} (parent {result['parent']}), content hash {result['content_hash'][:16]}" + (
+        "" if result["created"] else " [unchanged: nothing to rebuild]"
+    )
+    stages = "stages (s): " + ", ".join(f"{k} {v:.2f}" for k, v in result["stages_s"].items())
+    _emit(args, result, head + "\n" + _table_text(result["datasets"]) + "\n" + stages)
     return 0
 
 
@@ -187,47 +255,79 @@ def cmd_append(args) -> int:
     from flows.append_episodes import append_episodes_flow
 
     url, path = _qdrant_args(args)
-    r = append_episodes_flow(
-        source=args.source, specs=list(args.spec or []), root=args.root, model_dir=args.model_dir,
-        qdrant_url=url, qdrant_path=path, mongo_uri=_mongo_uri(args),
-        mongo_db=args.mongo_db, mongo_collection=args.mongo_collection, publish=not args.no_publish,
-        device=args.device, batch_size=args.batch_size, pipeline_args=_pipeline_args(args), splits=_names(args.split),
+    result = append_episodes_flow(
+        source=args.source,
+        specs=list(args.spec or []),
+        root=args.root,
+        model_dir=args.model_dir,
+        qdrant_url=url,
+        qdrant_path=path,
+        mongo_uri=_mongo_uri(args),
+        mongo_db=args.mongo_db,
+        mongo_collection=args.mongo_collection,
+        publish=not args.no_publish,
+        device=args.device,
+        batch_size=args.batch_size,
+        pipeline_args=_pipeline_args(args),
+        splits=_names(args.split),
     )
-    if r["created"]:
-        text = (f"version {r['version']} (parent {r['parent']}): {r['new_episodes']} new episodes of {r['dataset']} appended, "
-                f"{r['quarantined']} quarantined, {r['already_present']} duplicates of episodes already read (not landed again)")
+    if result["created"]:
+        text = (
+            f"version {result['version']} (parent {result['parent']}): {result['new_episodes']} new episodes of {result['dataset']} appended, "
+            f"{result['quarantined']} quarantined, {result['already_present']} duplicates of episodes already read (not landed again)"
+        )
     else:
-        text = f"version {r['version']} unchanged: the {r['already_present']} episodes of {r['source']} are already present"
-    for key, res in r["published"].items():
+        text = f"version {result['version']} unchanged: the {result['already_present']} episodes of {result['source']} are already present"
+    for key, res in result["published"].items():
         text += f"\npublished to {key}" + (" (incremental)" if res.get("incremental") else " (full catch-up)")
-    _emit(args, r, text)
+    _emit(args, result, text)
     return 0
 
 
 def cmd_embed(args) -> int:
     from flows.embed import embed_flow
 
-    r = embed_flow(encoder=args.encoder, model_dir=args.model_dir, root=args.root, batch_size=args.batch_size,
-                   device=args.device, pipeline_args=_pipeline_args(args))
-    text = (f"version {r['version']}: {r['frames_embedded']} frames embedded with {r['encoder']} ({r['dim']}-d), "
-            f"{r['frames_quarantined']} quarantined, {r['frames_dummy_skipped']} placeholder frames skipped"
-            + ("" if r["created"] else " [nothing new to embed]"))
-    if r["tiny_random_weights"]:
+    result = embed_flow(
+        encoder=args.encoder,
+        model_dir=args.model_dir,
+        root=args.root,
+        batch_size=args.batch_size,
+        device=args.device,
+        pipeline_args=_pipeline_args(args),
+    )
+    text = (
+        f"version {result['version']}: {result['frames_embedded']} frames embedded with {result['encoder']} ({result['dim']}-d), "
+        f"{result['frames_quarantined']} quarantined, {result['frames_dummy_skipped']} placeholder frames skipped"
+        + ("" if result["created"] else " [nothing new to embed]")
+    )
+    if result["tiny_random_weights"]:
         text += "\nnote: these are tiny random models (rtcache models init-tiny): a weak key, for tests only"
-    _emit(args, r, text)
+    _emit(args, result, text)
     return 0
 
 
 def cmd_index(args) -> int:
     from flows.index import index_flow
 
-    r = index_flow(root=args.root, encoder=args.encoder, sample_size=args.sample_size, sampling=args.sampling,
-                   seed=args.seed, clusters=args.clusters, version=args.version, pipeline_args=_pipeline_args(args))
-    rows = [{"dataset": ds, "camera": cam, "frames": st["frames"], "sampled": st["rows"], "fraction": st["fraction"]}
-            for ds, cams in r["datasets"].items() for cam, st in cams.items() if cam != "_dataset"]
-    text = f"version {r['version']}: {r['sampling']} local indexes (S={r['sample_size']}, seed {r['seed']}) for {r['encoder']}\n"
-    text += _table_text(rows) + "".join(f"\nnote: {n}" for n in r["notes"])
-    _emit(args, r, text)
+    result = index_flow(
+        root=args.root,
+        encoder=args.encoder,
+        sample_size=args.sample_size,
+        sampling=args.sampling,
+        seed=args.seed,
+        clusters=args.clusters,
+        version=args.version,
+        pipeline_args=_pipeline_args(args),
+    )
+    rows = [
+        {"dataset": ds, "camera": cam, "frames": st["frames"], "sampled": st["rows"], "fraction": st["fraction"]}
+        for ds, cams in result["datasets"].items()
+        for cam, st in cams.items()
+        if cam != "_dataset"
+    ]
+    text = f"version {result['version']}: {result['sampling']} local indexes (S={result['sample_size']}, seed {result['seed']}) for {result['encoder']}\n"
+    text += _table_text(rows) + "".join(f"\nnote: {n}" for n in result["notes"])
+    _emit(args, result, text)
     return 0
 
 
@@ -235,18 +335,23 @@ def cmd_models_init_tiny(args) -> int:
     from transforms.encoders import write_tiny_models
 
     written = write_tiny_models(args.out, seed=args.seed)
-    _emit(args, {"out": os.path.abspath(args.out), "models": written},
-          "\n".join(f"wrote {repo} -> {path}" for repo, path in written.items())
-          + "\nnote: random weights make a weak retrieval key; use them for tests and the offline demo only")
+    _emit(
+        args,
+        {"out": os.path.abspath(args.out), "models": written},
+        "\n".join(f"wrote {repo} -> {path}" for repo, path in written.items())
+        + "\nnote: random weights make a weak retrieval key; use them for tests and the offline demo only",
+    )
     return 0
 
 
 def _mongo_uri(args):
     """--mongo-uri, else $RTCACHE_MONGO_URI, as a SecretStr: Prefect records flow parameters, and
-    records a secret as ********** (warehouse/secrets.py)."""
+    records a secret as ********** (warehouse/secrets.py). A `prefect-secret:<block>` reference is
+    read from that block here (flows/secrets.py; Prefect is imported only then)."""
+    from flows.secrets import resolve_secret_block
     from warehouse.secrets import mongo_uri_from
 
-    return mongo_uri_from(getattr(args, "mongo_uri", None))
+    return resolve_secret_block(mongo_uri_from(getattr(args, "mongo_uri", None)))
 
 
 def _qdrant_args(args) -> tuple:
@@ -257,55 +362,73 @@ def cmd_publish(args) -> int:
     from flows.publish import publish_flow
 
     url, path = _qdrant_args(args)
-    r = publish_flow(root=args.root, version=args.version, qdrant_url=url, qdrant_path=path,
-                     mongo_uri=_mongo_uri(args),
-                     mongo_db=args.mongo_db, mongo_collection=args.mongo_collection)
-    lines = [f"published {r['version']} to Qdrant {r['qdrant']['endpoint']}: "
-             + ", ".join(f"{c['collection']} ({c['points']} points)" for c in r["qdrant"]["collections"].values())]
-    if "mongodb" in r:
-        lines.append(f"published {r['mongodb']['documents']} step documents to MongoDB {r['mongodb']['endpoint']}")
-    _emit(args, r, "\n".join(lines))
+    result = publish_flow(
+        root=args.root,
+        version=args.version,
+        qdrant_url=url,
+        qdrant_path=path,
+        mongo_uri=_mongo_uri(args),
+        mongo_db=args.mongo_db,
+        mongo_collection=args.mongo_collection,
+    )
+    lines = [
+        f"published {result['version']} to Qdrant {result['qdrant']['endpoint']}: "
+        + ", ".join(f"{c['collection']} ({c['points']} points)" for c in result["qdrant"]["collections"].values())
+    ]
+    if "mongodb" in result:
+        lines.append(f"published {result['mongodb']['documents']} step documents to MongoDB {result['mongodb']['endpoint']}")
+    _emit(args, result, "\n".join(lines))
     return 0
 
 
 def cmd_search(args) -> int:
     import time
 
+    import numpy as np
+
+    from runtime.factory import make_record_store
     from runtime.memory import Memory
-    from runtime.records import LakeRecordStore, MongoRecordStore
-    from runtime.search import SearchParams, load_query_image, search_vector
+    from runtime.search import SearchParams, StateQuery, load_query_image, search_vector
+    from schemas.errors import RTCacheError
     from transforms.encoders import Encoder, resolve_encoder
     from warehouse.publish import qdrant_target
     from warehouse.state import published_version
 
     image = load_query_image(args.image)
+    if args.key == "image+state" and args.state is None:
+        raise RTCacheError("--key image+state needs the query's end-effector position: --state x,y,z --state-dataset NAME")
+    state = None
+    if args.state is not None:
+        state = StateQuery(np.asarray(_floats(args.state, "--state", 3), np.float32), args.state_dataset or "")
+        if not args.state_dataset:
+            raise RTCacheError(
+                "--state needs --state-dataset: positions are only compared within the dataset whose frame they are in"
+            )
     version = args.version or published_version(args.root)
     memory = Memory(args.root, args.encoder, version)
     camera = None if args.any_camera else args.camera
     memory.check_camera(camera)  # an unknown camera fails before the model loads
-    t = time.perf_counter()
+    started = time.perf_counter()
     encoder = Encoder(resolve_encoder(args.encoder, args.model_dir), args.device)
-    load_ms = (time.perf_counter() - t) * 1e3
-    t = time.perf_counter()
+    load_ms = (time.perf_counter() - started) * 1e3
+    started = time.perf_counter()
     vector = encoder.embed([image])[0]
-    embed_ms = (time.perf_counter() - t) * 1e3
-    mongo_uri = _mongo_uri(args)
-    if mongo_uri:
-        from warehouse.mongo import MongoStore
-
-        records = MongoRecordStore(MongoStore(mongo_uri, args.mongo_db, args.mongo_collection))
-    else:
-        records = LakeRecordStore(args.root, memory.version.id)
+    embed_ms = (time.perf_counter() - started) * 1e3
+    records = make_record_store(args.root, memory.version.id, _mongo_uri(args), args.mongo_db, args.mongo_collection)
     qdrant = None
     url, path = _qdrant_args(args)
     if url or path:
         from warehouse.qdrant import QdrantStore, collection_name
 
         qdrant = (QdrantStore(qdrant_target(args.root, url, path)), collection_name(args.encoder))
-    params = SearchParams(args.k, args.m, args.n, args.mode, camera, args.choice, args.weighted, args.router)
-    result = search_vector(memory, records, vector, params, qdrant)
+    params = SearchParams(
+        args.k, args.m, args.n, args.mode, camera, args.choice, args.weighted, args.router, args.key, args.state_weight
+    )
+    result = search_vector(memory, records, vector, params, qdrant, state)
     result["timing_ms"] = {"model_load": round(load_ms, 3), "embed": round(embed_ms, 3), **result["timing_ms"]}
-    rows = [{k: nb[k] for k in ("score", "dataset", "episode_id", "step_id", "camera", "short")} for nb in result["neighbours"][:10]]
+    rows = [
+        {k: nb[k] for k in ("score", "dataset", "episode_id", "step_id", "camera", "short")} for nb in result["neighbours"][:10]
+    ]
     text = _table_text(rows) + "\nsnippet:\n" + "\n".join("  " + " ".join(f"{x:+.4f}" for x in a) for a in result["snippet"])
     text += "\ntiming (ms): " + ", ".join(f"{k} {v:.1f}" for k, v in result["timing_ms"].items())
     _emit(args, result, text)
@@ -323,24 +446,32 @@ def cmd_verify(args) -> int:
     url, path = _qdrant_args(args)
     version = get_version(args.root, args.version or published_version(args.root))
     mongo_uri = _mongo_uri(args)
-    r = verify(args.root, version, qdrant_target(args.root, url, path),
-               (mongo_uri, args.mongo_db, args.mongo_collection) if mongo_uri else None)
-    text = _table_text([{k: c.get(k) for k in ("store", "dataset", "camera", "lake", "store_count", "sampled", "ok")} for c in r["checks"]])
-    _emit(args, r, text + f"\n{'OK' if r['ok'] else 'MISMATCH'}: version {r['version']}")
-    return 0 if r["ok"] else EXIT_MISMATCH
+    result = verify(
+        args.root,
+        version,
+        qdrant_target(args.root, url, path),
+        (mongo_uri, args.mongo_db, args.mongo_collection) if mongo_uri else None,
+    )
+    text = _table_text(
+        [{k: c.get(k) for k in ("store", "dataset", "camera", "lake", "store_count", "sampled", "ok")} for c in result["checks"]]
+    )
+    _emit(args, result, text + f"\n{'OK' if result['ok'] else 'MISMATCH'}: version {result['version']}")
+    return 0 if result["ok"] else EXIT_MISMATCH
 
 
 def _verify_lake(args) -> int:
     from catalog.invariants import verify_lake
     from catalog.versions import get_version
-    from warehouse.lake import lake_dir
+    from lake.files import lake_dir
 
-    r = verify_lake(lake_dir(args.root), get_version(args.root, args.version))
-    lines = [f"damaged: {d['path']}: {d['problem']} ({d['table']} of {d['dataset']})" for d in r["damaged_files"]]
-    lines += [f"violation: {v['table']} of {v['dataset']}: {v['count']} {v['rule']}" for v in r["violations"]]
-    lines.append(f"{'OK' if r['ok'] else 'DAMAGED'}: version {r['version']}, {len(r['datasets_checked'])} datasets' keys checked")
-    _emit(args, r, "\n".join(lines))
-    return 0 if r["ok"] else EXIT_MISMATCH
+    result = verify_lake(lake_dir(args.root), get_version(args.root, args.version))
+    lines = [f"damaged: {d['path']}: {d['problem']} ({d['table']} of {d['dataset']})" for d in result["damaged_files"]]
+    lines += [f"violation: {v['table']} of {v['dataset']}: {v['count']} {v['rule']}" for v in result["violations"]]
+    lines.append(
+        f"{'OK' if result['ok'] else 'DAMAGED'}: version {result['version']}, {len(result['datasets_checked'])} datasets' keys checked"
+    )
+    _emit(args, result, "\n".join(lines))
+    return 0 if result["ok"] else EXIT_MISMATCH
 
 
 def cmd_server(args) -> int:
@@ -354,96 +485,148 @@ def cmd_server(args) -> int:
     elif args.action == "stop":
         warm = runner.stop()
         stopped = server.stop()
-        _emit(args, {"stopped": stopped is not None, "runner_stopped": warm, "prefect_home": str(server.prefect_home())},
-              (f"stopped the local Prefect server at {stopped.ui}" if stopped else "no local Prefect server was running")
-              + ("; stopped the warm runner" if warm else ""))
+        _emit(
+            args,
+            {"stopped": stopped is not None, "runner_stopped": warm, "prefect_home": str(server.prefect_home())},
+            (f"stopped the local Prefect server at {stopped.ui}" if stopped else "no local Prefect server was running")
+            + ("; stopped the warm runner" if warm else ""),
+        )
         return 0
-    st = server.status()
-    st["api_url_from_environment"] = configured
-    st["runner"] = runner.status()
-    if st.get("api_url_from_environment"):
-        text = f"PREFECT_API_URL is set ({st['api_url_from_environment']}): rtcache reports to that server and starts none"
-    elif st["running"]:
-        text = (f"running: {st['ui']} (pid {st['server_pid']}, up {st['uptime_s']:.0f} s, idle {st['idle_s']:.0f} s; "
-                f"stops after {st['idle_stop_s']:.0f} s idle); log {st['log']}")
+    state = server.status()
+    state["api_url_from_environment"] = configured
+    state["runner"] = runner.status()
+    if state.get("api_url_from_environment"):
+        text = f"PREFECT_API_URL is set ({state['api_url_from_environment']}): rtcache reports to that server and starts none"
+    elif state["running"]:
+        text = (
+            f"running: {state['ui']} (pid {state['server_pid']}, up {state['uptime_s']:.0f} s, idle {state['idle_s']:.0f} s; "
+            f"stops after {state['idle_stop_s']:.0f} s idle); log {state['log']}"
+        )
     else:
-        text = f"not running (the next pipeline command starts it; PREFECT_HOME {st['prefect_home']})"
-    warm = st["runner"]
-    text += ("\nwarm runner: " + (f"pid {warm['pid']}, up {warm['uptime_s']:.0f} s, preload {warm['preload']}"
-                                   + ("" if warm["fresh"] else " (stale: the code changed; replaced after the next command)")
-                                   if warm["running"] else "not running" + ("" if warm["enabled"] else " (RTCACHE_RUNNER=off)")))
-    _emit(args, st, text)
+        text = f"not running (the next pipeline command starts it; PREFECT_HOME {state['prefect_home']})"
+    warm = state["runner"]
+    text += "\nwarm runner: " + (
+        f"pid {warm['pid']}, up {warm['uptime_s']:.0f} s, preload {warm['preload']}"
+        + ("" if warm["fresh"] else " (stale: the code changed; replaced after the next command)")
+        if warm["running"]
+        else "not running" + ("" if warm["enabled"] else " (RTCACHE_RUNNER=off)")
+    )
+    _emit(args, state, text)
     return 0
 
 
 def cmd_gc(args) -> int:
     from catalog.gc import collect
 
-    r = collect(args.root, dry_run=args.dry_run)
+    result = collect(args.root, dry_run=args.dry_run)
     verb = "would remove" if args.dry_run else "removed"
-    lines = [f"{verb} {p}" for p in r["files"] + r["folders"]]
-    lines.append(f"{verb} {len(r['files'])} files and {len(r['folders'])} staging folders ({r['bytes'] / 1e6:.1f} MB) "
-                 "that no version references")
-    _emit(args, r, "\n".join(lines))
+    lines = [f"{verb} {p}" for p in result["files"] + result["folders"]]
+    lines.append(
+        f"{verb} {len(result['files'])} files and {len(result['folders'])} staging folders ({result['bytes'] / 1e6:.1f} MB) "
+        "that no version references"
+    )
+    _emit(args, result, "\n".join(lines))
     return 0
 
 
 def _eval_config(args, **over):
-    from runtime.evaluate import EvalConfig
+    from flows.evaluation.config import EvalConfig
 
-    def names(v):
-        return [x.strip() for x in v.split(",") if x.strip()]
+    def names(option):
+        return [x.strip() for x in option.split(",") if x.strip()]
 
     return EvalConfig(
         protocol=over.get("protocol", getattr(args, "protocol", "few-shot")),
-        views=over.get("views") or names(args.views), objects=over.get("objects") or names(args.objects),
+        views=over.get("views") or names(args.views),
+        objects=over.get("objects") or names(args.objects),
         trials=over.get("trials", getattr(args, "trials", 1)),
         controllers=over.get("controllers") or names(args.controllers),
         horizons=over.get("horizons") or [int(h) for h in names(args.horizons)],
-        seed=args.seed, encoder=args.encoder, model_dir=args.model_dir, mode=args.mode, m=args.m, k=args.k,
-        vinn_k=args.vinn_k, choice=args.choice, router=args.router, image_size=args.image_size,
+        seed=args.seed,
+        encoder=args.encoder,
+        model_dir=args.model_dir,
+        mode=args.mode,
+        m=args.m,
+        k=args.k,
+        vinn_k=args.vinn_k,
+        choice=args.choice,
+        router=args.router,
+        image_size=args.image_size,
+        key=args.key,
+        state_weight=args.state_weight,
     )
 
 
 def cmd_sim(args) -> int:
-    from runtime.control import RTCacheController, VINNController
-    from runtime.demos import DEMO_DATASET
-    from runtime.evaluate import default_model_dir, load_runtime, run_episode, trial_conditions
-    from runtime.evaluate import CONTROLLERS as CONTROLLERS_ALL
-    from runtime.sim import PandaScene, check_choice, OBJECTS, VIEWS
+    from flows.evaluation.config import CONTROLLERS as CONTROLLERS_ALL
+    from flows.evaluation.memory import eval_model_dir, load_runtime
+    from runtime.factory import make_controller
+    from schemas.errors import check_choice
+    from sim.conditions import trial_conditions
+    from sim.rollout import run_episode
+    from sim.scene import OBJECTS, VIEWS, PandaScene
 
     check_choice("view", args.view, VIEWS)
     check_choice("object", args.object, OBJECTS)
     check_choice("controller", args.controller, CONTROLLERS_ALL)
     if args.record:
-        from runtime.recording import check_record_path
+        from sim.recording import check_record_path
 
         check_record_path(args.record)
-    cfg = _eval_config(args, views=[args.view], objects=[args.object], controllers=[args.controller],
-                       horizons=[args.horizon], trials=1)
-    cfg.model_dir = default_model_dir(args.root, cfg.encoder, cfg.model_dir)
+    cfg = _eval_config(
+        args, views=[args.view], objects=[args.object], controllers=[args.controller], horizons=[args.horizon], trials=1
+    )
+    cfg.model_dir = eval_model_dir(args.root, cfg.encoder, cfg.model_dir)
     memory, records, encoder = load_runtime(args.root, cfg, args.version)
     memory.check_camera(args.view)
-    if args.controller == "rtcache":
-        ctrl = RTCacheController(memory, records, encoder, args.view, args.horizon, args.mode, args.m, args.k, args.choice, args.router)
-    else:
-        ctrl = VINNController(args.root, memory.version.id, encoder, cfg.encoder, args.view, DEMO_DATASET, args.vinn_k)
+    ctrl = make_controller(cfg.controller_spec(args.controller, args.view, args.horizon), memory, records, encoder)
     scene = PandaScene(args.image_size)
     frames: list = []
     try:
-        ep = run_episode(scene, ctrl, trial_conditions(args.seed, args.view, args.object, args.trial), args.view,
-                         frames_out=frames)
+        episode = run_episode(
+            scene,
+            ctrl,
+            trial_conditions(args.seed, args.view, args.object, args.trial, cfg.placement),
+            args.view,
+            frames_out=frames,
+        )
     finally:
         scene.close()
     if args.record:
-        from runtime.recording import write_recording
+        from sim.recording import write_recording
 
-        write_recording(args.record, frames, ep.horizon)
-    payload = {k: getattr(ep, k) for k in ("controller", "horizon", "view", "obj", "outcome", "steps", "decisions",
-                                           "sim_time_s", "completion_time_s", "compute_ms", "path_length_m", "deviation_m", "timing_ms")}
-    payload["final_ee"], payload["goal"], payload["version"], payload["record"] = ep.path[-1], ep.goal, memory.version.id, args.record
-    _emit(args, payload, f"{ep.controller} N={ep.horizon} {ep.view}/{ep.obj}: {ep.outcome} after {ep.steps} actions, "
-          f"{ep.decisions} decisions, {ep.compute_ms:.1f} ms decision compute" + (f"; recorded {args.record}" if args.record else ""))
+        write_recording(args.record, frames, episode.horizon)
+    payload = {
+        k: getattr(episode, k)
+        for k in (
+            "controller",
+            "horizon",
+            "view",
+            "obj",
+            "outcome",
+            "steps",
+            "decisions",
+            "sim_time_s",
+            "completion_time_s",
+            "compute_ms",
+            "path_length_m",
+            "deviation_m",
+            "timing_ms",
+        )
+    }
+    payload["final_ee"], payload["goal"], payload["version"], payload["record"] = (
+        episode.path[-1],
+        episode.goal,
+        memory.version.id,
+        args.record,
+    )
+    _emit(
+        args,
+        payload,
+        f"{episode.controller} N={episode.horizon} {episode.view}/{episode.obj}: {episode.outcome} after {episode.steps} actions, "
+        f"{episode.decisions} decisions, {episode.compute_ms:.1f} ms decision compute"
+        + (f"; recorded {args.record}" if args.record else ""),
+    )
     return 0
 
 
@@ -455,26 +638,47 @@ def cmd_eval(args) -> int:
     cfg = _eval_config(args)
     cfg.check()
     doc = evaluate_flow(root=args.root, out=args.out, **asdict(cfg))  # every field: none left at a default
-    rows = [{k: r[k] for k in ("controller", "horizon", "view", "object", "trials", "success_rate", "median_time_s")}
-            for r in doc["rows"] if r["object"] == "all"]
-    ceiling = ", ".join(f"{r['view']} {r['success_rate']:.2f}" for r in doc.get("nearest_demo_replay", []) if r["object"] == "all")
-    _emit(args, doc, _table_text(rows) + (f"\nnearest-demo replay ceiling: {ceiling}" if ceiling else "")
-          + (f"\nreport: {doc['report']['report']}" if doc.get("report") else ""))
+    rows = [
+        {
+            **{k: r[k] for k in ("controller", "horizon", "view", "trials", "success_rate")},
+            "ci95": f"[{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]",
+            "median_time_s": r["median_time_s"],
+        }
+        for r in doc["rows"]
+        if r["object"] == "all"
+    ]
+    ceiling = ", ".join(
+        f"{r['view']} {r['success_rate']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]"
+        for r in doc.get("nearest_demo_replay", [])
+        if r["object"] == "all"
+    )
+    _emit(
+        args,
+        doc,
+        _table_text(rows)
+        + (f"\nnearest-demo replay ceiling: {ceiling}" if ceiling else "")
+        + (f"\nreport: {doc['report']['report']}" if doc.get("report") else ""),
+    )
     return 0
 
 
 def cmd_anchor(args) -> int:
-    from runtime.evaluate import default_model_dir
-    from runtime.push import anchoring
-    from runtime.sim import VIEWS, check_choice
+    from flows.evaluation.anchoring import anchoring
+    from flows.evaluation.memory import eval_model_dir
+    from schemas.errors import check_choice
+    from sim.scene import VIEWS
 
     cfg = _eval_config(args, objects=["mug"], controllers=["rtcache"], horizons=[args.horizon], trials=args.trials)
-    for v in cfg.views:
-        check_choice("view", v, VIEWS)
-    cfg.model_dir = default_model_dir(args.root, cfg.encoder, cfg.model_dir)
-    r = anchoring(args.root, cfg, list(cfg.views), args.trials)
-    _emit(args, r, f"push task, RT-Cache N={r['horizon']}, encoder {r['encoder']}; block starts {r['start_distance_m']} m from the target\n"
-          + _table_text(r["summary"]))
+    for version in cfg.views:
+        check_choice("view", version, VIEWS)
+    cfg.model_dir = eval_model_dir(args.root, cfg.encoder, cfg.model_dir)
+    result = anchoring(args.root, cfg, list(cfg.views), args.trials)
+    _emit(
+        args,
+        result,
+        f"push task, RT-Cache N={result['horizon']}, encoder {result['encoder']}; block starts {result['start_distance_m']} m from the target\n"
+        + _table_text(result["summary"]),
+    )
     return 0
 
 
@@ -489,9 +693,20 @@ def _pipeline_args(args) -> list[str]:
     return out
 
 
-ROUTERS = ("subcentroid", "calibrated", "centroid")  # runtime/memory.py ROUTERS (not imported: numpy at parse time)
-ROUTER_HELP = ("first stage: subcentroid (each dataset scored by its best-matching k-means centre; default), "
-               "calibrated ((cos - mean) / spread of its own frames) or centroid (plain cosine, the paper)")
+def add_search_options(parser: argparse.ArgumentParser, k: int) -> None:
+    """--k/--m/--mode/--router/--choice, their defaults and help from schemas/defaults.py."""
+    parser.add_argument("--k", type=int, default=k, help=f"{defaults.HELP['k']} (default {k})")
+    parser.add_argument("--m", type=int, default=defaults.SEARCH_M, help=f"{defaults.HELP['m']} (default {defaults.SEARCH_M})")
+    parser.add_argument("--mode", choices=defaults.MODES, default=defaults.SEARCH_MODE, help=defaults.HELP["mode"])
+    parser.add_argument("--router", choices=defaults.ROUTERS, default=defaults.DEFAULT_ROUTER, help=defaults.HELP["router"])
+    parser.add_argument("--choice", choices=defaults.CHOICES, default=defaults.DEFAULT_CHOICE, help=defaults.HELP["choice"])
+    parser.add_argument("--key", choices=defaults.KEYS, default=defaults.DEFAULT_KEY, help=defaults.HELP["key"])
+    parser.add_argument(
+        "--state-weight",
+        type=float,
+        default=defaults.STATE_WEIGHT,
+        help=f"{defaults.HELP['state_weight']} (default {defaults.STATE_WEIGHT})",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -501,169 +716,197 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("--verbose", action="store_true", help="show library logs")
 
     beam_opts = argparse.ArgumentParser(add_help=False)
-    beam_opts.add_argument("--runner", default=None, help="Beam runner (default FnApiRunner, in-process; DaskRunner, DataflowRunner, ...)")
+    beam_opts.add_argument(
+        "--runner", default=None, help="Beam runner (default FnApiRunner, in-process; DaskRunner, DataflowRunner, ...)"
+    )
     beam_opts.add_argument("--dask-address", default=None, help="dask.distributed scheduler address for DaskRunner")
-    beam_opts.add_argument("--pipeline-option", action="append", metavar="KEY=VALUE",
-                           help="any other Beam pipeline option, passed through (repeatable)")
+    beam_opts.add_argument(
+        "--pipeline-option",
+        action="append",
+        metavar="KEY=VALUE",
+        help="any other Beam pipeline option, passed through (repeatable)",
+    )
 
     stores = argparse.ArgumentParser(add_help=False)
     stores.add_argument("--qdrant-url", default=None, help="Qdrant server URL (API key from $RTCACHE_QDRANT_API_KEY)")
     stores.add_argument("--qdrant-path", default=None, help="embedded Qdrant directory (default ROOT/qdrant)")
-    stores.add_argument("--mongo-uri", default=None, help="MongoDB URI, or prefect-secret:<Secret block> (default $RTCACHE_MONGO_URI; none: the lake). "
-                        "Never stored: Prefect records it as **********")
+    stores.add_argument(
+        "--mongo-uri",
+        default=None,
+        help="MongoDB URI, or prefect-secret:<Secret block> (default $RTCACHE_MONGO_URI; none: the lake). "
+        "Never stored: Prefect records it as **********",
+    )
     stores.add_argument("--mongo-db", default="rtcache")
     stores.add_argument("--mongo-collection", default="steps")
 
-    p = argparse.ArgumentParser(prog="rtcache", description="RT-Cache: robot experience as a retrievable memory.")
-    sub = p.add_subparsers(dest="command", required=True)
+    parser = argparse.ArgumentParser(prog="rtcache", description="RT-Cache: robot experience as a retrievable memory.")
+    sub = parser.add_subparsers(dest="command", required=True)
 
-    f = sub.add_parser("fixtures", parents=[common], help="write synthetic Open-X-shaped RLDS datasets")
-    f.add_argument("--out", required=True)
-    f.add_argument("--datasets", default=None, help="comma-separated names (default: all fixture datasets)")
-    f.add_argument("--episodes", type=int, default=4)
-    f.add_argument("--seed", type=int, default=0)
-    f.add_argument("--image-size", default=None, help="longest image side in px (default 64), or 'real'")
-    f.add_argument("--quirks", default=None,
-                   help="comma-separated quirks of real exports: int_ids (episode ids unique only per file path), "
-                        "val_repeats_train (a val split repeating train), dummy_frames (a missing camera's placeholder frames)")
-    f.set_defaults(func=cmd_fixtures)
+    fixtures_cmd = sub.add_parser("fixtures", parents=[common], help="write synthetic Open-X-shaped RLDS datasets")
+    fixtures_cmd.add_argument("--out", required=True)
+    fixtures_cmd.add_argument("--datasets", default=None, help="comma-separated names (default: all fixture datasets)")
+    fixtures_cmd.add_argument("--episodes", type=int, default=4)
+    fixtures_cmd.add_argument("--seed", type=int, default=0)
+    fixtures_cmd.add_argument("--image-size", default=None, help="longest image side in px (default 64), or 'real'")
+    fixtures_cmd.add_argument(
+        "--quirks",
+        default=None,
+        help="comma-separated quirks of real exports: int_ids (episode ids unique only per file path), "
+        "val_repeats_train (a val split repeating train), dummy_frames (a missing camera's placeholder frames)",
+    )
+    fixtures_cmd.set_defaults(func=cmd_fixtures)
 
-    i = sub.add_parser("ingest", parents=[common, beam_opts], help="ingest RLDS builder dirs into a new lake version")
-    i.add_argument("--source", action="append", required=True, help="tfds builder directory (repeatable)")
-    i.add_argument("--spec", action="append", help="dataset spec file, JSON or YAML (repeatable)")
-    i.add_argument("--split", default=None, help="comma-separated tfds splits to read (default: every split)")
-    i.set_defaults(func=cmd_ingest, orchestrated=True)
+    ingest_cmd = sub.add_parser("ingest", parents=[common, beam_opts], help="ingest RLDS builder dirs into a new lake version")
+    ingest_cmd.add_argument("--source", action="append", required=True, help="tfds builder directory (repeatable)")
+    ingest_cmd.add_argument("--spec", action="append", help="dataset spec file, JSON or YAML (repeatable)")
+    ingest_cmd.add_argument("--split", default=None, help="comma-separated tfds splits to read (default: every split)")
+    ingest_cmd.set_defaults(func=cmd_ingest, orchestrated=True)
 
-    q = sub.add_parser("query", parents=[common], help="run SQL on the catalog views")
-    q.add_argument("sql")
-    q.add_argument("--version", default=None, help="pin a version (id, number or content-hash prefix)")
-    q.set_defaults(func=cmd_query)
+    query_cmd = sub.add_parser("query", parents=[common], help="run SQL on the catalog views")
+    query_cmd.add_argument("sql")
+    query_cmd.add_argument("--version", default=None, help="pin a version (id, number or content-hash prefix)")
+    query_cmd.set_defaults(func=cmd_query)
 
-    v = sub.add_parser("versions", parents=[common], help="list lake versions (lineage), oldest first")
-    v.add_argument("--diff", nargs=2, metavar=("A", "B"), default=None, help="what changed from version A to B")
-    v.set_defaults(func=cmd_versions)
+    versions_cmd = sub.add_parser("versions", parents=[common], help="list lake versions (lineage), oldest first")
+    versions_cmd.add_argument("--diff", nargs=2, metavar=("A", "B"), default=None, help="what changed from version A to B")
+    versions_cmd.set_defaults(func=cmd_versions)
 
-    e = sub.add_parser("embed", parents=[common, beam_opts], help="embed lake frames (RunInference) into a new version")
-    e.add_argument("--encoder", default="dinov2-siglip", help="dinov2-siglip (default), clip, clip.<model name> (a CLIP model in --model-dir), pixels")
-    e.add_argument("--model-dir", default=None, help="local model directory (default $RTCACHE_MODEL_DIR, else the HF cache)")
-    e.add_argument("--batch-size", type=int, default=64)
-    e.add_argument("--device", default="auto", help="auto (CUDA + float16 when present, else CPU float32), cpu, cuda")
-    e.set_defaults(func=cmd_embed, orchestrated=True)
+    embed_cmd = sub.add_parser("embed", parents=[common, beam_opts], help="embed lake frames (RunInference) into a new version")
+    embed_cmd.add_argument("--encoder", default=defaults.DEFAULT_ENCODER, help=ENCODER_HELP)
+    embed_cmd.add_argument("--model-dir", default=None, help=MODEL_DIR_HELP)
+    embed_cmd.add_argument("--batch-size", type=int, default=64)
+    embed_cmd.add_argument("--device", default="auto", help="auto (CUDA + float16 when present, else CPU float32), cpu, cuda")
+    embed_cmd.set_defaults(func=cmd_embed, orchestrated=True)
 
-    x = sub.add_parser("index", parents=[common, beam_opts], help="build centroids and sampled local indexes")
-    x.add_argument("--encoder", default="dinov2-siglip")
-    x.add_argument("--sample-size", type=int, default=5000)
-    x.add_argument("--sampling", choices=["random", "cluster"], default="random")
-    x.add_argument("--seed", type=int, default=0)
-    x.add_argument("--clusters", type=int, default=16, help="k of k-means for --sampling cluster")
-    x.add_argument("--version", default=None, help="build from this version's embeddings (default: current)")
-    x.set_defaults(func=cmd_index, orchestrated=True)
+    index_cmd = sub.add_parser("index", parents=[common, beam_opts], help="build centroids and sampled local indexes")
+    index_cmd.add_argument("--encoder", default=defaults.DEFAULT_ENCODER, help=ENCODER_HELP)
+    index_cmd.add_argument("--sample-size", type=int, default=5000)
+    index_cmd.add_argument("--sampling", choices=["random", "cluster"], default="random")
+    index_cmd.add_argument("--seed", type=int, default=0)
+    index_cmd.add_argument("--clusters", type=int, default=16, help="k of k-means for --sampling cluster")
+    index_cmd.add_argument("--version", default=None, help="build from this version's embeddings (default: current)")
+    index_cmd.set_defaults(func=cmd_index, orchestrated=True)
 
-    bd = sub.add_parser("build", parents=[common, beam_opts, stores], help="rebuild the memory: ingest, embed, index, publish")
-    bd.add_argument("--source", action="append", required=True, help="tfds builder directory (repeatable)")
-    bd.add_argument("--spec", action="append", help="dataset spec file, JSON or YAML (repeatable)")
-    bd.add_argument("--split", default=None, help="comma-separated tfds splits to read (default: every split)")
-    bd.add_argument("--encoder", default="dinov2-siglip")
-    bd.add_argument("--model-dir", default=None)
-    bd.add_argument("--sample-size", type=int, default=5000)
-    bd.add_argument("--sampling", choices=["random", "cluster"], default="random")
-    bd.add_argument("--seed", type=int, default=0)
-    bd.add_argument("--clusters", type=int, default=16)
-    bd.add_argument("--batch-size", type=int, default=64)
-    bd.add_argument("--device", default="auto")
-    bd.add_argument("--no-publish", action="store_true", help="stop after the lake version (publish later)")
-    bd.set_defaults(func=cmd_build, orchestrated=True)
+    build_cmd = sub.add_parser(
+        "build", parents=[common, beam_opts, stores], help="rebuild the memory: ingest, embed, index, publish"
+    )
+    build_cmd.add_argument("--source", action="append", required=True, help="tfds builder directory (repeatable)")
+    build_cmd.add_argument("--spec", action="append", help="dataset spec file, JSON or YAML (repeatable)")
+    build_cmd.add_argument("--split", default=None, help="comma-separated tfds splits to read (default: every split)")
+    build_cmd.add_argument("--encoder", default=defaults.DEFAULT_ENCODER, help=ENCODER_HELP)
+    build_cmd.add_argument("--model-dir", default=None, help=MODEL_DIR_HELP)
+    build_cmd.add_argument("--sample-size", type=int, default=5000)
+    build_cmd.add_argument("--sampling", choices=["random", "cluster"], default="random")
+    build_cmd.add_argument("--seed", type=int, default=0)
+    build_cmd.add_argument("--clusters", type=int, default=16)
+    build_cmd.add_argument("--batch-size", type=int, default=64)
+    build_cmd.add_argument("--device", default="auto")
+    build_cmd.add_argument("--no-publish", action="store_true", help="stop after the lake version (publish later)")
+    build_cmd.set_defaults(func=cmd_build, orchestrated=True)
 
-    ap = sub.add_parser("append", parents=[common, beam_opts, stores], help="append new episodes (RLDS dir) to the memory")
-    ap.add_argument("--source", required=True, help="tfds builder directory of the new episodes")
-    ap.add_argument("--spec", action="append", help="spec file when the dataset is not in the registry")
-    ap.add_argument("--split", default=None, help="comma-separated tfds splits to read (default: every split)")
-    ap.add_argument("--model-dir", default=None)
-    ap.add_argument("--batch-size", type=int, default=64)
-    ap.add_argument("--device", default="auto")
-    ap.add_argument("--no-publish", action="store_true", help="do not upsert into the published targets")
-    ap.set_defaults(func=cmd_append, orchestrated=True)
+    append_cmd = sub.add_parser(
+        "append", parents=[common, beam_opts, stores], help="append new episodes (RLDS dir) to the memory"
+    )
+    append_cmd.add_argument("--source", required=True, help="tfds builder directory of the new episodes")
+    append_cmd.add_argument("--spec", action="append", help="spec file when the dataset is not in the registry")
+    append_cmd.add_argument("--split", default=None, help="comma-separated tfds splits to read (default: every split)")
+    append_cmd.add_argument("--model-dir", default=None, help=MODEL_DIR_HELP)
+    append_cmd.add_argument("--batch-size", type=int, default=64)
+    append_cmd.add_argument("--device", default="auto")
+    append_cmd.add_argument("--no-publish", action="store_true", help="do not upsert into the published targets")
+    append_cmd.set_defaults(func=cmd_append, orchestrated=True)
 
-    pb = sub.add_parser("publish", parents=[common, stores], help="publish a version to Qdrant (and MongoDB)")
-    pb.add_argument("--version", default=None)
-    pb.set_defaults(func=cmd_publish, orchestrated=True)
+    publish_cmd = sub.add_parser("publish", parents=[common, stores], help="publish a version to Qdrant (and MongoDB)")
+    publish_cmd.add_argument("--version", default=None)
+    publish_cmd.set_defaults(func=cmd_publish, orchestrated=True)
 
-    se = sub.add_parser("search", parents=[common, stores], help="retrieve neighbours and an N-step snippet for a frame")
-    se.add_argument("--image", required=True)
-    se.add_argument("--camera", default="front", help="camera role of the query (frames of that role only)")
-    se.add_argument("--any-camera", action="store_true", help="search frames of every camera role")
-    se.add_argument("--k", type=int, default=50)
-    se.add_argument("--m", type=int, default=3)
-    se.add_argument("--n", type=int, default=3)
-    se.add_argument("--mode", choices=["hierarchical", "filtered", "exact"], default="hierarchical")
-    se.add_argument("--router", choices=ROUTERS, default=ROUTERS[0], help=ROUTER_HELP)
-    se.add_argument("--choice", choices=["best", "mean"], default="best")
-    se.add_argument("--weighted", action="store_true", help="similarity-weighted mean")
-    se.add_argument("--encoder", default="dinov2-siglip")
-    se.add_argument("--model-dir", default=None)
-    se.add_argument("--device", default="auto")
-    se.add_argument("--version", default=None, help="pin a memory version (default: the latest published)")
-    se.set_defaults(func=cmd_search)
+    search_cmd = sub.add_parser("search", parents=[common, stores], help="retrieve neighbours and an N-step snippet for a frame")
+    search_cmd.add_argument("--image", required=True)
+    search_cmd.add_argument("--camera", default="front", help="camera role of the query (frames of that role only)")
+    search_cmd.add_argument("--any-camera", action="store_true", help="search frames of every camera role")
+    add_search_options(search_cmd, defaults.SEARCH_K)
+    search_cmd.add_argument(
+        "--n", type=int, default=defaults.SEARCH_N, help=f"{defaults.HELP['n']} (default {defaults.SEARCH_N})"
+    )
+    search_cmd.add_argument("--weighted", action="store_true", help="with --choice mean: a similarity-weighted mean")
+    search_cmd.add_argument("--encoder", default=defaults.DEFAULT_ENCODER, help=ENCODER_HELP)
+    search_cmd.add_argument("--model-dir", default=None, help=MODEL_DIR_HELP)
+    search_cmd.add_argument("--device", default="auto")
+    search_cmd.add_argument("--version", default=None, help="pin a memory version (default: the latest published)")
+    search_cmd.add_argument("--state", default=None, help="with --key image+state: the query's end-effector position x,y,z")
+    search_cmd.add_argument("--state-dataset", default=None, help="the dataset whose frame (and units) --state is in")
+    search_cmd.set_defaults(func=cmd_search)
 
-    vf = sub.add_parser("verify", parents=[common, stores], help="cross-check counts and ids: lake vs Qdrant vs MongoDB")
-    vf.add_argument("--version", default=None)
-    vf.add_argument("--lake", action="store_true",
-                    help="check the lake version itself: every listed file present and intact, keys unique, references whole")
-    vf.set_defaults(func=cmd_verify)
+    verify_cmd = sub.add_parser("verify", parents=[common, stores], help="cross-check counts and ids: lake vs Qdrant vs MongoDB")
+    verify_cmd.add_argument("--version", default=None)
+    verify_cmd.add_argument(
+        "--lake",
+        action="store_true",
+        help="check the lake version itself: every listed file present and intact, keys unique, references whole",
+    )
+    verify_cmd.set_defaults(func=cmd_verify)
 
-    sv = sub.add_parser("server", parents=[common], help="the local Prefect server rtcache starts on first use")
-    sv.add_argument("action", choices=["status", "start", "stop"], nargs="?", default="status")
-    sv.set_defaults(func=cmd_server)
+    server_cmd = sub.add_parser("server", parents=[common], help="the local Prefect server rtcache starts on first use")
+    server_cmd.add_argument("action", choices=["status", "start", "stop"], nargs="?", default="status")
+    server_cmd.set_defaults(func=cmd_server)
 
-    gc = sub.add_parser("gc", parents=[common], help="remove lake files no version references, and dead runs' staging")
-    gc.add_argument("--dry-run", action="store_true", help="list what would be removed, remove nothing")
-    gc.set_defaults(func=cmd_gc)
+    gc_cmd = sub.add_parser("gc", parents=[common], help="remove lake files no version references, and dead runs' staging")
+    gc_cmd.add_argument("--dry-run", action="store_true", help="list what would be removed, remove nothing")
+    gc_cmd.set_defaults(func=cmd_gc)
 
     ctl = argparse.ArgumentParser(add_help=False)
-    ctl.add_argument("--encoder", default="dinov2-siglip", help="dinov2-siglip (tiny random models unless --model-dir), clip, pixels")
-    ctl.add_argument("--model-dir", default=None)
-    ctl.add_argument("--mode", choices=["hierarchical", "filtered", "exact"], default="hierarchical")
-    ctl.add_argument("--m", type=int, default=3)
-    ctl.add_argument("--router", choices=ROUTERS, default=ROUTERS[0], help=ROUTER_HELP)
-    ctl.add_argument("--k", type=int, default=16)
-    ctl.add_argument("--vinn-k", type=int, default=5)
-    ctl.add_argument("--choice", choices=["best", "mean"], default="best")
+    ctl.add_argument(
+        "--encoder", default=defaults.DEFAULT_ENCODER, help="dinov2-siglip (tiny random models unless --model-dir), clip, pixels"
+    )
+    ctl.add_argument("--model-dir", default=None, help=MODEL_DIR_HELP)
+    add_search_options(ctl, defaults.CONTROL_K)
+    ctl.add_argument(
+        "--vinn-k", type=int, default=defaults.VINN_K, help=f"neighbours the VINN baseline averages (default {defaults.VINN_K})"
+    )
     ctl.add_argument("--seed", type=int, default=0)
     ctl.add_argument("--image-size", type=int, default=128)
 
-    sm = sub.add_parser("sim", parents=[common, ctl], help="run one simulated Panda episode with a controller")
-    sm.add_argument("--view", default="wrist")
-    sm.add_argument("--object", default="mug")
-    sm.add_argument("--controller", default="rtcache")
-    sm.add_argument("--horizon", type=int, default=3)
-    sm.add_argument("--trial", type=int, default=0, help="which seeded test condition")
-    sm.add_argument("--version", default=None)
-    sm.add_argument("--record", default=None, help="write the active view as out.mp4 (H.264) or out.gif")
-    sm.set_defaults(func=cmd_sim)
+    sim_cmd = sub.add_parser("sim", parents=[common, ctl], help="run one simulated Panda episode with a controller")
+    sim_cmd.add_argument("--view", default="wrist")
+    sim_cmd.add_argument("--protocol", default="few-shot", help="few-shot, paper or zero-shot: where the trial's object stands")
+    sim_cmd.add_argument("--object", default="mug")
+    sim_cmd.add_argument("--controller", default="rtcache")
+    sim_cmd.add_argument("--horizon", type=int, default=3)
+    sim_cmd.add_argument("--trial", type=int, default=0, help="which seeded test condition")
+    sim_cmd.add_argument("--version", default=None)
+    sim_cmd.add_argument("--record", default=None, help="write the active view as out.mp4 (H.264) or out.gif")
+    sim_cmd.set_defaults(func=cmd_sim)
 
-    ev = sub.add_parser("eval", parents=[common, ctl], help="the paper's evaluation protocol in simulation")
-    ev.add_argument("--protocol", choices=["few-shot", "zero-shot"], default="few-shot")
-    ev.add_argument("--views", default="wrist,side,front")
-    ev.add_argument("--objects", default="bottle,mug,bowl")
-    ev.add_argument("--trials", type=int, default=3)
-    ev.add_argument("--controllers", default="rtcache,vinn")
-    ev.add_argument("--horizons", default="1,3,5")
-    ev.add_argument("--out", default=None, help="report directory (plots, report.md, eval.json)")
-    ev.set_defaults(func=cmd_eval, orchestrated=True)
+    eval_cmd = sub.add_parser("eval", parents=[common, ctl], help="the paper's evaluation protocol in simulation")
+    eval_cmd.add_argument(
+        "--protocol",
+        default="few-shot",
+        help="few-shot (demos in the memory, uniform test placements), paper (test objects at the demos' spots, a few cm off, "
+        "any yaw) or zero-shot (no in-domain frames)",
+    )
+    eval_cmd.add_argument("--views", default="wrist,side,front")
+    eval_cmd.add_argument("--objects", default="bottle,mug,bowl")
+    eval_cmd.add_argument("--trials", type=int, default=3)
+    eval_cmd.add_argument("--controllers", default="rtcache,vinn")
+    eval_cmd.add_argument("--horizons", default="1,3,5")
+    eval_cmd.add_argument("--out", default=None, help="report directory (plots, report.md, eval.json)")
+    eval_cmd.set_defaults(func=cmd_eval, orchestrated=True)
 
-    an = sub.add_parser("anchor", parents=[common, ctl], help="single-episode anchoring: a push task before/after one appended demo")
-    an.add_argument("--views", default="wrist,side,front")
-    an.add_argument("--trials", type=int, default=3)
-    an.add_argument("--horizon", type=int, default=3)
-    an.set_defaults(func=cmd_anchor, orchestrated=True)
+    anchor_cmd = sub.add_parser(
+        "anchor", parents=[common, ctl], help="single-episode anchoring: a push task before/after one appended demo"
+    )
+    anchor_cmd.add_argument("--views", default="wrist,side,front")
+    anchor_cmd.add_argument("--trials", type=int, default=3)
+    anchor_cmd.add_argument("--horizon", type=int, default=3)
+    anchor_cmd.set_defaults(func=cmd_anchor, orchestrated=True)
 
-    m = sub.add_parser("models", help="model utilities")
-    msub = m.add_subparsers(dest="models_command", required=True)
-    t = msub.add_parser("init-tiny", parents=[common], help="write tiny random DINOv2, SigLIP and CLIP models")
-    t.add_argument("--out", required=True)
-    t.add_argument("--seed", type=int, default=0)
-    t.set_defaults(func=cmd_models_init_tiny)
-    return p
+    models_cmd = sub.add_parser("models", help="model utilities")
+    msub = models_cmd.add_subparsers(dest="models_command", required=True)
+    init_tiny_cmd = msub.add_parser("init-tiny", parents=[common], help="write tiny random DINOv2, SigLIP and CLIP models")
+    init_tiny_cmd.add_argument("--out", required=True)
+    init_tiny_cmd.add_argument("--seed", type=int, default=0)
+    init_tiny_cmd.set_defaults(func=cmd_models_init_tiny)
+    return parser
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -696,7 +939,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except Exception as exc:  # the interface is one line, never a trace
         if os.environ.get("RTCACHE_DEBUG"):
             raise
-        print(f"rtcache: internal error: {type(exc).__name__}: {one_line(exc)} (set RTCACHE_DEBUG=1 for the trace)", file=sys.stderr)
+        print(
+            f"rtcache: internal error: {type(exc).__name__}: {one_line(exc)} (set RTCACHE_DEBUG=1 for the trace)", file=sys.stderr
+        )
         return EXIT_INTERNAL
 
 

@@ -30,7 +30,7 @@ def _step(argv: list[str]) -> None:
         raise SystemExit(1)
 
 
-def run(out: str, episodes: int = 4, seed: int = 0) -> int:
+def run_demo(out: str, episodes: int = 4, seed: int = 0) -> int:
     fixtures = os.path.join(out, "fixtures")
     root = os.path.join(out, "root")
     shutil.rmtree(root, ignore_errors=True)
@@ -54,17 +54,17 @@ def run(out: str, episodes: int = 4, seed: int = 0) -> int:
     _step(["versions", "--root", root, "--diff", "v3", "v4"])
     for sql in QUERIES:
         _step(["query", sql, "--root", root])
-    print(f"\nDemo lake at {root}. Try: .venv/bin/rtcache query \"SELECT * FROM datasets\" --root {root}")
+    print(f'\nDemo lake at {root}. Try: .venv/bin/rtcache query "SELECT * FROM datasets" --root {root}')
     return 0
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--out", default="demo-data")
-    p.add_argument("--episodes", type=int, default=4)
-    p.add_argument("--seed", type=int, default=0)
-    a = p.parse_args(argv)
-    return run(a.out, a.episodes, a.seed)
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--out", default="demo-data")
+    parser.add_argument("--episodes", type=int, default=4)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    return run_demo(args.out, args.episodes, args.seed)
 
 
 if __name__ == "__main__":

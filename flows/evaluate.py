@@ -10,7 +10,10 @@ from prefect import flow, task
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.cache_policies import NO_CACHE
 
-from runtime.evaluate import EvalConfig, evaluate
+from flows.evaluation.config import EvalConfig
+from flows.evaluation.grid import evaluate
+from schemas import defaults
+from schemas.defaults import DEFAULT_ENCODER
 
 
 @task(name="evaluate-grid", cache_policy=NO_CACHE)
@@ -29,24 +32,42 @@ def evaluate_flow(
     controllers: list[str] = ("rtcache", "vinn"),
     horizons: list[int] = (1, 3, 5),
     seed: int = 0,
-    encoder: str = "dinov2-siglip",
+    encoder: str = DEFAULT_ENCODER,
     model_dir: Optional[str] = None,
-    mode: str = "hierarchical",
-    m: int = 3,
-    k: int = 16,
-    vinn_k: int = 5,
-    choice: str = "best",
+    mode: str = defaults.SEARCH_MODE,
+    m: int = defaults.SEARCH_M,
+    k: int = defaults.CONTROL_K,
+    vinn_k: int = defaults.VINN_K,
+    choice: str = defaults.DEFAULT_CHOICE,
     image_size: int = 128,
-    router: str = "subcentroid",
+    router: str = defaults.DEFAULT_ROUTER,
+    key: str = defaults.DEFAULT_KEY,
+    state_weight: float = defaults.STATE_WEIGHT,
 ) -> dict[str, Any]:
     """RT-Cache vs VINN on the simulated Panda: the JSON document of `rtcache eval --json`."""
-    cfg = EvalConfig(protocol=protocol, views=list(views), objects=list(objects), trials=trials,
-                     controllers=list(controllers), horizons=[int(h) for h in horizons], seed=seed, encoder=encoder,
-                     model_dir=model_dir, mode=mode, m=m, k=k, vinn_k=vinn_k, choice=choice, router=router,
-                     image_size=image_size)
+    cfg = EvalConfig(
+        protocol=protocol,
+        views=list(views),
+        objects=list(objects),
+        trials=trials,
+        controllers=list(controllers),
+        horizons=[int(h) for h in horizons],
+        seed=seed,
+        encoder=encoder,
+        model_dir=model_dir,
+        mode=mode,
+        m=m,
+        k=k,
+        vinn_k=vinn_k,
+        choice=choice,
+        router=router,
+        image_size=image_size,
+        key=key,
+        state_weight=state_weight,
+    )
     doc = evaluate_task(root, cfg, out)
-    table = [{kk: (str(v) if isinstance(v, dict) else v) for kk, v in r.items()} for r in doc["rows"]]
+    table = [{name: (str(v) if isinstance(v, (dict, list)) else v) for name, v in r.items()} for r in doc["rows"]]
     create_table_artifact(table, key="rtcache-eval-rows", description=f"{protocol} evaluation, encoder {encoder}")
-    md = Path(doc["report"]["report"]).read_text() if doc.get("report") else f"rows: {len(doc['rows'])}"
-    create_markdown_artifact(md, key="rtcache-eval-report", description=f"{protocol} evaluation report")
+    markdown = Path(doc["report"]["report"]).read_text() if doc.get("report") else f"rows: {len(doc['rows'])}"
+    create_markdown_artifact(markdown, key="rtcache-eval-report", description=f"{protocol} evaluation report")
     return doc

@@ -3,31 +3,34 @@ encoder's embeddings of a version."""
 
 from __future__ import annotations
 
-import copy
-from dataclasses import asdict
 import os
 import time
+from dataclasses import asdict
 from typing import Any, Optional
 
 import pyarrow.parquet as pq
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 
+from catalog.artifacts import AnnArtifact, IndexArtifact
 from catalog.drafts import add_files
 from catalog.versions import Version, commit_version, get_version
+from lake.files import FileEntry, lake_dir, publish_staged, remove_staging
+from schemas.defaults import DEFAULT_ENCODER
 from schemas.errors import RTCacheError
 from transforms.ann import ANN_TABLES, AnnParams, segments_from_entries
 from transforms.sampling import write_mmap_sidecars
 from transforms.tasks import EmbeddingsTask, IndexParams
-from warehouse.lake import FileEntry, lake_dir, publish_staged, remove_staging
 
 
 def _embeddings_outputs(version: Version, encoder: str) -> list[str]:
-    art = version.artifacts.get("embeddings", {}).get(encoder)
-    if not art:
-        have = ", ".join(version.artifacts.get("embeddings", {})) or "none"
-        raise RTCacheError(f"version {version.id} has no embeddings for encoder {encoder!r} (have: {have}); run `rtcache embed` first")
-    return list(art["outputs"])
+    art = version.artifacts.embeddings.get(encoder)
+    if art is None:
+        have = ", ".join(version.artifacts.embeddings) or "none"
+        raise RTCacheError(
+            f"version {version.id} has no embeddings for encoder {encoder!r} (have: {have}); run `rtcache embed` first"
+        )
+    return list(art.outputs)
 
 
 @task(name="plan-index", cache_policy=NO_CACHE)
@@ -36,28 +39,26 @@ def plan_index_task(root: str, params: IndexParams, version: Optional[str]) -> t
         raise RTCacheError("--sample-size must be at least 1")
     if params.sampling not in ("random", "cluster"):
         raise RTCacheError(f"unknown sampling {params.sampling!r} (random or cluster)")
-    v = get_version(root, version)
-    outputs = set(_embeddings_outputs(v, params.encoder))
+    found = get_version(root, version)
+    outputs = set(_embeddings_outputs(found, params.encoder))
     lake = lake_dir(root)
-    return v, [EmbeddingsTask(e.dataset, str(lake / e.path)) for e in v.files("embeddings") if e.path in outputs]
+    return found, [EmbeddingsTask(e.dataset, str(lake / e.path)) for e in found.files("embeddings") if e.path in outputs]
 
 
 def index_up_to_date(version: Version, params: IndexParams) -> bool:
     """Input key of the index: same parameters and built from exactly the current embeddings (appends
     fold their frames in and extend `built_from`), so rebuilding would reproduce it."""
-    idx = version.artifacts.get("index", {}).get(params.encoder)
-    if not idx:
+    idx = version.artifacts.index.get(params.encoder)
+    if idx is None or params.encoder not in version.artifacts.ann:  # no ANN: built before the segments existed
         return False
-    ann = version.artifacts.get("ann", {}).get(params.encoder)
-    if not ann:  # built before the ANN segments existed
-        return False
-    same = (idx["sample_size"], idx["sampling"], idx["seed"], idx.get("clusters")) == (
-        params.sample_size, params.sampling, params.seed, params.clusters)
-    return same and sorted(idx.get("built_from", [])) == sorted(_embeddings_outputs(version, params.encoder))
+    same = idx.same_params(params.sample_size, params.sampling, params.seed, params.clusters)
+    return same and sorted(idx.built_from) == sorted(_embeddings_outputs(version, params.encoder))
 
 
 @task(name="run-index-pipeline", cache_policy=NO_CACHE)
-def index_pipeline_task(tasks: list[EmbeddingsTask], params: IndexParams, root: str, staging: str, pipeline_args: list[str]) -> list[FileEntry]:
+def index_pipeline_task(
+    tasks: list[EmbeddingsTask], params: IndexParams, root: str, staging: str, pipeline_args: list[str]
+) -> list[FileEntry]:
     if not tasks:
         return []
     from transforms.index import run_index_pipeline  # Beam: only when there is work
@@ -68,11 +69,11 @@ def index_pipeline_task(tasks: list[EmbeddingsTask], params: IndexParams, root: 
 def index_stats(lake, files: list[FileEntry], sidecars: dict[str, Any], params: IndexParams) -> dict[str, Any]:
     """Per dataset and camera: frames, sampled rows, the fraction sampled, and a note when S > frames."""
     totals: dict[tuple[str, Optional[str]], int] = {}
-    for f in files:
-        if f.table == "centroids":
-            t = pq.read_table(lake / f.path, columns=["dataset", "camera", "count"]).to_pylist()
-            for r in t:
-                totals[(r["dataset"], r["camera"])] = int(r["count"])
+    for entry in files:
+        if entry.table == "centroids":
+            table_rows = pq.read_table(lake / entry.path, columns=["dataset", "camera", "count"]).to_pylist()
+            for row in table_rows:
+                totals[(row["dataset"], row["camera"])] = int(row["count"])
     out: dict[str, Any] = {}
     for ds, cams in sidecars.items():
         for cam, info in cams.items():
@@ -85,13 +86,19 @@ def index_stats(lake, files: list[FileEntry], sidecars: dict[str, Any], params: 
             out.setdefault(ds, {})[cam] = rec
         ds_total = totals.get((ds, None), sum(c["frames"] for c in out[ds].values()))
         rows = sum(c["rows"] for c in out[ds].values())
-        out[ds]["_dataset"] = {"frames": ds_total, "rows": rows, "fraction": round(rows / ds_total, 6) if ds_total else 0.0,
-                               **cams.get("_dataset", {})}
+        out[ds]["_dataset"] = {
+            "frames": ds_total,
+            "rows": rows,
+            "fraction": round(rows / ds_total, 6) if ds_total else 0.0,
+            **cams.get("_dataset", {}),
+        }
     return out
 
 
 @task(name="commit-index", cache_policy=NO_CACHE)
-def commit_index_task(root: str, params: IndexParams, built_from: Version, files: list[FileEntry], staging: str) -> tuple[Version, bool, dict]:
+def commit_index_task(
+    root: str, params: IndexParams, built_from: Version, files: list[FileEntry], staging: str
+) -> tuple[Version, bool, dict]:
     lake = lake_dir(root)
     source_outputs = sorted(_embeddings_outputs(built_from, params.encoder))
     stats: dict[str, Any] = {}
@@ -104,17 +111,19 @@ def commit_index_task(root: str, params: IndexParams, built_from: Version, files
         published = [e for e in published if e.table not in ANN_TABLES]
         sidecars = write_mmap_sidecars(lake, published, params)
         stats.update(index_stats(lake, published, sidecars, params))
-        old = set(parent.artifacts.get("index", {}).get(params.encoder, {}).get("outputs", []))
-        artifacts = copy.deepcopy(parent.artifacts)
-        artifacts.setdefault("index", {})[params.encoder] = {
-            "sample_size": params.sample_size, "sampling": params.sampling, "seed": params.seed,
-            "clusters": params.clusters, "built_from": source_outputs,
-            "outputs": sorted(e.path for e in published), "datasets": stats,
-        }
-        artifacts.setdefault("ann", {})[params.encoder] = {
-            "params": asdict(AnnParams()),
-            "built_from": source_outputs, "datasets": segments,
-        }
+        previous = parent.artifacts.index.get(params.encoder)
+        old = set(previous.outputs) if previous else set()
+        index = IndexArtifact(
+            params.sample_size,
+            params.sampling,
+            params.seed,
+            params.clusters,
+            tuple(source_outputs),
+            tuple(sorted(e.path for e in published)),
+            dict(stats),
+        )
+        ann = AnnArtifact.from_dict({"params": asdict(AnnParams()), "built_from": source_outputs, "datasets": segments})
+        artifacts = parent.artifacts.with_index(params.encoder, index).with_ann(params.encoder, ann)
         return add_files(parent, "index", published, artifacts, drop=lambda e: e.path in old)
 
     version, created = commit_version(root, build)
@@ -125,7 +134,7 @@ def commit_index_task(root: str, params: IndexParams, built_from: Version, files
 @flow(name="index")
 def index_flow(
     root: str = ".rtcache",
-    encoder: str = "dinov2-siglip",
+    encoder: str = DEFAULT_ENCODER,
     sample_size: int = 5000,
     sampling: str = "random",
     seed: int = 0,
@@ -138,22 +147,39 @@ def index_flow(
     params = IndexParams(encoder, sample_size, sampling, seed, clusters)
     built_from, tasks = plan_index_task(root, params, version)
     if version is None and index_up_to_date(built_from, params):
-        idx = built_from.artifacts["index"][encoder]
+        idx = built_from.artifacts.index[encoder]
         return {
-            "version": built_from.id, "parent": built_from.parent, "content_hash": built_from.content_hash, "created": False,
-            "encoder": encoder, "sample_size": sample_size, "sampling": sampling, "seed": seed, "built_from": built_from.id,
-            "datasets": idx.get("datasets", {}), "notes": ["index already up to date with these embeddings and parameters"],
+            "version": built_from.id,
+            "parent": built_from.parent,
+            "content_hash": built_from.content_hash,
+            "created": False,
+            "encoder": encoder,
+            "sample_size": sample_size,
+            "sampling": sampling,
+            "seed": seed,
+            "built_from": built_from.id,
+            "datasets": idx.datasets,
+            "notes": ["index already up to date with these embeddings and parameters"],
             "wall_s": round(time.perf_counter() - t0, 3),
         }
     staging = f"staging/{time.time_ns()}-{os.getpid()}"
     try:
         files = index_pipeline_task(tasks, params, root, staging, pipeline_args or [])
-        v, created, stats = commit_index_task(root, params, built_from, files, staging)
+        version, created, stats = commit_index_task(root, params, built_from, files, staging)
     finally:
         remove_staging(lake_dir(root), staging)
     notes = [c["note"] for ds in stats.values() for c in ds.values() if c.get("note")]
     return {
-        "version": v.id, "parent": v.parent, "content_hash": v.content_hash, "created": created, "encoder": encoder,
-        "sample_size": sample_size, "sampling": sampling, "seed": seed, "built_from": built_from.id,
-        "datasets": stats, "notes": notes, "wall_s": round(time.perf_counter() - t0, 3),
+        "version": version.id,
+        "parent": version.parent,
+        "content_hash": version.content_hash,
+        "created": created,
+        "encoder": encoder,
+        "sample_size": sample_size,
+        "sampling": sampling,
+        "seed": seed,
+        "built_from": built_from.id,
+        "datasets": stats,
+        "notes": notes,
+        "wall_s": round(time.perf_counter() - t0, 3),
     }

@@ -4,20 +4,22 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 
-from catalog.faults import kill_point
-from catalog.drafts import accounted_episodes, dataset_record, dummy_frames, replace_datasets
+from catalog.artifacts import DatasetRecord
+from catalog.drafts import dataset_record, dummy_frames, replace_datasets
 from catalog.versions import Version, commit_version, current_version
+from lake.faults import kill_point
+from lake.files import FileEntry, lake_dir, publish_staged, remove_staging
 from schemas.errors import RTCacheError
 from schemas.spec import load_spec_file
 from transforms.plan import DatasetPlan, plan_ingest
 from transforms.registry import resolve_specs
-from warehouse.lake import FileEntry, lake_dir, publish_staged, remove_staging
 
 
 @task(name="plan-ingest", cache_policy=NO_CACHE)
@@ -27,34 +29,44 @@ def plan_task(sources: Sequence[str], spec_files: Sequence[str], splits: Optiona
 
 
 @task(name="run-ingest-pipeline", cache_policy=NO_CACHE)
-def pipeline_task(plans: list[DatasetPlan], root: str, staging: str, pipeline_args: Sequence[str], progress: bool) -> list[FileEntry]:
+def pipeline_task(
+    plans: list[DatasetPlan], root: str, staging: str, pipeline_args: Sequence[str], progress: bool
+) -> list[FileEntry]:
     tasks = [t for p in plans if p.filter_reason is None for t in p.tasks()]
     if not tasks:
         return []
     from transforms.ingest import run_ingest_pipeline  # Beam and TensorFlow: only when there is work
+
     specs = {p.name: p.spec for p in plans}
     return run_ingest_pipeline(tasks, specs, str(lake_dir(root)), staging, pipeline_args, progress=progress)
 
 
-def _dataset_records(plans: list[DatasetPlan], files: list[FileEntry], lake) -> dict[str, dict[str, Any]]:
+def _dataset_records(plans: list[DatasetPlan], files: list[FileEntry], lake) -> dict[str, DatasetRecord]:
     records = {}
-    for p in plans:
-        mine = [f for f in files if f.dataset == p.name]
-        filtered = p.source.expected_episodes if p.filter_reason else 0
+    for plan in plans:
+        mine = [f for f in files if f.dataset == plan.name]
+        filtered = plan.source.expected_episodes if plan.filter_reason else 0
         rec = dataset_record(
-            hz=p.spec.hz, kind=p.spec.action.kind, status="filtered" if p.filter_reason else "ingested",
-            reason=p.filter_reason, source=p.source.path, input_hash=p.input_hash, spec_hash=p.spec.config_hash(),
-            episodes_in=p.source.expected_episodes, files=mine, episodes_filtered=filtered,
+            hz=plan.spec.hz,
+            kind=plan.spec.action.kind,
+            status="filtered" if plan.filter_reason else "ingested",
+            reason=plan.filter_reason,
+            source=plan.source.path,
+            input_hash=plan.input_hash,
+            spec_hash=plan.spec.config_hash(),
+            episodes_in=plan.source.expected_episodes,
+            files=mine,
+            episodes_filtered=filtered,
             frames_dummy=dummy_frames(lake, mine),
         )
-        rec["splits"] = list(p.source.splits)
-        accounted = accounted_episodes(rec)
-        if accounted != rec["episodes_in"]:
+        rec = replace(rec, splits=tuple(plan.source.splits))
+        accounted = rec.accounted_episodes()
+        if accounted != rec.episodes_in:
             raise RTCacheError(
-                f"{p.source.path}: counts do not add up: dataset_info.json lists {rec['episodes_in']} episodes, "
+                f"{plan.source.path}: counts do not add up: dataset_info.json lists {rec.episodes_in} episodes, "
                 f"ingest accounted for {accounted}"
             )
-        records[p.name] = rec
+        records[plan.name] = rec
     return records
 
 
@@ -77,7 +89,9 @@ def commit_task(root: str, plans: list[DatasetPlan], files: list[FileEntry], sta
 
 
 def _same_inputs(plans: list[DatasetPlan], current: Optional[Version]) -> bool:
-    return current is not None and all(current.datasets.get(p.name, {}).get("input_hash") == p.input_hash for p in plans)
+    return current is not None and all(
+        p.name in current.datasets and current.datasets[p.name].input_hash == p.input_hash for p in plans
+    )
 
 
 def _damaged(root: str, plans: list[DatasetPlan], current: Optional[Version]) -> list[str]:
@@ -87,16 +101,28 @@ def _damaged(root: str, plans: list[DatasetPlan], current: Optional[Version]) ->
     return [d.path for d in file_damage(lake_dir(root), current.tables, {p.name for p in plans})] if current else []
 
 
-def ingest_report(version: Version, names: Sequence[str], created: bool, wall_s: float,
-                  parent: Optional[Version] = None) -> dict[str, Any]:
-    keys = ("status", "reason", "splits", "episodes_in", "episodes_ingested", "episodes_quarantined", "episodes_filtered",
-            "episodes_duplicate", "steps", "frames", "frames_dummy")
+def ingest_report(
+    version: Version, names: Sequence[str], created: bool, wall_s: float, parent: Optional[Version] = None
+) -> dict[str, Any]:
+    keys = (
+        "status",
+        "reason",
+        "splits",
+        "episodes_in",
+        "episodes_ingested",
+        "episodes_quarantined",
+        "episodes_filtered",
+        "episodes_duplicate",
+        "steps",
+        "frames",
+        "frames_dummy",
+    )
     return {
         "version": version.id,
         "parent": version.parent,
         "content_hash": version.content_hash,
         "created": created,
-        "datasets": {n: {k: version.datasets[n].get(k) for k in keys} for n in names},
+        "datasets": {n: {k: version.datasets[n].to_dict().get(k) for k in keys} for n in names},
         # datasets of a parent written under another lake schema are not carried into this version
         "datasets_not_carried": sorted(set(parent.datasets) - set(version.datasets)) if parent and created else [],
         "wall_s": round(wall_s, 3),

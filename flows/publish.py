@@ -7,10 +7,11 @@ from __future__ import annotations
 from typing import Any, Optional
 
 from prefect import flow, task
-from pydantic import SecretStr
 from prefect.cache_policies import NO_CACHE
+from pydantic import SecretStr
 
 from catalog.versions import get_version
+from flows.secrets import resolve_secret_block
 from warehouse.mongo import DEFAULT_COLLECTION, DEFAULT_DB
 from warehouse.publish import publish_mongo, qdrant_target, sync_qdrant
 from warehouse.state import record_state
@@ -24,7 +25,7 @@ def publish_qdrant_task(root: str, version_id: str, url: Optional[str], path: Op
 
 @task(name="publish-mongodb", retries=2, retry_delay_seconds=[1, 3], cache_policy=NO_CACHE)
 def publish_mongo_task(root: str, version_id: str, uri: str, database: str, collection: str) -> dict[str, Any]:
-    result = publish_mongo(root, get_version(root, version_id), uri, database, collection)
+    result = publish_mongo(root, get_version(root, version_id), resolve_secret_block(uri), database, collection)
     record_state(root, f"mongodb:{result['endpoint']}/{database}/{collection}", result)  # the endpoint: no credentials
     return result
 
@@ -40,8 +41,8 @@ def publish_flow(
     mongo_collection: str = DEFAULT_COLLECTION,
 ) -> dict[str, Any]:
     """Publish to Qdrant (a server by URL, else embedded local mode under ROOT) and, given a URI, MongoDB."""
-    v = get_version(root, version)
-    out: dict[str, Any] = {"version": v.id, "qdrant": publish_qdrant_task(root, v.id, qdrant_url, qdrant_path)}
+    to_publish = get_version(root, version)
+    out: dict[str, Any] = {"version": to_publish.id, "qdrant": publish_qdrant_task(root, to_publish.id, qdrant_url, qdrant_path)}
     if mongo_uri:
-        out["mongodb"] = publish_mongo_task(root, v.id, mongo_uri, mongo_db, mongo_collection)
+        out["mongodb"] = publish_mongo_task(root, to_publish.id, mongo_uri, mongo_db, mongo_collection)
     return out

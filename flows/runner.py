@@ -38,7 +38,7 @@ import time
 from pathlib import Path
 from typing import Optional
 
-from catalog.processes import pid_alive
+from lake.processes import pid_alive
 
 SOCKET = "rtcache-runner.sock"
 STATE = "rtcache-runner.json"
@@ -46,11 +46,29 @@ STARTING = "rtcache-runner.starting"
 LOG = "rtcache-runner.log"
 CHILD = "RTCACHE_RUNNER_CHILD"  # set in a command the runner runs: it runs in-process, never nested
 REPO = Path(__file__).resolve().parents[1]
-PACKAGES = ("flows", "transforms", "schemas", "catalog", "warehouse", "runtime")
-LIGHT = ("prefect.main", "flows.cli", "flows.ingest", "flows.embed", "flows.index", "flows.publish", "flows.build_memory",
-         "flows.append_episodes")
-HEAVY = ("apache_beam", "apache_beam.ml.inference.base", "tensorflow_datasets", "tensorflow.core.example.example_pb2",
-         "torch", "transformers", "scipy.spatial.transform", "pyarrow.parquet", "duckdb", "flows.evaluate")
+PACKAGES = ("flows", "sim", "runtime", "warehouse", "transforms", "catalog", "lake", "schemas")  # the rooms (pyproject.toml)
+LIGHT = (
+    "prefect.main",
+    "flows.cli",
+    "flows.ingest",
+    "flows.embed",
+    "flows.index",
+    "flows.publish",
+    "flows.build_memory",
+    "flows.append_episodes",
+)
+HEAVY = (
+    "apache_beam",
+    "apache_beam.ml.inference.base",
+    "tensorflow_datasets",
+    "tensorflow.core.example.example_pb2",
+    "torch",
+    "transformers",
+    "scipy.spatial.transform",
+    "pyarrow.parquet",
+    "duckdb",
+    "flows.evaluate",
+)
 FORWARDED = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
@@ -63,16 +81,16 @@ def _home() -> Path:
 def fingerprint() -> str:
     """The Python executable and every project source file (path, size, mtime): a runner serves only
     callers that would run the very same code."""
-    h = hashlib.sha1(sys.executable.encode())
+    digest = hashlib.sha1(sys.executable.encode())
     for pkg in PACKAGES:
-        for p in sorted((REPO / pkg).rglob("*")):
-            if p.suffix in (".py", ".json") and "__pycache__" not in p.parts:
-                st = p.stat()
-                h.update(f"{p.relative_to(REPO)}|{st.st_size}|{st.st_mtime_ns}".encode())
-    return h.hexdigest()
+        for path in sorted((REPO / pkg).rglob("*")):
+            if path.suffix in (".py", ".json") and "__pycache__" not in path.parts:
+                stat = path.stat()
+                digest.update(f"{path.relative_to(REPO)}|{stat.st_size}|{stat.st_mtime_ns}".encode())
+    return digest.hexdigest()
 
 
-def read_state(home: Optional[Path] = None) -> Optional[dict]:
+def read_runner_state(home: Optional[Path] = None) -> Optional[dict]:
     try:
         return json.loads(((home or _home()) / STATE).read_text())
     except (OSError, ValueError):
@@ -80,8 +98,7 @@ def read_state(home: Optional[Path] = None) -> Optional[dict]:
 
 
 def enabled() -> bool:
-    return (os.environ.get("RTCACHE_RUNNER", "on").lower() not in ("off", "0", "false", "no")
-            and not os.environ.get(CHILD))
+    return os.environ.get("RTCACHE_RUNNER", "on").lower() not in ("off", "0", "false", "no") and not os.environ.get(CHILD)
 
 
 # --- the caller ----------------------------------------------------------------------------------
@@ -99,16 +116,23 @@ def _starting_pid(home: Path) -> Optional[int]:
 
 def _spawn() -> None:
     home = _home()
-    st = read_state(home)
-    if (st and pid_alive(st["pid"]) and st.get("fingerprint") == fingerprint()) or _starting_pid(home):
+    state = read_runner_state(home)
+    if (state and pid_alive(state["pid"]) and state.get("fingerprint") == fingerprint()) or _starting_pid(home):
         return
-    if st and pid_alive(st["pid"]):  # a stale runner (the code changed): replace it
-        os.kill(st["pid"], signal.SIGTERM)
+    if state and pid_alive(state["pid"]):  # a stale runner (the code changed): replace it
+        os.kill(state["pid"], signal.SIGTERM)
     home.mkdir(parents=True, exist_ok=True)
     log = open(home / LOG, "ab")
     env = {k: v for k, v in os.environ.items() if k not in (CHILD, "PREFECT_API_URL")}
-    proc = subprocess.Popen([sys.executable, "-m", "flows.runner"], stdin=subprocess.DEVNULL, stdout=log, stderr=log,
-                            start_new_session=True, cwd=str(REPO), env={**env, "PREFECT_HOME": str(home)})
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "flows.runner_process"],
+        stdin=subprocess.DEVNULL,
+        stdout=log,
+        stderr=log,
+        start_new_session=True,
+        cwd=str(REPO),
+        env={**env, "PREFECT_HOME": str(home)},
+    )
     (home / STARTING).write_text(str(proc.pid))
 
 
@@ -126,8 +150,8 @@ def run(argv: list[str]) -> Optional[int]:
     if not enabled():
         return None
     home = _home()
-    st = read_state(home)
-    if not st or not pid_alive(st["pid"]) or st.get("fingerprint") != fingerprint():
+    state = read_runner_state(home)
+    if not state or not pid_alive(state["pid"]) or state.get("fingerprint") != fingerprint():
         _start_later()
         return None
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -135,7 +159,7 @@ def run(argv: list[str]) -> Optional[int]:
         sock.settimeout(2.0)
         sock.connect(str(home / SOCKET))
         sock.settimeout(None)
-        header = json.dumps({"argv": argv, "env": dict(os.environ), "cwd": os.getcwd(), "fingerprint": st["fingerprint"]})
+        header = json.dumps({"argv": argv, "env": dict(os.environ), "cwd": os.getcwd(), "fingerprint": state["fingerprint"]})
         socket.send_fds(sock, [header.encode() + b"\n"], [0, 1, 2])
     except OSError:
         sock.close()
@@ -146,13 +170,14 @@ def run(argv: list[str]) -> Optional[int]:
 
 def _wait(sock: socket.socket) -> int:
     """Forward signals to the child until it reports how it ended; then end the same way."""
+
     def forward(signum, frame):
         try:
             sock.sendall(json.dumps({"signal": signum}).encode() + b"\n")
         except OSError:
             pass
 
-    previous = {s: signal.signal(s, forward) for s in FORWARDED}
+    previous = {signum: signal.signal(signum, forward) for signum in FORWARDED}
     buf = b""
     try:
         while b"\n" not in buf:
@@ -165,8 +190,8 @@ def _wait(sock: socket.socket) -> int:
                 return 3
             buf += chunk
     finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
         sock.close()
     end = json.loads(buf.split(b"\n", 1)[0])
     if "signal" in end:
@@ -177,11 +202,13 @@ def _wait(sock: socket.socket) -> int:
 
 # --- the runner ----------------------------------------------------------------------------------
 
+
 class Runner:
     """One select loop: accept a command, fork its child, forward signals, report how it ended."""
 
-    def __init__(self, home: Path):
+    def __init__(self, home: Path, command):
         self.home = home
+        self.command = command  # argv -> exit code: flows/cli.py main, given by flows/runner_process.py
         self.sel = selectors.DefaultSelector()
         self.children: dict[int, socket.socket] = {}
         self.by_sock: dict[socket.socket, int] = {}
@@ -246,8 +273,8 @@ class Runner:
                 other.close()
             conn.close()
             signal.set_wakeup_fd(-1)
-            for s in (signal.SIGCHLD, signal.SIGTERM, signal.SIGHUP):
-                signal.signal(s, signal.SIG_DFL)
+            for signum in (signal.SIGCHLD, signal.SIGTERM, signal.SIGHUP):
+                signal.signal(signum, signal.SIG_DFL)
             signal.signal(signal.SIGINT, signal.default_int_handler)
             for target, fd in zip((0, 1, 2), fds):
                 os.dup2(fd, target)
@@ -262,9 +289,7 @@ class Runner:
                 from prefect.context import refresh_global_settings_context
 
                 refresh_global_settings_context()
-            from flows.cli import main
-
-            code = main(request["argv"])
+            code = self.command(request["argv"])
         except SystemExit as exc:
             code = exc.code if isinstance(exc.code, int) else 1
         except BaseException:  # the command's own errors are handled by main; this is a last resort
@@ -336,9 +361,12 @@ def _reopen_std_streams() -> None:
     for fd, name, mode in ((0, "stdin", "r"), (1, "stdout", "w"), (2, "stderr", "w")):
         raw = io.FileIO(fd, mode, closefd=False)
         tty = os.isatty(fd)
-        stream = io.TextIOWrapper(io.BufferedReader(raw) if mode == "r" else io.BufferedWriter(raw),
-                                  encoding="utf-8", errors="backslashreplace" if fd == 2 else "strict",
-                                  line_buffering=tty or fd == 2)
+        stream = io.TextIOWrapper(
+            io.BufferedReader(raw) if mode == "r" else io.BufferedWriter(raw),
+            encoding="utf-8",
+            errors="backslashreplace" if fd == 2 else "strict",
+            line_buffering=tty or fd == 2,
+        )
         setattr(sys, name, stream)
         setattr(sys, f"__{name}__", stream)
 
@@ -346,8 +374,8 @@ def _reopen_std_streams() -> None:
 def stop(home: Optional[Path] = None, timeout_s: float = 20.0) -> bool:
     """Stop the runner (and one still preloading); True when one was running."""
     home = home or _home()
-    st = read_state(home)
-    pids = [p for p in ((st or {}).get("pid"), _starting_pid(home)) if p and pid_alive(p)]
+    state = read_runner_state(home)
+    pids = [p for p in ((state or {}).get("pid"), _starting_pid(home)) if p and pid_alive(p)]
     for pid in pids:
         os.kill(pid, signal.SIGTERM)
     deadline = time.monotonic() + timeout_s
@@ -359,16 +387,21 @@ def stop(home: Optional[Path] = None, timeout_s: float = 20.0) -> bool:
 
 def status(home: Optional[Path] = None) -> dict:
     home = home or _home()
-    st = read_state(home)
-    up = bool(st and pid_alive(st["pid"]))
-    out = {"enabled": enabled(), "running": up, "log": str(home / LOG)}
-    if up:
-        out.update(pid=st["pid"], fresh=st.get("fingerprint") == fingerprint(), preload=st.get("preload"),
-                   uptime_s=round(time.time() - st["started"], 1))
+    state = read_runner_state(home)
+    running = bool(state and pid_alive(state["pid"]))
+    out = {"enabled": enabled(), "running": running, "log": str(home / LOG)}
+    if running:
+        out.update(
+            pid=state["pid"],
+            fresh=state.get("fingerprint") == fingerprint(),
+            preload=state.get("preload"),
+            uptime_s=round(time.time() - state["started"], 1),
+        )
     return out
 
 
-def main() -> int:
+def main(command) -> int:
+    """Preload, listen, serve commands with `command(argv) -> exit code` until idle or stopped."""
     home = _home()
     home.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
@@ -396,14 +429,10 @@ def main() -> int:
     os.replace(tmp, home / STATE)
     (home / STARTING).unlink(missing_ok=True)
     try:
-        Runner(home).serve(listener)
+        Runner(home, command).serve(listener)
     finally:
-        current = read_state(home)
+        current = read_runner_state(home)
         if current and current.get("pid") == os.getpid():
             (home / STATE).unlink(missing_ok=True)
             path.unlink(missing_ok=True)
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

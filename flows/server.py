@@ -34,7 +34,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Optional
 
-from catalog.processes import pid_alive
+from lake.processes import pid_alive
 from schemas.errors import RTCacheError
 
 STATE = "rtcache-server.json"
@@ -47,8 +47,17 @@ POLL_S = 2.0
 # Server loop services a CLI run never needs (schedules, workers, automations are for a server you run
 # yourself); off, the idle server costs ~0 CPU instead of ~5% of a core. Kept: the event persister
 # and the task-run recorder, which put task runs and their states in the UI.
-IDLE_SERVICES = ("scheduler", "late_runs", "foreman", "cancellation_cleanup", "pause_expirations", "repossessor",
-                 "cleanup_reconciler", "triggers", "event_logger")
+IDLE_SERVICES = (
+    "scheduler",
+    "late_runs",
+    "foreman",
+    "cancellation_cleanup",
+    "pause_expirations",
+    "repossessor",
+    "cleanup_reconciler",
+    "triggers",
+    "event_logger",
+)
 
 _in_use_fd: Optional[int] = None  # this process's shared lock on IN_USE, held until it exits
 
@@ -73,16 +82,16 @@ def prefect_home() -> Path:
 
 def healthy(url: str, timeout_s: float = 2.0) -> bool:
     try:
-        with urllib.request.urlopen(url + "/health", timeout=timeout_s) as r:
-            return r.status == 200
+        with urllib.request.urlopen(url + "/health", timeout=timeout_s) as response:
+            return response.status == 200
     except (OSError, ValueError):
         return False
 
 
 def read_info(home: Optional[Path] = None) -> Optional[ServerInfo]:
-    p = (home or prefect_home()) / STATE
+    path = (home or prefect_home()) / STATE
     try:
-        return ServerInfo(**json.loads(p.read_text()))
+        return ServerInfo(**json.loads(path.read_text()))
     except (OSError, ValueError, TypeError):
         return None
 
@@ -96,17 +105,17 @@ def running(home: Optional[Path] = None) -> Optional[ServerInfo]:
 
 
 def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
 
 
-def _tail(path: Path, n: int = 400) -> str:
+def _tail(path: Path, max_bytes: int = 400) -> str:
     try:
         text = path.read_text(errors="replace").strip().splitlines()
     except OSError:
         return ""
-    return " ".join(text[-1:])[:n] if text else ""
+    return " ".join(text[-1:])[:max_bytes] if text else ""
 
 
 def start(say: Callable[[str], None] = lambda _: None, timeout_s: float = START_TIMEOUT_S) -> ServerInfo:
@@ -119,13 +128,22 @@ def start(say: Callable[[str], None] = lambda _: None, timeout_s: float = START_
         if info:
             return info
         first = not (home / "prefect.db").exists()
-        say("rtcache: starting a local Prefect server for " + str(home)
-            + (" (its first start migrates a new database: about 30 s)" if first else ""))
+        say(
+            "rtcache: starting a local Prefect server for "
+            + str(home)
+            + (" (its first start migrates a new database: about 30 s)" if first else "")
+        )
         port = _free_port()
         log = open(home / LOG, "ab")
-        proc = subprocess.Popen([sys.executable, "-m", "flows.server", "--supervise", str(port)], stdin=subprocess.DEVNULL,
-                                stdout=log, stderr=log, start_new_session=True, cwd=str(Path(__file__).resolve().parents[1]),
-                                env={**os.environ, "PREFECT_HOME": str(home)})
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "flows.server", "--supervise", str(port)],
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=log,
+            start_new_session=True,
+            cwd=str(Path(__file__).resolve().parents[1]),
+            env={**os.environ, "PREFECT_HOME": str(home)},
+        )
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             info = read_info(home)
@@ -135,8 +153,10 @@ def start(say: Callable[[str], None] = lambda _: None, timeout_s: float = START_
                 raise RTCacheError(f"the local Prefect server exited at start ({home / LOG}: {_tail(home / LOG)})")
             time.sleep(0.25)
         proc.terminate()
-        raise RTCacheError(f"the local Prefect server did not answer within {timeout_s:.0f} s "
-                           f"(RTCACHE_SERVER_START_TIMEOUT_S; its log: {home / LOG})")
+        raise RTCacheError(
+            f"the local Prefect server did not answer within {timeout_s:.0f} s "
+            f"(RTCACHE_SERVER_START_TIMEOUT_S; its log: {home / LOG})"
+        )
 
 
 def _configured_api_url() -> Optional[str]:
@@ -188,16 +208,22 @@ def stop(home: Optional[Path] = None, timeout_s: float = 20.0) -> Optional[Serve
 def status(home: Optional[Path] = None) -> dict:
     home = home or prefect_home()
     info = read_info(home)
-    up = bool(info and pid_alive(info.supervisor_pid) and healthy(info.url))
-    out = {"running": up, "prefect_home": str(home), "log": str(home / LOG), "idle_stop_s": IDLE_S,
-           "api_url_from_environment": os.environ.get("PREFECT_API_URL")}
-    if info and up:
+    running = bool(info and pid_alive(info.supervisor_pid) and healthy(info.url))
+    out = {
+        "running": running,
+        "prefect_home": str(home),
+        "log": str(home / LOG),
+        "idle_stop_s": IDLE_S,
+        "api_url_from_environment": os.environ.get("PREFECT_API_URL"),
+    }
+    if info and running:
         used = (home / IN_USE).stat().st_mtime if (home / IN_USE).exists() else info.started
         out.update(asdict(info), ui=info.ui, uptime_s=round(time.time() - info.started, 1), idle_s=round(time.time() - used, 1))
     return out
 
 
 # --- the supervisor (python -m flows.server --supervise PORT) ------------------------------------
+
 
 def _die_with_parent() -> None:
     """In the server's process: receive SIGTERM when the supervisor dies (Linux PR_SET_PDEATHSIG)."""
@@ -229,15 +255,35 @@ def _server_command(port: int) -> list[str]:
     import importlib.util
 
     app_dir = Path(importlib.util.find_spec("prefect").origin).parent.parent
-    return [sys.executable, "-m", "uvicorn", "--app-dir", str(app_dir), "--factory", "prefect.server.api.server:create_app",
-            "--host", "127.0.0.1", "--port", str(port), "--timeout-keep-alive", "5", "--log-level", "warning"]
+    return [
+        sys.executable,
+        "-m",
+        "uvicorn",
+        "--app-dir",
+        str(app_dir),
+        "--factory",
+        "prefect.server.api.server:create_app",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--timeout-keep-alive",
+        "5",
+        "--log-level",
+        "warning",
+    ]
 
 
 def _supervise(port: int) -> int:
     home = prefect_home()
-    env = {**os.environ, "PREFECT__SERVER_FINAL": "1", "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
-           "PREFECT_SERVER_API_HOST": "127.0.0.1", "PREFECT_SERVER_API_PORT": str(port),
-           **{f"PREFECT_SERVER_SERVICES_{name.upper()}_ENABLED": "false" for name in IDLE_SERVICES}}
+    env = {
+        **os.environ,
+        "PREFECT__SERVER_FINAL": "1",
+        "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+        "PREFECT_SERVER_API_HOST": "127.0.0.1",
+        "PREFECT_SERVER_API_PORT": str(port),
+        **{f"PREFECT_SERVER_SERVICES_{name.upper()}_ENABLED": "false" for name in IDLE_SERVICES},
+    }
     env.pop("PREFECT_API_URL", None)
     server = subprocess.Popen(_server_command(port), env=env, stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent)
     info = ServerInfo(f"http://127.0.0.1:{port}/api", port, os.getpid(), server.pid, time.time(), str(home))

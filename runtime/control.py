@@ -10,10 +10,10 @@ from typing import Optional
 import numpy as np
 
 from runtime.memory import Memory
-from runtime.records import LakeRecordStore
-from runtime.search import SearchParams, search_vector
+from runtime.records import RecordStore
+from runtime.search import SearchParams, StateQuery, search_vector
+from schemas.defaults import VINN_K
 from schemas.errors import RTCacheError
-
 
 _THREADPOOLS = None
 
@@ -36,7 +36,19 @@ def one_blas_thread():
 class Decision:
     actions: np.ndarray  # [n, 3] translations to replay
     timing_ms: dict[str, float]
-    neighbours: list[tuple[str, str, int, str]] = field(default_factory=list)  # (dataset, episode, step, camera)
+    neighbours: list[Replayed] = field(default_factory=list)  # the neighbour whose actions were replayed
+
+
+@dataclass(frozen=True)
+class Replayed:
+    """The stored step a decision replayed from, and how it was ranked."""
+
+    dataset: str
+    episode_id: str
+    step_id: int
+    camera: str
+    image_score: float
+    state_distance_m: Optional[float] = None  # with the image+state key, when comparable
 
 
 class RTCacheController:
@@ -44,23 +56,37 @@ class RTCacheController:
 
     name = "rtcache"
 
-    def __init__(self, memory: Memory, records: LakeRecordStore, encoder, view: str, horizon: int = 3,
-                 mode: str = "hierarchical", m: int = 3, k: int = 16, choice: str = "best", router: str = "subcentroid"):
-        memory.check_camera(view)
+    def __init__(self, memory: Memory, records: RecordStore, encoder, params: SearchParams, state_dataset: Optional[str] = None):
+        """`params.n` is the horizon (actions replayed per decision), `params.camera` the view;
+        `state_dataset`: the dataset whose frame the robot's end-effector positions are in (image+state)."""
+        memory.check_camera(params.camera)
         self.memory, self.records, self.encoder = memory, records, encoder
-        self.params = SearchParams(k=k, m=m, n=horizon, mode=mode, camera=view, choice=choice, router=router)
-        self.horizon = horizon
+        self.params = params
+        self.horizon = params.n
+        self.state_dataset = state_dataset
 
-    def decide(self, image: np.ndarray) -> Decision:
-        t = time.perf_counter()
+    def decide(self, image: np.ndarray, state: Optional[np.ndarray] = None) -> Decision:
+        """`state`: the end-effector position now (used by the image+state key, ignored otherwise)."""
+        started = time.perf_counter()
         vec = self.encoder.embed([image])[0]
-        embed_ms = (time.perf_counter() - t) * 1e3
-        r = search_vector(self.memory, self.records, vec, self.params)
-        tm = r["timing_ms"]
-        retrieve = sum(v for k, v in tm.items() if k != "snippets")
-        nbs = [(n["dataset"], n["episode_id"], n["step_id"], n["camera"]) for n in r["neighbours"][:1]]
-        return Decision(np.asarray(r["snippet"], np.float64)[:, :3], {"embed": embed_ms, "retrieve": retrieve,
-                                                                       "fetch_snippet": tm.get("snippets", 0.0)}, nbs)
+        embed_ms = (time.perf_counter() - started) * 1e3
+        query_state = None
+        if self.params.key == "image+state":
+            if state is None or self.state_dataset is None:
+                raise RTCacheError("the image+state key needs the end-effector position and the dataset it is measured in")
+            query_state = StateQuery(np.asarray(state, np.float32), self.state_dataset)
+        result = search_vector(self.memory, self.records, vec, self.params, state=query_state)
+        timing = result["timing_ms"]
+        retrieve = sum(v for k, v in timing.items() if k != "snippets")
+        nbs = [
+            Replayed(n["dataset"], n["episode_id"], n["step_id"], n["camera"], n["score"], n.get("state_distance_m"))
+            for n in result["neighbours"][:1]
+        ]
+        return Decision(
+            np.asarray(result["snippet"], np.float64)[:, :3],
+            {"embed": embed_ms, "retrieve": retrieve, "fetch_snippet": timing.get("snippets", 0.0)},
+            nbs,
+        )
 
 
 class VINNController:
@@ -70,35 +96,42 @@ class VINNController:
     name = "vinn"
     horizon = 1
 
-    def __init__(self, root: str, version: Optional[str], encoder, encoder_name: str, view: str, dataset: str, k: int = 5):
+    def __init__(self, memory: Memory, encoder, view: str, dataset: str, k: int = VINN_K):
         from catalog.duck import connect
 
-        con, _ = connect(root, version)
+        encoder_name = memory.encoder
+        con, _ = connect(memory.root, memory.version.id)
         try:
-            rows = con.execute("""SELECT e.episode_id, e.step_id, e.vector, s.action FROM embeddings e
+            rows = con.execute(
+                """SELECT e.episode_id, e.step_id, e.vector, s.action FROM embeddings e
                                   JOIN steps s USING (dataset, episode_id, step_id)
                                   WHERE e.dataset = ? AND e.camera = ? AND e.encoder = ?
-                                  ORDER BY e.episode_id, e.step_id""", [dataset, view, encoder_name]).fetchall()
+                                  ORDER BY e.episode_id, e.step_id""",
+                [dataset, view, encoder_name],
+            ).fetchall()
         finally:
             con.close()
         if not rows:
             raise RTCacheError(f"no in-domain frames of view {view!r} in {dataset} for VINN (encoder {encoder_name})")
         self.ids = [(dataset, r[0], int(r[1]), view) for r in rows]
-        v = np.asarray([r[2] for r in rows], np.float32)
-        self.vectors = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
+        stored = np.asarray([r[2] for r in rows], np.float32)
+        self.vectors = stored / np.maximum(np.linalg.norm(stored, axis=1, keepdims=True), 1e-12)
         self.actions = np.asarray([r[3] for r in rows], np.float64)[:, :3]
         self.encoder, self.k = encoder, k
 
-    def decide(self, image: np.ndarray) -> Decision:
-        t = time.perf_counter()
-        q = self.encoder.embed([image])[0]
-        embed_ms = (time.perf_counter() - t) * 1e3
-        t = time.perf_counter()
-        q = q / max(np.linalg.norm(q), 1e-12)
-        d = np.sqrt(np.maximum(2.0 - 2.0 * (self.vectors @ q), 0.0))
-        top = np.argsort(d, kind="stable")[: self.k]
-        w = np.exp(-(d[top] - d[top].min()))
-        w /= w.sum()
-        action = (w[:, None] * self.actions[top]).sum(0, keepdims=True)
-        ms = (time.perf_counter() - t) * 1e3
-        return Decision(action, {"embed": embed_ms, "retrieve": ms, "fetch_snippet": 0.0}, [self.ids[top[0]]])
+    def decide(self, image: np.ndarray, state: Optional[np.ndarray] = None) -> Decision:
+        """`state` is ignored: VINN's key is the image."""
+        started = time.perf_counter()
+        query = self.encoder.embed([image])[0]
+        embed_ms = (time.perf_counter() - started) * 1e3
+        started = time.perf_counter()
+        query = query / max(np.linalg.norm(query), 1e-12)
+        distances = np.sqrt(np.maximum(2.0 - 2.0 * (self.vectors @ query), 0.0))
+        top = np.argsort(distances, kind="stable")[: self.k]
+        weights = np.exp(-(distances[top] - distances[top].min()))
+        weights /= weights.sum()
+        action = (weights[:, None] * self.actions[top]).sum(0, keepdims=True)
+        retrieve_ms = (time.perf_counter() - started) * 1e3
+        best = self.ids[top[0]]
+        replayed = Replayed(*best, float(1.0 - distances[top[0]] ** 2 / 2.0))
+        return Decision(action, {"embed": embed_ms, "retrieve": retrieve_ms, "fetch_snippet": 0.0}, [replayed])

@@ -27,12 +27,11 @@ from typing import Optional
 
 import numpy as np
 
+from catalog.artifacts import AnnArtifact, IndexArtifact
+from schemas.defaults import DEFAULT_ROUTER, MODES, ROUTERS, SEARCH_K, SEARCH_M, SEARCH_MODE
 from schemas.errors import RTCacheError
 from transforms.ann import AnnParams, Segment, subcentroids
 
-MODES = ("hierarchical", "filtered", "exact")
-ROUTERS = ("subcentroid", "calibrated", "centroid")
-DEFAULT_ROUTER = "subcentroid"
 ROUTE_MIN_STD = 1e-3  # a dataset of identical frames: typical only of itself, not infinitely so
 
 
@@ -68,13 +67,16 @@ class Memory:
         self.root = root
         self.encoder = encoder
         self.version = require_readable(get_version(root, version))
-        emb = self.version.artifacts.get("embeddings", {}).get(encoder)
-        if not emb:
+        emb = self.version.artifacts.embeddings.get(encoder)
+        if emb is None:
             raise RTCacheError(f"memory {self.version.id} has no embeddings for encoder {encoder!r}: run `rtcache embed`")
-        self.dim = int(emb["dim"])
-        self._index = self.version.artifacts.get("index", {}).get(encoder)
-        self._ann = self.version.artifacts.get("ann", {}).get(encoder)
-        self.ann_params = AnnParams(**self._ann["params"]) if self._ann else AnnParams()
+        self.dim = emb.dim
+        self._outputs = emb.outputs
+        self._index: Optional[IndexArtifact] = self.version.artifacts.index.get(encoder)
+        self._index_stats = self._index.datasets if self._index else {}
+        self._synthetic = False
+        self._ann: Optional[AnnArtifact] = self.version.artifacts.ann.get(encoder)
+        self.ann_params = AnnParams(**self._ann.params) if self._ann else AnnParams()
         self._segments: dict[tuple[str, str], list[Segment]] = {}
         self._all_loaded = False
         self._local: dict[tuple[str, str], Block] = {}
@@ -84,8 +86,9 @@ class Memory:
         self._load_centroids()
 
     @classmethod
-    def from_blocks(cls, encoder: str, full: list[Block], local: list[Block], version_id: str = "in-memory",
-                    ann: bool = True) -> "Memory":
+    def from_blocks(
+        cls, encoder: str, full: list[Block], local: list[Block], version_id: str = "in-memory", ann: bool = True
+    ) -> "Memory":
         """A memory over in-process arrays (benchmarks, synthetic memories): same search code. Blocks of
         at least AnnParams.min_rows rows get an HNSW (built here) unless `ann` is False."""
         from types import SimpleNamespace
@@ -94,24 +97,25 @@ class Memory:
         self.root, self.encoder = None, encoder
         self.version = SimpleNamespace(id=version_id)
         self.dim = full[0].vectors.shape[1]
-        self._index = {"synthetic": True}
+        self._index, self._index_stats, self._synthetic, self._outputs = None, {}, True, ()
         self._ann = None
         self.ann_params = AnnParams()
         self._segments = {}
-        for b in full:
-            self._segments[(b.dataset, b.camera)] = [Segment.in_memory(_unit(b.vectors), b.episodes, np.asarray(b.steps),
-                                                                       self.ann_params if ann else None)]
+        for block in full:
+            self._segments[(block.dataset, block.camera)] = [
+                Segment.in_memory(_unit(block.vectors), block.episodes, np.asarray(block.steps), self.ann_params if ann else None)
+            ]
         self._all_loaded = True
-        self._local = {(b.dataset, b.camera): b for b in local}
+        self._local = {(block.dataset, block.camera): block for block in local}
         self._route = {}
         self._centres = {}
         self._centre_matrix = {}
         rows = []
-        for ds in sorted({b.dataset for b in full}):
-            blocks = [b for b in full if b.dataset == ds]
-            for b in blocks:
-                rows.append({"dataset": ds, "camera": b.camera, "count": len(b.steps), "vector": b.vectors.mean(0)})
-            allv = np.concatenate([b.vectors for b in blocks])
+        for ds in sorted({block.dataset for block in full}):
+            blocks = [block for block in full if block.dataset == ds]
+            for block in blocks:
+                rows.append({"dataset": ds, "camera": block.camera, "count": len(block.steps), "vector": block.vectors.mean(0)})
+            allv = np.concatenate([block.vectors for block in blocks])
             rows.append({"dataset": ds, "camera": None, "count": len(allv), "vector": allv.mean(0)})
         self.cameras = sorted({r["camera"] for r in rows if r["camera"] is not None})
         self._cent_keys = [(r["dataset"], r["camera"]) for r in rows]
@@ -120,23 +124,25 @@ class Memory:
 
     # --- loading -------------------------------------------------------------------------------
     def _lake(self):
-        from warehouse.lake import lake_dir
+        from lake.files import lake_dir
 
         return lake_dir(self.root)
 
     def _load_centroids(self) -> None:
         import pyarrow.parquet as pq
 
-        outputs = set(self._index.get("outputs", [])) if self._index else set()
+        outputs = set(self._index.outputs) if self._index else set()
         rows = []
-        for f in self.version.files("centroids"):
-            if f.path in outputs:
-                rows += pq.read_table(self._lake() / f.path).to_pylist()
+        for entry in self.version.files("centroids"):
+            if entry.path in outputs:
+                rows += pq.read_table(self._lake() / entry.path).to_pylist()
         if not rows:  # no index yet: centroids computed from the embeddings themselves
             rows = self._centroids_from_embeddings()
         self.cameras = sorted({r["camera"] for r in rows if r["camera"] is not None})
         self._cent_keys = [(r["dataset"], r["camera"]) for r in rows]
-        self._cent = _unit(np.asarray([r["vector"] for r in rows], dtype=np.float64)) if rows else np.zeros((0, self.dim), np.float32)
+        self._cent = (
+            _unit(np.asarray([r["vector"] for r in rows], dtype=np.float64)) if rows else np.zeros((0, self.dim), np.float32)
+        )
         if not rows:
             raise RTCacheError(f"memory {self.version.id} is empty for encoder {self.encoder!r}")
 
@@ -162,7 +168,7 @@ class Memory:
             return self._segments
         if self._ann:
             lake = self._lake()
-            for ds, cams in sorted(self._ann["datasets"].items()):
+            for ds, cams in sorted(self._ann.datasets.items()):
                 for cam, recs in sorted(cams.items()):
                     self._segments[(ds, cam)] = [Segment(lake, r, self.ann_params) for r in recs]
         else:
@@ -176,29 +182,33 @@ class Memory:
 
         from transforms.ann import block_rows
 
-        outputs = set(self.version.artifacts["embeddings"][self.encoder].get("outputs", []))
-        tables = [pq.read_table(self._lake() / f.path, columns=["dataset", "episode_id", "step_id", "camera", "vector"])
-                  for f in self.version.files("embeddings") if f.path in outputs]
+        outputs = set(self._outputs)
+        tables = [
+            pq.read_table(self._lake() / f.path, columns=["dataset", "episode_id", "step_id", "camera", "vector"])
+            for f in self.version.files("embeddings")
+            if f.path in outputs
+        ]
         if not tables:
             return
         import pyarrow.compute as pc
 
-        t = pa.concat_tables(tables)
-        for ds in sorted(set(t.column("dataset").to_pylist())):
-            for cam, (vec, eps, steps) in block_rows(t.filter(pc.equal(t["dataset"], ds))).items():
+        table = pa.concat_tables(tables)
+        for ds in sorted(set(table.column("dataset").to_pylist())):
+            for cam, (vec, eps, steps) in block_rows(table.filter(pc.equal(table["dataset"], ds))).items():
                 self._segments[(ds, cam)] = [Segment.in_memory(vec, eps, steps)]  # float16 as stored; scans renormalise
 
     def _local_block(self, ds: str, cam: str) -> Optional[Block]:
         import pyarrow.parquet as pq
 
         if (ds, cam) not in self._local:
-            info = (self._index or {}).get("datasets", {}).get(ds, {}).get(cam)
+            info = self._index_stats.get(ds, {}).get(cam)
             if not info or "vectors" not in info:
                 return None
             vec = np.load(self._lake() / info["vectors"], mmap_mode="r")
             ids = pq.read_table(self._lake() / info["ids"])
-            self._local[(ds, cam)] = Block(ds, cam, ids.column("episode_id").to_pylist(),
-                                           np.asarray(ids.column("step_id").to_pylist()), _unit(vec))
+            self._local[(ds, cam)] = Block(
+                ds, cam, ids.column("episode_id").to_pylist(), np.asarray(ids.column("step_id").to_pylist()), _unit(vec)
+            )
         return self._local[(ds, cam)]
 
     def exclude_datasets(self, datasets: set[str]) -> None:
@@ -221,20 +231,20 @@ class Memory:
         key = self._cent_keys[i]
         if key not in self._route:
             ds, cam = key
-            info = (self._index or {}).get("datasets", {}).get(ds, {}).get(cam if cam is not None else "_dataset", {})
+            info = self._index_stats.get(ds, {}).get(cam if cam is not None else "_dataset", {})
             if "route_std" in info:
                 self._route[key] = (float(info["route_mean"]), float(info["route_std"]))
             else:
                 cams = [cam] if cam is not None else [c for d, c in self._cent_keys if d == ds and c is not None]
-                s = np.concatenate([self._sample(ds, c) for c in cams]) @ self._cent[i]
-                self._route[key] = (float(s.mean()), float(s.std())) if len(s) else (0.0, 1.0)
+                scores = np.concatenate([self._sample(ds, c) for c in cams]) @ self._cent[i]
+                self._route[key] = (float(scores.mean()), float(scores.std())) if len(scores) else (0.0, 1.0)
         return self._route[key]
 
     def _sample(self, ds: str, cam: str) -> np.ndarray:
         """The block's local sample, else (no local index) its frames."""
-        b = self._local_block(ds, cam)
-        if b is not None:
-            return np.asarray(b.vectors, np.float32)
+        block = self._local_block(ds, cam)
+        if block is not None:
+            return np.asarray(block.vectors, np.float32)
         segs = self._all_segments().get((ds, cam), [])
         return np.concatenate([np.asarray(s.vectors, np.float32) for s in segs]) if segs else np.zeros((0, self.dim), np.float32)
 
@@ -242,7 +252,7 @@ class Memory:
         """The block's routing centres: written by the index stage beside its sample, else k-means of
         the sample now (a memory built before they existed, or one over in-process arrays)."""
         if (ds, cam) not in self._centres:
-            info = (self._index or {}).get("datasets", {}).get(ds, {}).get(cam, {})
+            info = self._index_stats.get(ds, {}).get(cam, {})
             if "centres" in info:
                 c = np.load(self._lake() / info["centres"])
             else:
@@ -255,9 +265,9 @@ class Memory:
             mats, owner = [], []
             for j, i in enumerate(idx):
                 ds, cam = self._cent_keys[i]
-                cams = [cam] if cam is not None else [c for d, c in self._cent_keys if d == ds and c is not None]
-                for c in cams:
-                    m = self.centres(ds, c)
+                cams = [cam] if cam is not None else [cam_name for d, cam_name in self._cent_keys if d == ds and cam_name is not None]
+                for cam_name in cams:
+                    m = self.centres(ds, cam_name)
                     mats.append(m)
                     owner += [j] * len(m)
             owner = np.asarray(owner, np.int64)  # ascending: each dataset's centres are one run of rows
@@ -286,23 +296,26 @@ class Memory:
             raise RTCacheError(f"unknown camera role {camera!r} (this memory has: {', '.join(self.cameras)})")
 
     def check_query(self, vector: np.ndarray, camera: Optional[str]) -> np.ndarray:
-        v = np.asarray(vector, dtype=np.float32).reshape(-1)
-        if v.shape[0] != self.dim:
-            raise RTCacheError(f"query vector has {v.shape[0]} dimensions; encoder {self.encoder!r} gives {self.dim}")
+        flat = np.asarray(vector, dtype=np.float32).reshape(-1)
+        if flat.shape[0] != self.dim:
+            raise RTCacheError(f"query vector has {flat.shape[0]} dimensions; encoder {self.encoder!r} gives {self.dim}")
         self.check_camera(camera)
-        return _unit(v)
+        return _unit(flat)
 
     def _keys(self, datasets: Optional[list[str]], camera: Optional[str]) -> list[tuple[str, str]]:
-        return [k for k in self._cent_keys if k[1] is not None and (camera is None or k[1] == camera)
-                and (datasets is None or k[0] in datasets)]
+        return [
+            k
+            for k in self._cent_keys
+            if k[1] is not None and (camera is None or k[1] == camera) and (datasets is None or k[0] in datasets)
+        ]
 
     def _knn_local(self, blocks: list[Block], q: np.ndarray, k: int) -> list[Neighbour]:
         parts = []
-        for b in blocks:
-            if len(b.steps):
-                s = b.vectors @ q
-                rows = np.argpartition(-s, k - 1)[:k] if len(s) > k else np.arange(len(s))
-                parts.append((s[rows], rows, b.dataset, b.camera, lambda r, b=b: (b.episodes[r], int(b.steps[r]))))
+        for block in blocks:
+            if len(block.steps):
+                scores = block.vectors @ q
+                rows = np.argpartition(-scores, k - 1)[:k] if len(scores) > k else np.arange(len(scores))
+                parts.append((scores[rows], rows, block.dataset, block.camera, lambda r, block=block: (block.episodes[r], int(block.steps[r]))))
         return _pool(parts, k)
 
     def _knn_segments(self, keys: list[tuple[str, str]], q: np.ndarray, k: int, ann: bool) -> list[Neighbour]:
@@ -315,32 +328,40 @@ class Memory:
                     parts.append((scores, rows, ds, cam, lambda r, seg=seg: (seg.ids()[0][r], int(seg.ids()[1][r]))))
         return _pool(parts, k)
 
-    def search(self, vector: np.ndarray, k: int = 50, m: int = 3, mode: str = "hierarchical",
-               camera: Optional[str] = None, qdrant=None, router: str = DEFAULT_ROUTER) -> tuple[list[Neighbour], dict[str, float]]:
+    def search(
+        self,
+        vector: np.ndarray,
+        k: int = SEARCH_K,
+        m: int = SEARCH_M,
+        mode: str = SEARCH_MODE,
+        camera: Optional[str] = None,
+        qdrant=None,
+        router: str = DEFAULT_ROUTER,
+    ) -> tuple[list[Neighbour], dict[str, float]]:
         if mode not in MODES:
             raise RTCacheError(f"unknown mode {mode!r} ({', '.join(MODES)})")
         q = self.check_query(vector, camera)
         timing: dict[str, float] = {}
-        t = time.perf_counter()
+        started = time.perf_counter()
         datasets = None
         if mode in ("hierarchical", "filtered"):
             datasets = self.top_datasets(q, m, camera, router)
-            timing["centroids"] = (time.perf_counter() - t) * 1e3
-            t = time.perf_counter()
+            timing["centroids"] = (time.perf_counter() - started) * 1e3
+            started = time.perf_counter()
         if mode == "hierarchical":
-            if not self._index:
+            if self._index is None and not self._synthetic:
                 raise RTCacheError(f"memory {self.version.id} has no local indexes for {self.encoder!r}: run `rtcache index`")
             blocks = [b for b in (self._local_block(*key) for key in self._keys(datasets, camera)) if b is not None]
             result = self._knn_local(blocks, q, k)
-            timing["local_knn"] = (time.perf_counter() - t) * 1e3
+            timing["local_knn"] = (time.perf_counter() - started) * 1e3
         elif qdrant is not None:
             store, name = qdrant
             hits = store.search(name, q, k, datasets=datasets, camera=camera)
             result = [Neighbour(s, p["dataset"], p["episode_id"], int(p["step_id"]), p["camera"]) for s, p in hits]
-            timing["qdrant_knn"] = (time.perf_counter() - t) * 1e3
+            timing["qdrant_knn"] = (time.perf_counter() - started) * 1e3
         else:
             result = self._knn_segments(self._keys(datasets, camera), q, k, ann=(mode == "filtered"))
-            timing["knn"] = (time.perf_counter() - t) * 1e3
+            timing["knn"] = (time.perf_counter() - started) * 1e3
         return result, timing
 
 
@@ -358,7 +379,7 @@ def _pool(parts: list, k: int) -> list[Neighbour]:
     cands = []
     for scores, rows, ds, cam, ids_of in parts:
         for i in np.flatnonzero(scores >= floor):
-            ep, st = ids_of(int(rows[i]))
-            cands.append((float(scores[i]), ds, cam, ep, st))
+            episode_id, step_id = ids_of(int(rows[i]))
+            cands.append((float(scores[i]), ds, cam, episode_id, step_id))
     cands.sort(key=lambda c: (-c[0], c[1], c[2], c[3], c[4]))
-    return [Neighbour(sc, ds, ep, st, cam) for sc, ds, cam, ep, st in cands[:k]]
+    return [Neighbour(sc, ds, episode_id, step_id, cam) for sc, ds, cam, episode_id, step_id in cands[:k]]

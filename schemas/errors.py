@@ -16,3 +16,10 @@ class SourceError(RTCacheError):
 
 class EpisodeError(Exception):
     """A single episode cannot be unified; it goes to quarantine with this reason."""
+
+
+def check_choice(kind: str, value: str, allowed: tuple[str, ...]) -> str:
+    """`value` when it is one of `allowed`; else the one-line error naming the choices."""
+    if value not in allowed:
+        raise RTCacheError(f"unknown {kind} {value!r} (choose from: {', '.join(allowed)})")
+    return value

@@ -155,7 +155,9 @@ def spec_from_dict(data: dict[str, Any], origin: str = "spec") -> DatasetSpec:
     for field_name, roles in (("bgr_cameras", bgr), ("camera_present", data.get("camera_present", {}))):
         unknown = [r for r in roles if r not in data["cameras"]]
         if unknown:
-            raise RTCacheError(f"{origin}: invalid dataset spec at {field_name}: unknown camera role {_bounded(repr(unknown[0]))}")
+            raise RTCacheError(
+                f"{origin}: invalid dataset spec at {field_name}: unknown camera role {_bounded(repr(unknown[0]))}"
+            )
     return DatasetSpec(
         name=data["name"],
         hz=float(data["hz"]),

@@ -16,13 +16,12 @@ os.environ.setdefault("PREFECT_HOME", tempfile.mkdtemp(prefix="rtcache-prefect-"
 os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
 os.environ["RTCACHE_RUNNER"] = "off"  # commands run in-process; tests/test_runner.py turns it on for itself
 
-import pytest
-
 # Prefect's first `from prefect import flow` runs logging.config.dictConfig, which closes every
 # handler already installed, absl's among them, and absl's handler closes its stream: the test's
 # sys.stderr when TensorFlow was imported first (a fixture writing tfds data). Configure Prefect's
 # logging before anything imports TensorFlow.
 import prefect.main  # noqa: E402,F401
+import pytest
 
 DATA = Path(__file__).resolve().parent / "data"  # Open-X facts and real schemas (copied: tests/data/README.md)
 TEST_IMAGE_SIZE = 32

@@ -14,11 +14,11 @@ from schemas.lake import STATE_DIM, TARGET_HZ
 from schemas.spec import ROTATION_WIDTH, DatasetSpec
 from transforms.images import lake_jpeg
 from transforms.rlds import DecodedEpisode, as_text
+from transforms.unify import gripper_to_absolute, unify_actions
 
 # The longest episode the lake takes: 10,000 unified steps (1,000 s at 10 Hz; Open-X episodes last
 # seconds to minutes). A wrong rate in a spec must not turn 62 steps into millions.
 MAX_UNIFIED_STEPS = 10_000
-from transforms.unify import gripper_to_absolute, unify_actions
 
 
 @dataclass(frozen=True)
@@ -57,7 +57,9 @@ def _column(episode: DecodedEpisode, path: str) -> np.ndarray:
 def _slice(arr: np.ndarray, path: str, start: int, width: int, what: str) -> np.ndarray:
     if arr.ndim != 2 or arr.shape[1] < start + width:
         size = arr.shape[1] if arr.ndim == 2 else 1
-        raise EpisodeError(f"action size mismatch: {what} needs {width} values from index {start} of {path!r}, which holds {size}")
+        raise EpisodeError(
+            f"action size mismatch: {what} needs {width} values from index {start} of {path!r}, which holds {size}"
+        )
     return arr[:, start : start + width]
 
 
@@ -82,7 +84,9 @@ def extract_actions(episode: DecodedEpisode, spec: DatasetSpec) -> tuple[np.ndar
             if g_arr.ndim == 2 and g_arr.shape[1] == 1:
                 g_arr = g_arr[:, 0]
             if g_arr.ndim != 1:
-                raise EpisodeError(f"action size mismatch: gripper key {g.key!r} holds {g_arr.shape[1]} values; the spec needs an index")
+                raise EpisodeError(
+                    f"action size mismatch: gripper key {g.key!r} holds {g_arr.shape[1]} values; the spec needs an index"
+                )
             raw_grip = g_arr
         else:
             raw_grip = _slice(g_arr if g_arr.ndim == 2 else g_arr[:, None], g.key, g.index, 1, "gripper")[:, 0]
@@ -139,7 +143,9 @@ def check_unified_length(n_source: int, hz: float) -> None:
     """Refuse, before resampling, an episode whose unified length passes the per-episode limit."""
     n = int(math.ceil(n_source / hz * TARGET_HZ))
     if n > MAX_UNIFIED_STEPS:
-        raise EpisodeError(f"episode of {n_source} steps at {hz:g} Hz gives {n} unified steps, over the limit of {MAX_UNIFIED_STEPS}")
+        raise EpisodeError(
+            f"episode of {n_source} steps at {hz:g} Hz gives {n} unified steps, over the limit of {MAX_UNIFIED_STEPS}"
+        )
 
 
 def unify_episode(episode: DecodedEpisode, spec: DatasetSpec, ref: RecordRef, episode_id: str) -> EpisodeRows:
@@ -148,9 +154,7 @@ def unify_episode(episode: DecodedEpisode, spec: DatasetSpec, ref: RecordRef, ep
         raise EpisodeError("empty episode (no steps)")
     check_unified_length(episode.n_steps, spec.hz)
     translation, rotation, gripper = extract_actions(episode, spec)
-    unified = unify_actions(
-        spec.action.kind, translation, rotation, spec.action.rotation.repr, gripper, spec.hz
-    )
+    unified = unify_actions(spec.action.kind, translation, rotation, spec.action.rotation.repr, gripper, spec.hz)
     if spec.language and spec.language not in episode.steps:
         raise EpisodeError(f"missing key {spec.language!r} in steps (language)")
     language = as_text(episode.steps[spec.language][0]) if spec.language else ""
@@ -161,8 +165,16 @@ def unify_episode(episode: DecodedEpisode, spec: DatasetSpec, ref: RecordRef, ep
     frames: dict[str, list] = {k: [] for k in ("dataset", "episode_id", "step_id", "camera", "jpeg", "height", "width", "dummy")}
     for role, obs_key in spec.cameras.items():
         for j, (frame, dummy) in enumerate(_camera_frames(episode, spec, role, obs_key, unified.frame_index)):
-            for name, value in (("dataset", spec.name), ("episode_id", episode_id), ("step_id", j), ("camera", role),
-                                ("jpeg", frame.jpeg), ("height", frame.height), ("width", frame.width), ("dummy", dummy)):
+            for name, value in (
+                ("dataset", spec.name),
+                ("episode_id", episode_id),
+                ("step_id", j),
+                ("camera", role),
+                ("jpeg", frame.jpeg),
+                ("height", frame.height),
+                ("width", frame.width),
+                ("dummy", dummy),
+            ):
                 frames[name].append(value)
 
     step_ids = list(range(n))

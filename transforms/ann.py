@@ -56,8 +56,14 @@ def build_hnsw(vectors: np.ndarray, params: AnnParams) -> Any:
     the graph may differ between builds (threads race to link), its answers to within recall."""
     from usearch.index import Index
 
-    index = Index(ndim=int(vectors.shape[1]), metric="ip", dtype="f16", connectivity=params.connectivity,
-                  expansion_add=params.expansion_add, expansion_search=params.expansion_search)
+    index = Index(
+        ndim=int(vectors.shape[1]),
+        metric="ip",
+        dtype="f16",
+        connectivity=params.connectivity,
+        expansion_add=params.expansion_add,
+        expansion_search=params.expansion_search,
+    )
     index.add(np.arange(len(vectors), dtype=np.uint64), np.ascontiguousarray(vectors, np.float16), threads=0)
     return index
 
@@ -72,23 +78,26 @@ def subcentroids(vectors: np.ndarray, seed: int, k: int = SUBCENTROIDS) -> np.nd
     if len(x) == 0:
         return np.zeros((0, x.shape[1] if x.ndim == 2 else 0), np.float32)
     if len(x) <= k:  # a sample this small routes by its nearest frame
-        c = x
+        centres = x
     else:
-        km = faiss.Kmeans(x.shape[1], k, niter=20, seed=seed, spherical=True, min_points_per_centroid=1,
-                          max_points_per_centroid=1 << 20)
-        km.train(x)
-        c = km.centroids
-    return (c / np.maximum(np.linalg.norm(c, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+        kmeans = faiss.Kmeans(
+            x.shape[1], k, niter=20, seed=seed, spherical=True, min_points_per_centroid=1, max_points_per_centroid=1 << 20
+        )
+        kmeans.train(x)
+        centres = kmeans.centroids
+    return (centres / np.maximum(np.linalg.norm(centres, axis=1, keepdims=True), 1e-12)).astype(np.float32)
 
 
 def segment_base(encoder: str, dataset: str, camera: str, key: str) -> str:
     tag = hashlib.sha1(key.encode()).hexdigest()[:12]
-    return (f"data/ann/{check_name('encoder', encoder)}/dataset={check_name('dataset', dataset)}/"
-            f"{check_name('camera', camera)}-{tag}")
+    return (
+        f"data/ann/{check_name('encoder', encoder)}/dataset={check_name('dataset', dataset)}/{check_name('camera', camera)}-{tag}"
+    )
 
 
-def write_segment(out_dir: str | Path, base: str, vectors: np.ndarray, episode_ids: list[str], step_ids: np.ndarray,
-                  params: AnnParams) -> dict[str, Any]:
+def write_segment(
+    out_dir: str | Path, base: str, vectors: np.ndarray, episode_ids: list[str], step_ids: np.ndarray, params: AnnParams
+) -> dict[str, Any]:
     """Write one segment's files at out_dir/base.* (out_dir: the lake, or a staging folder in it);
     returns its artifact record, paths relative to out_dir (the lake-relative paths once published)."""
     import pyarrow as pa
@@ -98,8 +107,10 @@ def write_segment(out_dir: str | Path, base: str, vectors: np.ndarray, episode_i
     inside(out_dir, base).parent.mkdir(parents=True, exist_ok=True)
     v16 = np.ascontiguousarray(vectors, np.float16)
     np.save(out_dir / f"{base}.f16.npy", v16)
-    pq.write_table(pa.table({"episode_id": pa.array(episode_ids, pa.string()),
-                             "step_id": pa.array(np.asarray(step_ids), pa.int32())}), out_dir / f"{base}.ids.parquet")
+    pq.write_table(
+        pa.table({"episode_id": pa.array(episode_ids, pa.string()), "step_id": pa.array(np.asarray(step_ids), pa.int32())}),
+        out_dir / f"{base}.ids.parquet",
+    )
     info: dict[str, Any] = {"vectors": f"{base}.f16.npy", "ids": f"{base}.ids.parquet", "rows": int(len(v16))}
     if len(v16) >= params.min_rows:
         build_hnsw(v16, params).save(str(out_dir / f"{base}.usearch"))
@@ -122,8 +133,9 @@ def block_rows(table) -> dict[str, tuple[np.ndarray, list[str], np.ndarray]]:
     return out
 
 
-def write_dataset_segments(lake: str | Path, encoder: str, dataset: str, paths: list[str], key: str,
-                           params: AnnParams, out_prefix: str = "") -> dict[str, list[dict[str, Any]]]:
+def write_dataset_segments(
+    lake: str | Path, encoder: str, dataset: str, paths: list[str], key: str, params: AnnParams, out_prefix: str = ""
+) -> dict[str, list[dict[str, Any]]]:
     """One segment per camera of `dataset` from its embeddings files (lake-relative `paths`), written
     under lake/out_prefix (a staging folder; `staged_entries` lists them for publish_staged)."""
     import pyarrow as pa
@@ -132,32 +144,46 @@ def write_dataset_segments(lake: str | Path, encoder: str, dataset: str, paths: 
     lake = Path(lake)
     table = pa.concat_tables([pq.read_table(lake / p, columns=["episode_id", "step_id", "camera", "vector"]) for p in paths])
     out_dir = lake / out_prefix if out_prefix else lake
-    return {cam: [write_segment(out_dir, segment_base(encoder, dataset, cam, f"{params.key()}|{key}|{'|'.join(sorted(paths))}"),
-                                vec, eps, steps, params)]
-            for cam, (vec, eps, steps) in block_rows(table).items()}
+    return {
+        cam: [
+            write_segment(
+                out_dir,
+                segment_base(encoder, dataset, cam, f"{params.key()}|{key}|{'|'.join(sorted(paths))}"),
+                vec,
+                eps,
+                steps,
+                params,
+            )
+        ]
+        for cam, (vec, eps, steps) in block_rows(table).items()
+    }
 
 
 def staged_entries(lake: str | Path, staging: str, dataset: str, segments: dict[str, list[dict[str, Any]]]) -> list:
     """FileEntry rows (tables ANN_TABLES) of one dataset's segment files staged under lake/staging:
     what publish_staged moves into place and `segments_from_entries` reads back."""
-    from warehouse.lake import FileEntry
+    from lake.files import FileEntry
 
     lake = Path(lake)
-    return [FileEntry(table, dataset, f"{staging}/{seg[key]}", seg["rows"], (lake / staging / seg[key]).stat().st_size)
-            for segs in segments.values() for seg in segs
-            for table, (_, key) in SUFFIXES.items() if key in seg]
+    return [
+        FileEntry(table, dataset, f"{staging}/{seg[key]}", seg["rows"], (lake / staging / seg[key]).stat().st_size)
+        for segs in segments.values()
+        for seg in segs
+        for table, (_, key) in SUFFIXES.items()
+        if key in seg
+    ]
 
 
 def segments_from_entries(entries) -> dict[str, dict[str, list[dict[str, Any]]]]:
     """{dataset: {camera: [segment record]}} from the published FileEntry rows of ANN_TABLES."""
     by_base: dict[tuple[str, str], dict[str, Any]] = {}
-    for e in entries:
-        if e.table not in SUFFIXES:
+    for entry in entries:
+        if entry.table not in SUFFIXES:
             continue
-        suffix, key = SUFFIXES[e.table]
-        base = e.path[: -len(suffix)]
-        rec = by_base.setdefault((e.dataset, base), {"rows": int(e.rows)})
-        rec[key] = e.path
+        suffix, key = SUFFIXES[entry.table]
+        base = entry.path[: -len(suffix)]
+        rec = by_base.setdefault((entry.dataset, base), {"rows": int(entry.rows)})
+        rec[key] = entry.path
     out: dict[str, dict[str, list[dict[str, Any]]]] = {}
     for (ds, base), rec in sorted(by_base.items()):
         camera = base.rsplit("/", 1)[1].rsplit("-", 1)[0]
@@ -166,6 +192,7 @@ def segments_from_entries(entries) -> dict[str, dict[str, list[dict[str, Any]]]]
 
 
 # --- the runtime's side ------------------------------------------------------------------------------
+
 
 class Segment:
     """One segment opened for search: vectors memory-mapped (nothing copied into the heap at open),
@@ -181,8 +208,9 @@ class Segment:
         self.params = params
 
     @classmethod
-    def in_memory(cls, vectors: np.ndarray, episode_ids: list[str], step_ids: np.ndarray,
-                  params: Optional[AnnParams] = None) -> "Segment":
+    def in_memory(
+        cls, vectors: np.ndarray, episode_ids: list[str], step_ids: np.ndarray, params: Optional[AnnParams] = None
+    ) -> "Segment":
         """A segment over arrays in this process (an HNSW built here when `params` is given and the
         segment is large enough)."""
         self = cls.__new__(cls)
@@ -210,16 +238,16 @@ class Segment:
         if self._ids is None:
             import pyarrow.parquet as pq
 
-            t = pq.read_table(self._ids_path)
-            self._ids = (t.column("episode_id").to_pylist(), np.asarray(t.column("step_id").to_numpy()))
+            table = pq.read_table(self._ids_path)
+            self._ids = (table.column("episode_id").to_pylist(), np.asarray(table.column("step_id").to_numpy()))
         return self._ids
 
     def _small(self) -> np.ndarray:
         """A small segment's rows as unit float32, kept: numpy's float16 conversion costs ~6 ns an
         element here, so a segment below min_rows is converted once, not at every query."""
         if self._f32 is None:
-            v = np.asarray(self.vectors, np.float32)
-            self._f32 = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
+            stored = np.asarray(self.vectors, np.float32)
+            self._f32 = stored / np.maximum(np.linalg.norm(stored, axis=1, keepdims=True), 1e-12)
         return self._f32
 
     def exact(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -229,9 +257,9 @@ class Segment:
         if k == 0:
             return np.zeros(0, np.float32), np.zeros(0, np.int64)
         if len(self) < self.params.min_rows:
-            s = self._small() @ np.asarray(q, np.float32)
-            rows = np.argpartition(-s, k - 1)[:k] if len(s) > k else np.arange(len(s))
-            return s[rows], rows
+            scores = self._small() @ np.asarray(q, np.float32)
+            rows = np.argpartition(-scores, k - 1)[:k] if len(scores) > k else np.arange(len(scores))
+            return scores[rows], rows
         from usearch.index import MetricKind, search
 
         m = search(self.vectors, np.asarray(q, np.float16), k, MetricKind.IP, exact=True, threads=0)
@@ -250,6 +278,6 @@ class Segment:
         """Scores of the found rows in float32 (the stored float16 vectors, renormalised, against the
         float32 query): exact mode's scores equal a float32 scan's."""
         rows = np.sort(np.asarray(keys, np.int64))  # ascending: one forward pass over the mapped file
-        v = np.asarray(self.vectors[rows], np.float32)
-        v /= np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
-        return v @ np.asarray(q, np.float32), rows
+        stored = np.asarray(self.vectors[rows], np.float32)
+        stored /= np.maximum(np.linalg.norm(stored, axis=1, keepdims=True), 1e-12)
+        return stored @ np.asarray(q, np.float32), rows

@@ -10,7 +10,6 @@ encoder, its weights hash and the frames file, so incremental runs embed only ne
 
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass
 from typing import Any, Iterable, Optional, Sequence
 
@@ -18,11 +17,11 @@ import apache_beam as beam
 import numpy as np
 from apache_beam.ml.inference.base import KeyedModelHandler, ModelHandler, PredictionResult, RunInference
 
-from transforms.encoders import Encoder, EncoderInfo
+from lake.files import FileEntry
+from transforms.encoders import Encoder, EncoderInfo, load_encoder
 from transforms.images import decode_rgb
 from transforms.lakeio import TableRows, WriteLakePartitionsFn, run_to_staging
 from transforms.tasks import FramesTask
-from warehouse.lake import FileEntry
 
 
 @dataclass(frozen=True)
@@ -46,12 +45,12 @@ class DecodeFailure:
 def _decode_record_batch(task: FramesTask, batch) -> list[tuple[FrameKey, Any]]:
     """One record batch of a frames file -> (key, decoded frame or DecodeFailure), in file order.
     Placeholder frames (dummy) are never embedded: they are not in the output."""
-    d = batch.to_pydict()
+    columns = batch.to_pydict()
     out: list[tuple[FrameKey, Any]] = []
-    for ds, ep, st, cam, jpeg, dummy in zip(d["dataset"], d["episode_id"], d["step_id"], d["camera"], d["jpeg"], d["dummy"]):
+    for ds, episode_id, step_id, cam, jpeg, dummy in zip(columns["dataset"], columns["episode_id"], columns["step_id"], columns["camera"], columns["jpeg"], columns["dummy"]):
         if dummy:
             continue
-        key = FrameKey(ds, ep, int(st), cam, task.rel_path)
+        key = FrameKey(ds, episode_id, int(step_id), cam, task.rel_path)
         try:
             value: Any = decode_rgb(jpeg)
         except Exception as exc:  # any decoder failure is the frame's problem, not the run's
@@ -104,20 +103,6 @@ class ReadFramesFn(beam.DoFn):
             yield from pending.result()
 
 
-_LOADED: dict[tuple[str, str, str], Encoder] = {}
-_LOAD_LOCK = threading.Lock()
-
-
-def load_encoder(info: EncoderInfo, device: str = "auto") -> Encoder:
-    """The encoder for these weights, loaded once per worker process (kept across bundles and
-    pipelines: weights are immutable, keyed by their hash)."""
-    key = (info.name, info.weights_hash, device)
-    with _LOAD_LOCK:
-        if key not in _LOADED:
-            _LOADED[key] = Encoder(info, device)
-        return _LOADED[key]
-
-
 class EncoderModelHandler(ModelHandler[Any, Optional[np.ndarray], Encoder]):
     """RunInference handler: loads the encoder once per worker, embeds batches of decoded frames."""
 
@@ -129,13 +114,15 @@ class EncoderModelHandler(ModelHandler[Any, Optional[np.ndarray], Encoder]):
     def load_model(self) -> Encoder:
         return load_encoder(self._info, self._device)
 
-    def run_inference(self, batch: Sequence[Any], model: Encoder, inference_args: Optional[dict] = None) -> Iterable[PredictionResult]:
+    def run_inference(
+        self, batch: Sequence[Any], model: Encoder, inference_args: Optional[dict] = None
+    ) -> Iterable[PredictionResult]:
         good = [i for i, x in enumerate(batch) if isinstance(x, np.ndarray)]
         vectors = model.embed([batch[i] for i in good])
         out: list[Optional[np.ndarray]] = [None] * len(batch)
-        for i, v in zip(good, vectors):
-            out[i] = v
-        return [PredictionResult(x, v) for x, v in zip(batch, out)]
+        for i, vector in zip(good, vectors):
+            out[i] = vector
+        return [PredictionResult(x, vector) for x, vector in zip(batch, out)]
 
     def get_num_bytes(self, batch: Sequence[Any]) -> int:
         return sum(x.nbytes for x in batch if isinstance(x, np.ndarray))
@@ -157,20 +144,47 @@ class ToEmbeddingRowsFn(beam.DoFn):
         sort_key = f"{key.episode_id}|{key.step_id:08d}|{key.camera}"
         if result.inference is None:
             reason = result.example.reason if isinstance(result.example, DecodeFailure) else "no embedding produced"
-            yield TableRows("quarantine", key.dataset, group, sort_key, {
-                "dataset": [key.dataset], "source": [f"embed:{self._encoder}:{key.frames_file}"],
-                "reference": [key.reference], "reason": [reason]})
+            yield TableRows(
+                "quarantine",
+                key.dataset,
+                group,
+                sort_key,
+                {
+                    "dataset": [key.dataset],
+                    "source": [f"embed:{self._encoder}:{key.frames_file}"],
+                    "reference": [key.reference],
+                    "reason": [reason],
+                },
+            )
             return
-        yield TableRows("embeddings", key.dataset, group, sort_key, {
-            "dataset": [key.dataset], "episode_id": [key.episode_id], "step_id": [key.step_id], "camera": [key.camera],
-            "encoder": [self._encoder], "vector": [np.asarray(result.inference, dtype=np.float16)]})
+        yield TableRows(
+            "embeddings",
+            key.dataset,
+            group,
+            sort_key,
+            {
+                "dataset": [key.dataset],
+                "episode_id": [key.episode_id],
+                "step_id": [key.step_id],
+                "camera": [key.camera],
+                "encoder": [self._encoder],
+                "vector": [np.asarray(result.inference, dtype=np.float16)],
+            },
+        )
 
 
 class EmbedFrames(beam.PTransform):
     """Composite: frames-file tasks -> staged embeddings (and quarantine) files."""
 
-    def __init__(self, info: EncoderInfo, lake: str, staging_subdir: str, device: str = "auto",
-                 min_batch_size: int = 8, max_batch_size: int = 64):
+    def __init__(
+        self,
+        info: EncoderInfo,
+        lake: str,
+        staging_subdir: str,
+        device: str = "auto",
+        min_batch_size: int = 8,
+        max_batch_size: int = 64,
+    ):
         super().__init__()
         self._info = info
         self._lake = lake
@@ -188,8 +202,14 @@ class EmbedFrames(beam.PTransform):
 
 
 def run_embed_pipeline(
-    tasks: Sequence[FramesTask], info: EncoderInfo, lake: str, staging_subdir: str, device: str = "auto",
-    batch_size: int = 64, pipeline_args: Sequence[str] = (), pipeline: Optional[beam.Pipeline] = None,
+    tasks: Sequence[FramesTask],
+    info: EncoderInfo,
+    lake: str,
+    staging_subdir: str,
+    device: str = "auto",
+    batch_size: int = 64,
+    pipeline_args: Sequence[str] = (),
+    pipeline: Optional[beam.Pipeline] = None,
     min_batch_size: Optional[int] = None,
 ) -> list[FileEntry]:
     """Embed the frames of `tasks`; returns the staged files written. Batches are `batch_size` frames

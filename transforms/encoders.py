@@ -11,12 +11,14 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
 
+from schemas.defaults import MODEL_DIR_ENV
 from schemas.errors import RTCacheError
 from schemas.names import check_name
 from transforms.preprocess import Preprocessor
@@ -56,14 +58,14 @@ def encoder_parts(name: str) -> tuple[PartSpec, ...]:
         return ()
     check_name("encoder", name)
     if name.startswith(OTHER_CLIP) and len(name) > len(OTHER_CLIP):
-        return (PartSpec(name[len(OTHER_CLIP):], CLIP_DEFAULT.model_class, CLIP_DEFAULT.pooled, CLIP_DEFAULT.dim_from),)
+        return (PartSpec(name[len(OTHER_CLIP) :], CLIP_DEFAULT.model_class, CLIP_DEFAULT.pooled, CLIP_DEFAULT.dim_from),)
     if name not in ENCODER_PARTS:
         raise RTCacheError(f"unknown encoder {name!r} (known: {', '.join(ENCODER_PARTS)}, pixels, {OTHER_CLIP}<model name>)")
     return ENCODER_PARTS[name]
 
 
 def default_model_dir() -> Optional[str]:
-    return os.environ.get("RTCACHE_MODEL_DIR")
+    return os.environ.get(MODEL_DIR_ENV)
 
 
 def _hf_cache_dirs(repo: str) -> list[Path]:
@@ -92,14 +94,14 @@ def locate_part(part: PartSpec, model_dir: Optional[str]) -> Path:
 
 
 def _weights_hash(path: Path) -> str:
-    h = hashlib.sha256()
-    for f in sorted(path.iterdir()):
-        if f.name == "config.json" or f.suffix in (".safetensors", ".bin"):
-            h.update(f.name.encode())
-            with open(f, "rb") as fh:
-                for chunk in iter(lambda: fh.read(1 << 22), b""):
-                    h.update(chunk)
-    return h.hexdigest()
+    digest = hashlib.sha256()
+    for file in sorted(path.iterdir()):
+        if file.name == "config.json" or file.suffix in (".safetensors", ".bin"):
+            digest.update(file.name.encode())
+            with open(file, "rb") as handle:
+                for chunk in iter(lambda: handle.read(1 << 22), b""):
+                    digest.update(chunk)
+    return digest.hexdigest()
 
 
 def _config_dim(path: Path, dim_from: tuple[str, ...]) -> int:
@@ -123,8 +125,13 @@ class EncoderInfo:
     tiny: bool
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "dim": self.dim, "weights_hash": self.weights_hash,
-                "part_dirs": list(self.part_dirs), "tiny": self.tiny}
+        return {
+            "name": self.name,
+            "dim": self.dim,
+            "weights_hash": self.weights_hash,
+            "part_dirs": list(self.part_dirs),
+            "tiny": self.tiny,
+        }
 
 
 def resolve_encoder(name: str, model_dir: Optional[str] = None) -> EncoderInfo:
@@ -134,9 +141,9 @@ def resolve_encoder(name: str, model_dir: Optional[str] = None) -> EncoderInfo:
     parts = encoder_parts(name)
     dirs = [locate_part(p, model_dir or default_model_dir()) for p in parts]
     dim = sum(_config_dim(d, p.dim_from) for d, p in zip(dirs, parts))
-    wh = hashlib.sha256("|".join(_weights_hash(d) for d in dirs).encode()).hexdigest()
+    weights_hash = hashlib.sha256("|".join(_weights_hash(d) for d in dirs).encode()).hexdigest()
     tiny = all((d / "RTCACHE_TINY").exists() for d in dirs)
-    return EncoderInfo(name, dim, wh, tuple(str(d) for d in dirs), tiny)
+    return EncoderInfo(name, dim, weights_hash, tuple(str(d) for d in dirs), tiny)
 
 
 def pick_device(device: str = "auto") -> str:
@@ -206,8 +213,8 @@ class Encoder:
         # one stacked uint8 batch shared by every part (each part's preprocessing reads it)
         shapes = {img.shape for img in images}
         batch = np.stack(images) if len(shapes) == 1 and not isinstance(images, np.ndarray) else images
-        e = np.concatenate([part(batch) for part in self._parts], axis=1).astype(np.float32)
-        return e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)
+        joined = np.concatenate([part(batch) for part in self._parts], axis=1).astype(np.float32)
+        return joined / np.maximum(np.linalg.norm(joined, axis=1, keepdims=True), 1e-12)
 
 
 def pixel_embed(images: Sequence[np.ndarray], side: int = PIXELS_SIDE) -> np.ndarray:
@@ -217,9 +224,9 @@ def pixel_embed(images: Sequence[np.ndarray], side: int = PIXELS_SIDE) -> np.nda
     pre = Preprocessor(True, None, (side, side), "bilinear", False, None, 1 / 255, None, None)
     x = pre(images)
     x = F.adaptive_avg_pool2d(x, side) if x.shape[-1] != side else x
-    v = x.reshape(len(images), -1).numpy().astype(np.float32)
-    v -= v.mean(axis=1, keepdims=True)
-    return v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
+    flat = x.reshape(len(images), -1).numpy().astype(np.float32)
+    flat -= flat.mean(axis=1, keepdims=True)
+    return flat / np.maximum(np.linalg.norm(flat, axis=1, keepdims=True), 1e-12)
 
 
 # --- tiny random models ------------------------------------------------------------------------------
@@ -233,23 +240,75 @@ def write_tiny_models(out: str | Path, seed: int = 0) -> dict[str, str]:
     import transformers
 
     specs = [
-        (DINOV2, transformers.Dinov2Config(hidden_size=1024, num_hidden_layers=1, num_attention_heads=4, mlp_ratio=1,
-                                           patch_size=14, image_size=TINY_IMAGE),
-         {"image_processor_type": "BitImageProcessor", "do_resize": True, "size": {"shortest_edge": 64}, "resample": 3,
-          "do_center_crop": True, "crop_size": {"height": TINY_IMAGE, "width": TINY_IMAGE}, "do_rescale": True,
-          "rescale_factor": 1 / 255, "do_normalize": True, "image_mean": [0.485, 0.456, 0.406], "image_std": [0.229, 0.224, 0.225],
-          "do_convert_rgb": True}),
-        (SIGLIP, transformers.SiglipVisionConfig(hidden_size=1152, intermediate_size=256, num_hidden_layers=1, num_attention_heads=4,
-                                                 patch_size=14, image_size=TINY_IMAGE),
-         {"image_processor_type": "SiglipImageProcessor", "do_resize": True, "size": {"height": TINY_IMAGE, "width": TINY_IMAGE},
-          "resample": 3, "do_rescale": True, "rescale_factor": 1 / 255, "do_normalize": True, "image_mean": [0.5, 0.5, 0.5],
-          "image_std": [0.5, 0.5, 0.5], "do_convert_rgb": True}),
-        (CLIP_DEFAULT, transformers.CLIPVisionConfig(hidden_size=64, intermediate_size=128, num_hidden_layers=1, num_attention_heads=2,
-                                                     patch_size=14, image_size=TINY_IMAGE, projection_dim=512),
-         {"image_processor_type": "CLIPImageProcessor", "do_resize": True, "size": {"shortest_edge": TINY_IMAGE}, "resample": 3,
-          "do_center_crop": True, "crop_size": {"height": TINY_IMAGE, "width": TINY_IMAGE}, "do_rescale": True,
-          "rescale_factor": 1 / 255, "do_normalize": True, "image_mean": [0.48145466, 0.4578275, 0.40821073],
-          "image_std": [0.26862954, 0.26130258, 0.27577711], "do_convert_rgb": True}),
+        (
+            DINOV2,
+            transformers.Dinov2Config(
+                hidden_size=1024, num_hidden_layers=1, num_attention_heads=4, mlp_ratio=1, patch_size=14, image_size=TINY_IMAGE
+            ),
+            {
+                "image_processor_type": "BitImageProcessor",
+                "do_resize": True,
+                "size": {"shortest_edge": 64},
+                "resample": 3,
+                "do_center_crop": True,
+                "crop_size": {"height": TINY_IMAGE, "width": TINY_IMAGE},
+                "do_rescale": True,
+                "rescale_factor": 1 / 255,
+                "do_normalize": True,
+                "image_mean": [0.485, 0.456, 0.406],
+                "image_std": [0.229, 0.224, 0.225],
+                "do_convert_rgb": True,
+            },
+        ),
+        (
+            SIGLIP,
+            transformers.SiglipVisionConfig(
+                hidden_size=1152,
+                intermediate_size=256,
+                num_hidden_layers=1,
+                num_attention_heads=4,
+                patch_size=14,
+                image_size=TINY_IMAGE,
+            ),
+            {
+                "image_processor_type": "SiglipImageProcessor",
+                "do_resize": True,
+                "size": {"height": TINY_IMAGE, "width": TINY_IMAGE},
+                "resample": 3,
+                "do_rescale": True,
+                "rescale_factor": 1 / 255,
+                "do_normalize": True,
+                "image_mean": [0.5, 0.5, 0.5],
+                "image_std": [0.5, 0.5, 0.5],
+                "do_convert_rgb": True,
+            },
+        ),
+        (
+            CLIP_DEFAULT,
+            transformers.CLIPVisionConfig(
+                hidden_size=64,
+                intermediate_size=128,
+                num_hidden_layers=1,
+                num_attention_heads=2,
+                patch_size=14,
+                image_size=TINY_IMAGE,
+                projection_dim=512,
+            ),
+            {
+                "image_processor_type": "CLIPImageProcessor",
+                "do_resize": True,
+                "size": {"shortest_edge": TINY_IMAGE},
+                "resample": 3,
+                "do_center_crop": True,
+                "crop_size": {"height": TINY_IMAGE, "width": TINY_IMAGE},
+                "do_rescale": True,
+                "rescale_factor": 1 / 255,
+                "do_normalize": True,
+                "image_mean": [0.48145466, 0.4578275, 0.40821073],
+                "image_std": [0.26862954, 0.26130258, 0.27577711],
+                "do_convert_rgb": True,
+            },
+        ),
     ]
     return write_random_models(out, specs, seed, tiny_marker=True)
 
@@ -260,16 +319,47 @@ def write_full_size_random_models(out: str | Path) -> dict[str, str]:
     import transformers
 
     specs = [
-        (DINOV2, transformers.Dinov2Config(hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, mlp_ratio=4,
-                                           patch_size=14, image_size=518),
-         {"image_processor_type": "BitImageProcessor", "do_resize": True, "size": {"shortest_edge": 256}, "resample": 3,
-          "do_center_crop": True, "crop_size": {"height": 224, "width": 224}, "do_rescale": True, "rescale_factor": 1 / 255,
-          "do_normalize": True, "image_mean": [0.485, 0.456, 0.406], "image_std": [0.229, 0.224, 0.225]}),
-        (SIGLIP, transformers.SiglipVisionConfig(hidden_size=1152, intermediate_size=4304, num_hidden_layers=27,
-                                                 num_attention_heads=16, patch_size=14, image_size=384),
-         {"image_processor_type": "SiglipImageProcessor", "do_resize": True, "size": {"height": 384, "width": 384},
-          "resample": 3, "do_rescale": True, "rescale_factor": 1 / 255, "do_normalize": True,
-          "image_mean": [0.5, 0.5, 0.5], "image_std": [0.5, 0.5, 0.5]}),
+        (
+            DINOV2,
+            transformers.Dinov2Config(
+                hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, mlp_ratio=4, patch_size=14, image_size=518
+            ),
+            {
+                "image_processor_type": "BitImageProcessor",
+                "do_resize": True,
+                "size": {"shortest_edge": 256},
+                "resample": 3,
+                "do_center_crop": True,
+                "crop_size": {"height": 224, "width": 224},
+                "do_rescale": True,
+                "rescale_factor": 1 / 255,
+                "do_normalize": True,
+                "image_mean": [0.485, 0.456, 0.406],
+                "image_std": [0.229, 0.224, 0.225],
+            },
+        ),
+        (
+            SIGLIP,
+            transformers.SiglipVisionConfig(
+                hidden_size=1152,
+                intermediate_size=4304,
+                num_hidden_layers=27,
+                num_attention_heads=16,
+                patch_size=14,
+                image_size=384,
+            ),
+            {
+                "image_processor_type": "SiglipImageProcessor",
+                "do_resize": True,
+                "size": {"height": 384, "width": 384},
+                "resample": 3,
+                "do_rescale": True,
+                "rescale_factor": 1 / 255,
+                "do_normalize": True,
+                "image_mean": [0.5, 0.5, 0.5],
+                "image_std": [0.5, 0.5, 0.5],
+            },
+        ),
     ]
     return write_random_models(out, specs)
 
@@ -283,10 +373,24 @@ def write_random_models(out: str | Path, specs, seed: int = 0, tiny_marker: bool
     written = {}
     for spec, config, pre in specs:
         torch.manual_seed(seed)
-        d = Path(out) / spec.dirname
-        getattr(transformers, spec.model_class)(config).save_pretrained(d)
-        (d / "preprocessor_config.json").write_text(json.dumps(pre, indent=1))
+        model_dir = Path(out) / spec.dirname
+        getattr(transformers, spec.model_class)(config).save_pretrained(model_dir)
+        (model_dir / "preprocessor_config.json").write_text(json.dumps(pre, indent=1))
         if tiny_marker:
-            (d / "RTCACHE_TINY").write_text("Randomly initialised by `rtcache models init-tiny`: a weak key, for tests only.\n")
-        written[spec.repo] = str(d)
+            (model_dir / "RTCACHE_TINY").write_text("Randomly initialised by `rtcache models init-tiny`: a weak key, for tests only.\n")
+        written[spec.repo] = str(model_dir)
     return written
+
+
+_LOADED: dict[tuple[str, str, str], Encoder] = {}
+_LOAD_LOCK = threading.Lock()
+
+
+def load_encoder(info: EncoderInfo, device: str = "auto") -> Encoder:
+    """The encoder for these weights, loaded once per worker process (kept across bundles and
+    pipelines: weights are immutable, keyed by their hash)."""
+    key = (info.name, info.weights_hash, device)
+    with _LOAD_LOCK:
+        if key not in _LOADED:
+            _LOADED[key] = Encoder(info, device)
+        return _LOADED[key]

@@ -27,8 +27,14 @@ from scipy.spatial.transform import Rotation
 
 FIXTURE_VERSION = "0.1.0"
 DEFAULT_IMAGE_SIZE = 64
-TASKS = ("pick up the {o}", "push the {o} to the left", "put the {o} in the bowl", "open the drawer near the {o}",
-         "reach the {o}", "move the {o} forward")
+TASKS = (
+    "pick up the {o}",
+    "push the {o} to the left",
+    "put the {o} in the bowl",
+    "open the drawer near the {o}",
+    "reach the {o}",
+    "move the {o} forward",
+)
 OBJECTS = ("red mug", "blue block", "bottle", "sponge", "carrot", "cloth")
 
 
@@ -72,7 +78,7 @@ def synth_motion(rng: np.random.Generator, hz: float, rotate: bool = True, gripp
         rotations = Rotation.identity(n + 1)
     if gripper == "close_midway":
         g = np.ones(n + 1)
-        g[int(rng.uniform(0.45, 0.75) * n):] = 0.0
+        g[int(rng.uniform(0.45, 0.75) * n) :] = 0.0
     else:
         g = np.full(n + 1, 0.0 if gripper == "closed" else 1.0)
     joints = np.cumsum(rng.normal(0, 0.01, (n + 1, 7)), axis=0)
@@ -80,6 +86,7 @@ def synth_motion(rng: np.random.Generator, hz: float, rotate: bool = True, gripp
 
 
 # --- raw action parts, each a function of the motion at steps 0..T-1 ------------------------------
+
 
 def _dpos(m: Motion) -> np.ndarray:
     return np.diff(m.positions, axis=0)
@@ -174,50 +181,162 @@ class Layout:
 
 
 F = Field
-RT1_EXTRA = {"base_displacement_vector": F(("zeros2",)), "base_displacement_vertical_rotation": F(("zeros1",)),
-             "terminate_episode": F(("terminate3",), "int32")}
+RT1_EXTRA = {
+    "base_displacement_vector": F(("zeros2",)),
+    "base_displacement_vertical_rotation": F(("zeros1",)),
+    "terminate_episode": F(("terminate3",), "int32"),
+}
 
-LAYOUTS: dict[str, Layout] = {l.name: l for l in [
-    Layout("fractal20220817_data", 3, {"image": (256, 320)},
-           {"world_vector": F(("dpos",)), "rotation_delta": F(("drot_euler",)), "gripper_closedness_action": F(("g_rel",)),
-            **RT1_EXTRA}),
-    Layout("bridge", 5, {"image": (480, 640)},
-           {"terminate_episode": F(("terminate",), scalar=True), "world_vector": F(("dpos",)),
-            "open_gripper": F(("g_open01",), "bool", scalar=True), "rotation_delta": F(("drot_euler",))},
-           image_format="png", state_dim=7, episode_id=True),
-    Layout("taco_play", 15, {"rgb_static": (150, 200), "rgb_gripper": (84, 84)},
-           {"actions": F(("pos", "rot_euler", "g_open_pm1")), "rel_actions_world": F(("dpos", "drot_euler", "g_open_pm1")),
-            "rel_actions_gripper": F(("dpos", "drot_euler", "g_open_pm1")), "terminate_episode": F(("terminate",), scalar=True)},
-           state_dim=15, state_key="robot_obs"),
-    Layout("jaco_play", 10, {"image": (224, 224), "image_wrist": (224, 224)},
-           {"world_vector": F(("dpos",)), "gripper_closedness_action": F(("g_rel",)), "terminate_episode": F(("terminate3",), "int32")},
-           rotate=False, state_dim=7, state_key="end_effector_cartesian_pos"),
-    Layout("berkeley_cable_routing", 10,
-           {"image": (128, 128), "top_image": (128, 128), "wrist45_image": (128, 128), "wrist225_image": (128, 128)},
-           {"world_vector": F(("vel",)), "rotation_delta": F(("angvel_euler",)), "terminate_episode": F(("terminate",), scalar=True)},
-           gripper="closed", state_dim=7, state_key="robot_state"),
-    Layout("stanford_hydra_dataset_converted_externally_to_rlds", 10, {"image": (240, 320), "wrist_image": (240, 320)},
-           F(("dpos", "drot_euler", "g_close01")), language="step", bgr=("image", "wrist_image"), state_dim=27,
-           episode_metadata=True),
-    Layout("austin_buds_dataset_converted_externally_to_rlds", 20, {"image": (128, 128), "wrist_image": (128, 128)},
-           F(("dpos", "drot_euler", "g_close_pm1")), language="step", state_dim=24, episode_metadata=True),
-    Layout("nyu_franka_play_dataset_converted_externally_to_rlds", 3, {"image": (128, 128), "image_additional_view": (128, 128)},
-           F(("joint_vel", "dpos", "drot_euler", "g_open01", "terminate")), language="step", state_dim=13, episode_metadata=True),
-    Layout("ucsd_kitchen_dataset_converted_externally_to_rlds", 2, {"image": (480, 640)},
-           F(("pos", "rot_euler", "g_open01", "terminate")), language="step", state_dim=21, episode_metadata=True),
-    Layout("furniture_bench_dataset_converted_externally_to_rlds", 10, {"image": (224, 224), "wrist_image": (224, 224)},
-           F(("vel", "drot_quat", "g_close_pm1")), language="step", state_dim=35, episode_metadata=True),
-    Layout("language_table", 10, {"rgb": (360, 640)}, F(("xy",)), language="codes", rotate=False, gripper="open",
-           episode_id=True, language_embedding=False,
-           extra_obs={"effector_translation": 2, "effector_target_translation": 2}),
-    Layout("bridge_dataset", 5, {"image_0": (256, 256), "image_1": (256, 256), "image_2": (256, 256), "image_3": (256, 256)},
-           F(("dpos", "drot_euler", "g_open01")), language="step_text", state_dim=7, episode_metadata=True,
-           metadata_ids=True, camera_flags=True),
-    Layout("toto", 30, {"image": (480, 640)},
-           {"world_vector": F(("dpos",)), "rotation_delta": F(("drot_euler",)), "open_gripper": F(("g_open01",), "bool", scalar=True),
-            "terminate_episode": F(("terminate",), scalar=True)},
-           state_dim=7),
-]}
+LAYOUTS: dict[str, Layout] = {
+    layout.name: layout
+    for layout in [
+        Layout(
+            "fractal20220817_data",
+            3,
+            {"image": (256, 320)},
+            {
+                "world_vector": F(("dpos",)),
+                "rotation_delta": F(("drot_euler",)),
+                "gripper_closedness_action": F(("g_rel",)),
+                **RT1_EXTRA,
+            },
+        ),
+        Layout(
+            "bridge",
+            5,
+            {"image": (480, 640)},
+            {
+                "terminate_episode": F(("terminate",), scalar=True),
+                "world_vector": F(("dpos",)),
+                "open_gripper": F(("g_open01",), "bool", scalar=True),
+                "rotation_delta": F(("drot_euler",)),
+            },
+            image_format="png",
+            state_dim=7,
+            episode_id=True,
+        ),
+        Layout(
+            "taco_play",
+            15,
+            {"rgb_static": (150, 200), "rgb_gripper": (84, 84)},
+            {
+                "actions": F(("pos", "rot_euler", "g_open_pm1")),
+                "rel_actions_world": F(("dpos", "drot_euler", "g_open_pm1")),
+                "rel_actions_gripper": F(("dpos", "drot_euler", "g_open_pm1")),
+                "terminate_episode": F(("terminate",), scalar=True),
+            },
+            state_dim=15,
+            state_key="robot_obs",
+        ),
+        Layout(
+            "jaco_play",
+            10,
+            {"image": (224, 224), "image_wrist": (224, 224)},
+            {
+                "world_vector": F(("dpos",)),
+                "gripper_closedness_action": F(("g_rel",)),
+                "terminate_episode": F(("terminate3",), "int32"),
+            },
+            rotate=False,
+            state_dim=7,
+            state_key="end_effector_cartesian_pos",
+        ),
+        Layout(
+            "berkeley_cable_routing",
+            10,
+            {"image": (128, 128), "top_image": (128, 128), "wrist45_image": (128, 128), "wrist225_image": (128, 128)},
+            {
+                "world_vector": F(("vel",)),
+                "rotation_delta": F(("angvel_euler",)),
+                "terminate_episode": F(("terminate",), scalar=True),
+            },
+            gripper="closed",
+            state_dim=7,
+            state_key="robot_state",
+        ),
+        Layout(
+            "stanford_hydra_dataset_converted_externally_to_rlds",
+            10,
+            {"image": (240, 320), "wrist_image": (240, 320)},
+            F(("dpos", "drot_euler", "g_close01")),
+            language="step",
+            bgr=("image", "wrist_image"),
+            state_dim=27,
+            episode_metadata=True,
+        ),
+        Layout(
+            "austin_buds_dataset_converted_externally_to_rlds",
+            20,
+            {"image": (128, 128), "wrist_image": (128, 128)},
+            F(("dpos", "drot_euler", "g_close_pm1")),
+            language="step",
+            state_dim=24,
+            episode_metadata=True,
+        ),
+        Layout(
+            "nyu_franka_play_dataset_converted_externally_to_rlds",
+            3,
+            {"image": (128, 128), "image_additional_view": (128, 128)},
+            F(("joint_vel", "dpos", "drot_euler", "g_open01", "terminate")),
+            language="step",
+            state_dim=13,
+            episode_metadata=True,
+        ),
+        Layout(
+            "ucsd_kitchen_dataset_converted_externally_to_rlds",
+            2,
+            {"image": (480, 640)},
+            F(("pos", "rot_euler", "g_open01", "terminate")),
+            language="step",
+            state_dim=21,
+            episode_metadata=True,
+        ),
+        Layout(
+            "furniture_bench_dataset_converted_externally_to_rlds",
+            10,
+            {"image": (224, 224), "wrist_image": (224, 224)},
+            F(("vel", "drot_quat", "g_close_pm1")),
+            language="step",
+            state_dim=35,
+            episode_metadata=True,
+        ),
+        Layout(
+            "language_table",
+            10,
+            {"rgb": (360, 640)},
+            F(("xy",)),
+            language="codes",
+            rotate=False,
+            gripper="open",
+            episode_id=True,
+            language_embedding=False,
+            extra_obs={"effector_translation": 2, "effector_target_translation": 2},
+        ),
+        Layout(
+            "bridge_dataset",
+            5,
+            {"image_0": (256, 256), "image_1": (256, 256), "image_2": (256, 256), "image_3": (256, 256)},
+            F(("dpos", "drot_euler", "g_open01")),
+            language="step_text",
+            state_dim=7,
+            episode_metadata=True,
+            metadata_ids=True,
+            camera_flags=True,
+        ),
+        Layout(
+            "toto",
+            30,
+            {"image": (480, 640)},
+            {
+                "world_vector": F(("dpos",)),
+                "rotation_delta": F(("drot_euler",)),
+                "open_gripper": F(("g_open01",), "bool", scalar=True),
+                "terminate_episode": F(("terminate",), scalar=True),
+            },
+            state_dim=7,
+        ),
+    ]
+}
 
 # what `rtcache fixtures` writes by default: the registry's datasets (bridge_dataset is a lab format)
 DEFAULT_DATASETS = tuple(n for n in LAYOUTS if n != "bridge_dataset")
@@ -227,17 +346,25 @@ FILE_PATH_EPISODES = 4  # with integer ids: episodes per source file path
 # Spec files written beside fixtures whose dataset is not a registry row (the format a lab uses).
 FIXTURE_SPECS = {
     "bridge_dataset": {
-        "name": "bridge_dataset", "hz": 5,
+        "name": "bridge_dataset",
+        "hz": 5,
         "cameras": {"front": "image_0", "side": "image_1", "side2": "image_2", "wrist": "image_3"},
-        "camera_present": {"front": "episode_metadata/has_image_0", "side": "episode_metadata/has_image_1",
-                           "side2": "episode_metadata/has_image_2", "wrist": "episode_metadata/has_image_3"},
+        "camera_present": {
+            "front": "episode_metadata/has_image_0",
+            "side": "episode_metadata/has_image_1",
+            "side2": "episode_metadata/has_image_2",
+            "wrist": "episode_metadata/has_image_3",
+        },
         "language": "language_instruction",
         "state": {"key": "observation/state", "start": 0},
-        "action": {"kind": "eef_delta", "translation": {"key": "action", "start": 0},
-                   "rotation": {"key": "action", "start": 3, "repr": "euler"},
-                   "gripper": {"key": "action", "index": 6, "convention": "open_is_1"}},
+        "action": {
+            "kind": "eef_delta",
+            "translation": {"key": "action", "start": 0},
+            "rotation": {"key": "action", "start": 3, "repr": "euler"},
+            "gripper": {"key": "action", "index": 6, "convention": "open_is_1"},
+        },
         "notes": "BridgeData V2 (rail-berkeley bridge_dataset 1.0.0): 7-D end-effector deltas, gripper 1 = open; "
-                 "episode_id is unique only within a file_path; has_image_k flags placeholder cameras.",
+        "episode_id is unique only within a file_path; has_image_k flags placeholder cameras.",
         "source": "rail-berkeley/bridge_data_v2 tfds export (feature names and types)",
     },
 }
@@ -252,7 +379,9 @@ def scaled_size(hw: tuple[int, int], image_size: Optional[int]) -> tuple[int, in
     return max(8, int(round(h * s))), max(8, int(round(w * s)))
 
 
-def render_frame(position: np.ndarray, rotation: Rotation, gripper: float, view: int, hw: tuple[int, int], hue: float) -> np.ndarray:
+def render_frame(
+    position: np.ndarray, rotation: Rotation, gripper: float, view: int, hw: tuple[int, int], hue: float
+) -> np.ndarray:
     """A cheap image that changes with the motion: a textured table that shifts with the effector
     for wrist views, and a disc at the effector's projection (size ~ height, colour ~ gripper)."""
     h, w = hw
@@ -282,7 +411,7 @@ def render_frame(position: np.ndarray, rotation: Rotation, gripper: float, view:
     return np.clip(img * 255, 0, 255).astype(np.uint8)
 
 
-def _features(layout: Layout, hw: dict[str, tuple[int, int]], sample: Motion, int_ids: bool = False):
+def fixture_features(layout: Layout, hw: dict[str, tuple[int, int]], sample: Motion, int_ids: bool = False):
     import tensorflow_datasets as tfds
 
     tf_ = tfds.features
@@ -315,14 +444,16 @@ def _features(layout: Layout, hw: dict[str, tuple[int, int]], sample: Motion, in
         action = tf_.FeaturesDict({k: tensor(f) for k, f in layout.action.items()})
     else:
         action = tensor(layout.action)
-    step.update({
-        "action": action,
-        "observation": tf_.FeaturesDict(obs),
-        "is_first": tf_.Tensor(shape=(), dtype=np.bool_),
-        "is_last": tf_.Tensor(shape=(), dtype=np.bool_),
-        "is_terminal": tf_.Tensor(shape=(), dtype=np.bool_),
-        "reward": tf_.Scalar(dtype=np.float32),
-    })
+    step.update(
+        {
+            "action": action,
+            "observation": tf_.FeaturesDict(obs),
+            "is_first": tf_.Tensor(shape=(), dtype=np.bool_),
+            "is_last": tf_.Tensor(shape=(), dtype=np.bool_),
+            "is_terminal": tf_.Tensor(shape=(), dtype=np.bool_),
+            "reward": tf_.Scalar(dtype=np.float32),
+        }
+    )
     top: dict = {"steps": tf_.Dataset(step)}
     if layout.episode_id:
         top["episode_id"] = tf_.Tensor(shape=(), dtype=np.str_)
@@ -352,8 +483,10 @@ def dummy_camera(layout: Layout, index: int, quirks: frozenset) -> Optional[str]
 def _metadata(layout: Layout, seed: int, index: int, dummy: Optional[str], int_ids: bool) -> dict:
     if not int_ids:
         return {"file_path": f"/data/{layout.name}/episode_{seed}_{index:05d}.npy"}
-    meta: dict = {"file_path": f"/data/{layout.name}/raw/seed{seed}/traj_group{index // FILE_PATH_EPISODES}.npy",
-                  "episode_id": np.int32(index % FILE_PATH_EPISODES)}
+    meta: dict = {
+        "file_path": f"/data/{layout.name}/raw/seed{seed}/traj_group{index // FILE_PATH_EPISODES}.npy",
+        "episode_id": np.int32(index % FILE_PATH_EPISODES),
+    }
     if layout.camera_flags:
         meta.update({f"has_image_{k}": key != dummy for k, key in enumerate(layout.images)})
         meta["has_language"] = True
@@ -370,10 +503,10 @@ def _episode(layout: Layout, seed: int, index: int, hw: dict[str, tuple[int, int
         actions = {k: f.values(m) for k, f in layout.action.items()}
     else:
         actions = layout.action.values(m)
-    T = m.n_steps
+    n_steps = m.n_steps
     dummy = dummy_camera(layout, index, quirks)
     steps = []
-    for k in range(T):
+    for k in range(n_steps):
         obs: dict = {}
         for view, key in enumerate(layout.images):
             if key == dummy:
@@ -405,14 +538,16 @@ def _episode(layout: Layout, seed: int, index: int, hw: dict[str, tuple[int, int
             step["language_instruction"] = instruction
             step["language_embedding"] = embedding
             step["discount"] = np.float32(1.0)
-        step.update({
-            "action": {n: v[k] for n, v in actions.items()} if isinstance(actions, dict) else actions[k],
-            "observation": obs,
-            "is_first": k == 0,
-            "is_last": k == T - 1,
-            "is_terminal": k == T - 1,
-            "reward": np.float32(1.0 if k == T - 1 else 0.0),
-        })
+        step.update(
+            {
+                "action": {n: v[k] for n, v in actions.items()} if isinstance(actions, dict) else actions[k],
+                "observation": obs,
+                "is_first": k == 0,
+                "is_last": k == n_steps - 1,
+                "is_terminal": k == n_steps - 1,
+                "reward": np.float32(1.0 if k == n_steps - 1 else 0.0),
+            }
+        )
         steps.append(step)
     ep: dict = {"steps": steps}
     if layout.episode_id:
@@ -433,8 +568,13 @@ def _check_quirks(layout: Layout, quirks: frozenset) -> None:
 
 
 def write_fixture(
-    out: str | Path, name: str, episodes: int = 4, seed: int = 0, image_size: Optional[int] = DEFAULT_IMAGE_SIZE,
-    start_index: int = 0, quirks: Sequence[str] = (),
+    out: str | Path,
+    name: str,
+    episodes: int = 4,
+    seed: int = 0,
+    image_size: Optional[int] = DEFAULT_IMAGE_SIZE,
+    start_index: int = 0,
+    quirks: Sequence[str] = (),
 ) -> Path:
     """Write one fixture dataset as a tfds builder dir out/<name>/<version>; returns that dir. A
     dataset that is not a registry row gets its spec file beside it, out/<name>.spec.json."""
@@ -448,13 +588,17 @@ def write_fixture(
     _check_quirks(layout, quirks)
     hw = {k: scaled_size(v, image_size) for k, v in layout.images.items()}
     sample = motion_for(layout, seed, start_index)
-    features = _features(layout, hw, sample, "int_ids" in quirks)
+    features = fixture_features(layout, hw, sample, "int_ids" in quirks)
     examples = [(i, _episode(layout, seed, i, hw, quirks)) for i in range(start_index, start_index + episodes)]
     splits = {"train": examples, **({"val": examples} if "val_repeats_train" in quirks else {})}
     with contextlib.redirect_stdout(io.StringIO()):  # tfds prints "Downloading and preparing ..."
         tfds.dataset_builders.store_as_tfds_dataset(
-            name=name, version=FIXTURE_VERSION, features=features, split_datasets=splits,
-            data_dir=str(out), disable_shuffling=True,
+            name=name,
+            version=FIXTURE_VERSION,
+            features=features,
+            split_datasets=splits,
+            data_dir=str(out),
+            disable_shuffling=True,
             description=f"RT-Cache synthetic fixture shaped like Open-X {name} (seed {seed}).",
         )
     if name in FIXTURE_SPECS:
@@ -470,8 +614,12 @@ def spec_path(out: str | Path, name: str) -> Path:
 
 
 def write_fixtures(
-    out: str | Path, datasets: Sequence[str] = DEFAULT_DATASETS, episodes: int = 4, seed: int = 0,
-    image_size: Optional[int] = DEFAULT_IMAGE_SIZE, quirks: Sequence[str] = (),
+    out: str | Path,
+    datasets: Sequence[str] = DEFAULT_DATASETS,
+    episodes: int = 4,
+    seed: int = 0,
+    image_size: Optional[int] = DEFAULT_IMAGE_SIZE,
+    quirks: Sequence[str] = (),
 ) -> list[Path]:
     unknown = [d for d in datasets if d not in LAYOUTS]
     if unknown:

@@ -49,23 +49,38 @@ def fold_centroids(old: pa.Table, new_embeddings: pa.Table, dataset: str, encode
         count = n + len(rows)
         if count == 0:
             continue
-        out.append({"dataset": dataset, "camera": scope, "encoder": encoder, "count": count,
-                    "vector": (np.asarray(total, np.float64) / count).tolist()})
+        out.append(
+            {
+                "dataset": dataset,
+                "camera": scope,
+                "encoder": encoder,
+                "count": count,
+                "vector": (np.asarray(total, np.float64) / count).tolist(),
+            }
+        )
     return pa.Table.from_pylist(out, schema=CENTROIDS)
 
 
-def fold_local_index(old: pa.Table, new_embeddings: pa.Table, dataset: str, encoder: str,
-                     sample_size: int, seed: int) -> pa.Table:
+def fold_local_index(
+    old: pa.Table, new_embeddings: pa.Table, dataset: str, encoder: str, sample_size: int, seed: int
+) -> pa.Table:
     """New local-index rows of `dataset`: per camera, the `sample_size` smallest priorities of the old
     sample and the new frames (ties broken as the index build breaks them)."""
     new = new_embeddings.filter(pc.equal(new_embeddings["dataset"], dataset))
     d = new.select(["episode_id", "step_id", "camera"]).to_pydict()
     prios = [priority(seed, dataset, cam, ep, int(st), cam) for ep, st, cam in zip(d["episode_id"], d["step_id"], d["camera"])]
-    fresh = pa.table({
-        "dataset": [dataset] * new.num_rows, "camera": d["camera"], "encoder": [encoder] * new.num_rows,
-        "episode_id": d["episode_id"], "step_id": pa.array(d["step_id"], pa.int32()),
-        "priority": pa.array(prios, pa.float64()), "vector": new.column("vector"),
-    }, schema=LOCAL_INDEX)
+    fresh = pa.table(
+        {
+            "dataset": [dataset] * new.num_rows,
+            "camera": d["camera"],
+            "encoder": [encoder] * new.num_rows,
+            "episode_id": d["episode_id"],
+            "step_id": pa.array(d["step_id"], pa.int32()),
+            "priority": pa.array(prios, pa.float64()),
+            "vector": new.column("vector"),
+        },
+        schema=LOCAL_INDEX,
+    )
     old = old.filter(pc.equal(old["dataset"], dataset)).cast(LOCAL_INDEX)
     union = pa.concat_tables([old, fresh])
     kept = []

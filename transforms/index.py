@@ -17,12 +17,11 @@ from typing import Optional, Sequence
 import apache_beam as beam
 import numpy as np
 
+from lake.files import FileEntry
 from transforms.ann import AnnParams, staged_entries, write_dataset_segments
 from transforms.lakeio import TableRows, WriteLakePartitionsFn, run_to_staging
 from transforms.sampling import ALL_CAMERAS, priority, routing_stats, write_mmap_sidecars  # noqa: F401 (re-exported)
 from transforms.tasks import EmbeddingsTask, IndexParams
-from warehouse.lake import FileEntry
-
 
 
 class ReadEmbeddingsFn(beam.DoFn):
@@ -35,8 +34,8 @@ class ReadEmbeddingsFn(beam.DoFn):
             dim = len(vec[0]) if len(vec) else 0
             values = vec.values.to_numpy(zero_copy_only=False).reshape(-1, dim) if dim else np.zeros((0, 0), np.float16)
             d = batch.select(["dataset", "episode_id", "step_id", "camera"]).to_pydict()
-            for i, (ds, ep, st, cam) in enumerate(zip(d["dataset"], d["episode_id"], d["step_id"], d["camera"])):
-                yield ds, ep, int(st), cam, values[i]
+            for i, (ds, episode_id, step_id, cam) in enumerate(zip(d["dataset"], d["episode_id"], d["step_id"], d["camera"])):
+                yield ds, episode_id, int(step_id), cam, values[i]
 
 
 class MeanCombineFn(beam.CombineFn):
@@ -46,46 +45,65 @@ class MeanCombineFn(beam.CombineFn):
         return None, 0
 
     def add_input(self, acc, v):
-        s, n = acc
+        total, n = acc
         v = np.asarray(v, dtype=np.float64)
-        return (v.copy() if s is None else s + v), n + 1
+        return (v.copy() if total is None else total + v), n + 1
 
     def merge_accumulators(self, accs):
-        s, n = None, 0
+        total, n = None, 0
         for a_s, a_n in accs:
             if a_s is not None:
-                s = a_s.copy() if s is None else s + a_s
+                total = a_s.copy() if total is None else total + a_s
             n += a_n
-        return s, n
+        return total, n
 
     def extract_output(self, acc):
-        s, n = acc
-        return (s / n if n else None), n
+        total, n = acc
+        return (total / n if n else None), n
 
 
 def _scopes(item):
-    ds, ep, st, cam, vec = item
+    ds, episode_id, step_id, cam, vec = item
     return [((ds, cam), item), ((ds, ALL_CAMERAS), item)]
 
 
 def _centroid_rows(kv, encoder: str) -> TableRows:
     (ds, cam), (mean, n) = kv
-    return TableRows("centroids", ds, f"{encoder}|centroids", f"{cam}", {
-        "dataset": [ds], "camera": [cam], "encoder": [encoder], "count": [n], "vector": [mean.tolist()]})
+    return TableRows(
+        "centroids",
+        ds,
+        f"{encoder}|centroids",
+        f"{cam}",
+        {"dataset": [ds], "camera": [cam], "encoder": [encoder], "count": [n], "vector": [mean.tolist()]},
+    )
 
 
 def _with_priority(kv, seed: int):
-    (ds, scope), (d, ep, st, cam, vec) = kv
-    return (ds, scope), (priority(seed, ds, scope, ep, st, cam), ep, st, cam, vec)
+    (ds, scope), (dataset, episode_id, step_id, cam, vec) = kv
+    return (ds, scope), (priority(seed, ds, scope, episode_id, step_id, cam), episode_id, step_id, cam, vec)
 
 
 def _sample_rows(kv, encoder: str, params_key: str) -> list[TableRows]:
     (ds, scope), items = kv
     rows = []
-    for prio, ep, st, cam, vec in items:
-        rows.append(TableRows("local_index", ds, f"{params_key}|{scope}", f"{scope}|{prio:.17f}|{ep}|{st}|{cam}", {
-            "dataset": [ds], "camera": [scope], "encoder": [encoder], "episode_id": [ep], "step_id": [st],
-            "priority": [prio], "vector": [vec]}))
+    for prio, episode_id, step_id, cam, vec in items:
+        rows.append(
+            TableRows(
+                "local_index",
+                ds,
+                f"{params_key}|{scope}",
+                f"{scope}|{prio:.17f}|{episode_id}|{step_id}|{cam}",
+                {
+                    "dataset": [ds],
+                    "camera": [scope],
+                    "encoder": [encoder],
+                    "episode_id": [episode_id],
+                    "step_id": [step_id],
+                    "priority": [prio],
+                    "vector": [vec],
+                },
+            )
+        )
     return rows
 
 
@@ -143,29 +161,29 @@ class BuildIndex(beam.PTransform):
         self._subdir = staging_subdir
 
     def expand(self, tasks):
-        p = self._p
+        pipeline = self._p
         frames = tasks | "ReadEmbeddings" >> beam.ParDo(ReadEmbeddingsFn())
         centroids = (
             frames
             | "ByScope" >> beam.FlatMap(_scopes)
             | "VectorsByScope" >> beam.Map(lambda kv: (kv[0], kv[1][4]))
             | "Mean" >> beam.CombinePerKey(MeanCombineFn())
-            | "CentroidRows" >> beam.Map(_centroid_rows, p.encoder)
+            | "CentroidRows" >> beam.Map(_centroid_rows, pipeline.encoder)
         )
         prioritised = (
             frames
             | "ByCamera" >> beam.Map(lambda item: ((item[0], item[3]), item))
-            | "Priority" >> beam.Map(_with_priority, p.seed)
+            | "Priority" >> beam.Map(_with_priority, pipeline.seed)
         )
-        if p.sampling == "random":
-            sampled = prioritised | "BottomK" >> beam.combiners.Top.SmallestPerKey(p.sample_size, key=lambda x: x[:4])
+        if pipeline.sampling == "random":
+            sampled = prioritised | "BottomK" >> beam.combiners.Top.SmallestPerKey(pipeline.sample_size, key=lambda x: x[:4])
         else:
             sampled = (
                 prioritised
                 | "GroupScope" >> beam.GroupByKey()
-                | "ClusterDraw" >> beam.Map(lambda kv: (kv[0], cluster_sample(list(kv[1]), p.sample_size, p.clusters, p.seed)))
+                | "ClusterDraw" >> beam.Map(lambda kv: (kv[0], cluster_sample(list(kv[1]), pipeline.sample_size, pipeline.clusters, pipeline.seed)))
             )
-        samples = sampled | "SampleRows" >> beam.FlatMap(_sample_rows, p.encoder, p.key())
+        samples = sampled | "SampleRows" >> beam.FlatMap(_sample_rows, pipeline.encoder, pipeline.key())
         table_files = (
             (centroids, samples)
             | "MergeIndexRows" >> beam.Flatten()
@@ -175,16 +193,19 @@ class BuildIndex(beam.PTransform):
             tasks
             | "PathsByDataset" >> beam.Map(lambda t: (t.dataset, t.path))
             | "GroupDatasetFiles" >> beam.GroupByKey()
-            | "WriteAnnSegments" >> beam.ParDo(WriteAnnSegmentsFn(self._lake, self._subdir, p.encoder, AnnParams()))
+            | "WriteAnnSegments" >> beam.ParDo(WriteAnnSegmentsFn(self._lake, self._subdir, pipeline.encoder, AnnParams()))
         )
         return (table_files, ann_files) | "AllStagedFiles" >> beam.Flatten()
 
 
 def run_index_pipeline(
-    tasks: Sequence[EmbeddingsTask], params: IndexParams, lake: str, staging_subdir: str,
-    pipeline_args: Sequence[str] = (), pipeline: Optional[beam.Pipeline] = None,
+    tasks: Sequence[EmbeddingsTask],
+    params: IndexParams,
+    lake: str,
+    staging_subdir: str,
+    pipeline_args: Sequence[str] = (),
+    pipeline: Optional[beam.Pipeline] = None,
 ) -> list[FileEntry]:
-    return run_to_staging(lake, staging_subdir, "BuildIndex", tasks, BuildIndex(params, lake, staging_subdir),
-                          pipeline_args, pipeline)
-
-
+    return run_to_staging(
+        lake, staging_subdir, "BuildIndex", tasks, BuildIndex(params, lake, staging_subdir), pipeline_args, pipeline
+    )

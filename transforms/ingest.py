@@ -28,15 +28,21 @@ from typing import Any, Iterable, Optional, Sequence
 
 import apache_beam as beam
 
+from lake.files import FileEntry
 from schemas.errors import EpisodeError
 from schemas.spec import DatasetSpec
 from transforms.adapters import record_ref, unify_episode
 from transforms.identity import EpisodeKey, assign_identities
 from transforms.lakeio import TableRows, WriteLakePartitionsFn, default_pipeline_options, run_to_staging
-from transforms.rlds import (ShardCorruption, decode_episode, load_features, read_tfrecords, record_identifiers,
-                             skip_image_decoders)
+from transforms.rlds import (
+    ShardCorruptionError,
+    decode_episode,
+    load_features,
+    read_tfrecords,
+    record_identifiers,
+    skip_image_decoders,
+)
 from transforms.tasks import ShardTask
-from warehouse.lake import FileEntry
 
 QUARANTINE = "quarantine"
 DUPLICATES = "duplicates"
@@ -69,21 +75,19 @@ class ReadShardRecordsFn(beam.DoFn):
                 if self._bar is not None:
                     self._bar.update(1)
                 yield task, index, raw
-        except ShardCorruption as exc:
+        except ShardCorruptionError as exc:
             lost = max(task.shard.expected_records, exc.index + 1)
             for i in range(exc.index, lost):
-                yield (
-                    _quarantine_rows(task, f"{task.shard.name}#{i}", f"unreadable record: shard {exc}")
-                )
+                yield (_quarantine_rows(task, f"{task.shard.name}#{i}", f"unreadable record: shard {exc}"))
             return
         except OSError as exc:
             for i in range(task.shard.expected_records):
-                yield (
-                    _quarantine_rows(task, f"{task.shard.name}#{i}", f"unreadable shard: {exc}")
-                )
+                yield (_quarantine_rows(task, f"{task.shard.name}#{i}", f"unreadable shard: {exc}"))
             return
         for i in range(n, task.shard.expected_records):
-            yield _quarantine_rows(task, f"{task.shard.name}#{i}", f"missing record: shard ended after {n} of {task.shard.expected_records}")
+            yield _quarantine_rows(
+                task, f"{task.shard.name}#{i}", f"missing record: shard ended after {n} of {task.shard.expected_records}"
+            )
 
     def teardown(self):
         if self._bar is not None:
@@ -101,20 +105,30 @@ class ReadEpisodeKeysFn(beam.DoFn):
         keys = self._specs[task.dataset].episode_keys
         try:
             for index, raw in read_tfrecords(task.shard.path):
-                yield EpisodeKey(task.dataset, task.source, task.shard.split, task.split_order, task.shard.name,
-                                 task.shard.index, index, hashlib.sha1(raw).hexdigest(), record_identifiers(raw, keys))
-        except (ShardCorruption, OSError):
+                yield EpisodeKey(
+                    task.dataset,
+                    task.source,
+                    task.shard.split,
+                    task.split_order,
+                    task.shard.name,
+                    task.shard.index,
+                    index,
+                    hashlib.sha1(raw).hexdigest(),
+                    record_identifiers(raw, keys),
+                )
+        except (ShardCorruptionError, OSError):
             return
 
 
-def read_episode_keys(tasks: Sequence[ShardTask], specs: dict[str, DatasetSpec], lake: str, staging_subdir: str,
-                      pipeline_args: Sequence[str] = ()) -> list[EpisodeKey]:
+def read_episode_keys(
+    tasks: Sequence[ShardTask], specs: dict[str, DatasetSpec], lake: str, staging_subdir: str, pipeline_args: Sequence[str] = ()
+) -> list[EpisodeKey]:
     """The first pass as its own pipeline (distributed like the second): every record's key."""
     out = Path(lake) / staging_subdir / KEYS_FILE
     out.parent.mkdir(parents=True, exist_ok=True)
-    with beam.Pipeline(options=default_pipeline_options(pipeline_args)) as p:
+    with beam.Pipeline(options=default_pipeline_options(pipeline_args)) as pipeline:
         (
-            p
+            pipeline
             | "ListShards" >> beam.Create(list(tasks))
             | "ReadEpisodeKeys" >> beam.ParDo(ReadEpisodeKeysFn(specs))
             | "CollectKeys" >> beam.combiners.ToList()
@@ -127,8 +141,9 @@ def _write_keys(keys: list[EpisodeKey], path: str) -> None:
     Path(path).write_text(json.dumps([dataclasses.asdict(k) for k in keys]))
 
 
-def with_identities(tasks: Sequence[ShardTask], keys: Iterable[EpisodeKey],
-                    existing: Optional[dict[str, dict[str, str]]] = None) -> list[ShardTask]:
+def with_identities(
+    tasks: Sequence[ShardTask], keys: Iterable[EpisodeKey], existing: Optional[dict[str, dict[str, str]]] = None
+) -> list[ShardTask]:
     """Each shard task carrying the identity of each of its records, decided per dataset over all
     of its keys (transforms/identity.py): the second pass needs no side input or shuffle."""
     by_dataset: dict[str, list[EpisodeKey]] = {}
@@ -136,17 +151,25 @@ def with_identities(tasks: Sequence[ShardTask], keys: Iterable[EpisodeKey],
         by_dataset.setdefault(k.dataset, []).append(k)
     decided = {ds: assign_identities(ks, (existing or {}).get(ds, {})) for ds, ks in by_dataset.items()}
     out = []
-    for t in tasks:
-        mine = decided.get(t.dataset, {})
-        prefix = t.shard.name + "#"
-        out.append(dataclasses.replace(t, identities={int(ref[len(prefix):]): ident for ref, ident in mine.items()
-                                                      if ref.startswith(prefix)}))
+    for task in tasks:
+        mine = decided.get(task.dataset, {})
+        prefix = task.shard.name + "#"
+        out.append(
+            dataclasses.replace(
+                task, identities={int(ref[len(prefix) :]): ident for ref, ident in mine.items() if ref.startswith(prefix)}
+            )
+        )
     return out
 
 
 def _duplicate_rows(task: ShardTask, reference: str, duplicate_of: str) -> TableRows:
-    row = {"dataset": task.dataset, "source": task.source, "split": task.shard.split, "reference": reference,
-           "duplicate_of": duplicate_of}
+    row = {
+        "dataset": task.dataset,
+        "source": task.source,
+        "split": task.shard.split,
+        "reference": reference,
+        "duplicate_of": duplicate_of,
+    }
     return TableRows(DUPLICATES, task.dataset, task.input_hash, reference, {k: [v] for k, v in row.items()})
 
 
@@ -229,5 +252,6 @@ def run_ingest_pipeline(
     keys = read_episode_keys(tasks, specs, lake, staging_subdir, pipeline_args)
     tasks = with_identities(tasks, keys, existing)
     total = sum(t.shard.expected_records for t in tasks) if progress else 0
-    return run_to_staging(lake, staging_subdir, "Ingest", tasks,
-                          IngestShards(specs, lake, staging_subdir, total), pipeline_args, pipeline)
+    return run_to_staging(
+        lake, staging_subdir, "Ingest", tasks, IngestShards(specs, lake, staging_subdir, total), pipeline_args, pipeline
+    )

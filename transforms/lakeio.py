@@ -12,7 +12,7 @@ import apache_beam as beam
 import numpy as np
 from apache_beam.options.pipeline_options import PipelineOptions
 
-from warehouse.lake import FileEntry, write_partition_file
+from lake.files import FileEntry, write_partition_file
 
 STAGED_MANIFEST = "staged.json"
 
@@ -32,11 +32,11 @@ def _row_bytes(columns: dict[str, list]) -> int:
     """Rough in-memory size of some rows (binary and array values counted; 64 bytes a row else)."""
     n = 0
     for values in columns.values():
-        for v in values:
-            if isinstance(v, (bytes, bytearray)):
-                n += len(v)
-            elif isinstance(v, np.ndarray):
-                n += v.nbytes
+        for value in values:
+            if isinstance(value, (bytes, bytearray)):
+                n += len(value)
+            elif isinstance(value, np.ndarray):
+                n += value.nbytes
     return n + 64 * len(next(iter(columns.values()), ()))
 
 
@@ -103,8 +103,7 @@ DEFAULT_RUNNER = "FnApiRunner"
 def default_pipeline_options(args: Sequence[str] = ()) -> PipelineOptions:
     """The in-process direct runner unless the args say otherwise; any Beam option passes through."""
     args = [
-        f"--runner={RUNNER_ALIASES.get(a.split('=', 1)[1], a.split('=', 1)[1])}" if a.startswith("--runner=") else a
-        for a in args
+        f"--runner={RUNNER_ALIASES.get(a.split('=', 1)[1], a.split('=', 1)[1])}" if a.startswith("--runner=") else a for a in args
     ]
     if not any(a.startswith("--runner") for a in args):
         args.append(f"--runner={DEFAULT_RUNNER}")
@@ -112,21 +111,25 @@ def default_pipeline_options(args: Sequence[str] = ()) -> PipelineOptions:
 
 
 def run_to_staging(
-    lake: str, staging_subdir: str, label: str, items: Sequence, transform: beam.PTransform,
-    pipeline_args: Sequence[str] = (), pipeline: Optional[beam.Pipeline] = None,
+    lake: str,
+    staging_subdir: str,
+    label: str,
+    items: Sequence,
+    transform: beam.PTransform,
+    pipeline_args: Sequence[str] = (),
+    pipeline: Optional[beam.Pipeline] = None,
 ) -> list[FileEntry]:
     """Run `Create(items) | transform` (a transform that writes staged lake files and emits their
     FileEntry) on the given or a new pipeline; collect the entries through a staged manifest."""
     manifest = str(Path(lake) / staging_subdir / STAGED_MANIFEST)
     (Path(lake) / staging_subdir).mkdir(parents=True, exist_ok=True)
-    p = pipeline if pipeline is not None else beam.Pipeline(options=default_pipeline_options(pipeline_args))
-    with p:
+    pipe = pipeline if pipeline is not None else beam.Pipeline(options=default_pipeline_options(pipeline_args))
+    with pipe:
         (
-            p
+            pipe
             | f"List{label}" >> beam.Create(list(items))
             | label >> transform
             | "CollectStagedFiles" >> beam.combiners.ToList()
             | "WriteStagedManifest" >> beam.Map(write_staged_manifest, manifest)
         )
     return read_staged_manifest(manifest)
-

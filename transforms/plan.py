@@ -13,8 +13,8 @@ from schemas.lake import LAKE_SCHEMA_VERSION, TARGET_HZ
 from schemas.spec import DatasetSpec
 from transforms.identity import IDENTITY_SCHEME
 from transforms.images import JPEG_QUALITY
-from transforms.tasks import ShardTask
 from transforms.rlds import Source, resolve_source
+from transforms.tasks import ShardTask
 
 
 @dataclass(frozen=True)
@@ -33,8 +33,10 @@ class DatasetPlan:
 
     def tasks(self) -> list[ShardTask]:
         order = {split: i for i, split in enumerate(self.source.splits)}
-        return [ShardTask(self.name, self.source.path, shard, self.input_hash, order.get(shard.split, 0))
-                for shard in self.source.shards]
+        return [
+            ShardTask(self.name, self.source.path, shard, self.input_hash, order.get(shard.split, 0))
+            for shard in self.source.shards
+        ]
 
     def input_record(self) -> dict:
         return {
@@ -62,8 +64,9 @@ def dataset_input_hash(source: Source, spec: DatasetSpec) -> str:
     return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()
 
 
-def plan_ingest(source_dirs: Iterable[str], specs: dict[str, DatasetSpec],
-                splits: Optional[Sequence[str]] = None) -> list[DatasetPlan]:
+def plan_ingest(
+    source_dirs: Iterable[str], specs: dict[str, DatasetSpec], splits: Optional[Sequence[str]] = None
+) -> list[DatasetPlan]:
     """Resolve every source (every split, or the named ones); raise SourceError (naming the path)
     on the first unusable one."""
     plans: list[DatasetPlan] = []
@@ -71,8 +74,8 @@ def plan_ingest(source_dirs: Iterable[str], specs: dict[str, DatasetSpec],
     dirs = list(source_dirs)
     if not dirs:
         raise SourceError("--source", "no source directory given")
-    for d in dirs:
-        source = resolve_source(d, splits)
+    for directory in dirs:
+        source = resolve_source(directory, splits)
         spec = specs.get(source.name)
         if spec is None:
             raise SourceError(source.path, f"dataset {source.name!r} has no registry entry and no --spec file")

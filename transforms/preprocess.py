@@ -71,7 +71,9 @@ class Preprocessor:
             h, w = self._resize_hw(x.shape[2], x.shape[3])
             if (h, w) != tuple(x.shape[2:]):
                 kwargs = {"antialias": True} if self.resample in ("bilinear", "bicubic") else {}
-                x = F.interpolate(x, size=(h, w), mode=self.resample, align_corners=False if self.resample != "nearest" else None, **kwargs)
+                x = F.interpolate(
+                    x, size=(h, w), mode=self.resample, align_corners=False if self.resample != "nearest" else None, **kwargs
+                )
         if self.do_center_crop and self.crop_hw:  # crop the uint8 view first: convert only what is kept
             ch, cw = self.crop_hw
             top = max(0, (x.shape[2] - ch) // 2)
@@ -99,7 +101,7 @@ class Preprocessor:
         if len(by_shape) == 1:
             return self._group(np.stack(images) if not isinstance(images, np.ndarray) else images)
         parts = []
-        for shape, idx in by_shape.items():
+        for idx in by_shape.values():
             t = self._group(np.stack([images[i] for i in idx]))
             parts.append((idx, t))
         first = parts[0][1]

@@ -48,7 +48,7 @@ class Source:
         return sum(s.expected_records for s in self.shards)
 
 
-class ShardCorruption(Exception):
+class ShardCorruptionError(Exception):
     """A shard could not be read past record `index` (bad CRC or truncation)."""
 
     def __init__(self, index: int, offset: int, reason: str):
@@ -66,48 +66,52 @@ def _masked_crc(data: bytes) -> int:
 
 
 def read_tfrecords(path: str) -> Iterator[tuple[int, bytes]]:
-    """Yield (index, payload) for each record, verifying both CRCs; raise ShardCorruption on the
+    """Yield (index, payload) for each record, verifying both CRCs; raise ShardCorruptionError on the
     first bad or truncated record so that the records before it are kept."""
-    with open(path, "rb") as f:
+    with open(path, "rb") as handle:
         index = 0
         offset = 0
         while True:
-            header = f.read(12)
+            header = handle.read(12)
             if not header:
                 return
             if len(header) < 12:
-                raise ShardCorruption(index, offset, "truncated record header")
+                raise ShardCorruptionError(index, offset, "truncated record header")
             (length,) = struct.unpack("<Q", header[:8])
             (length_crc,) = struct.unpack("<I", header[8:])
             if _masked_crc(header[:8]) != length_crc:
-                raise ShardCorruption(index, offset, "bad length CRC")
-            payload = f.read(length)
-            footer = f.read(4)
+                raise ShardCorruptionError(index, offset, "bad length CRC")
+            payload = handle.read(length)
+            footer = handle.read(4)
             if len(payload) < length or len(footer) < 4:
-                raise ShardCorruption(index, offset, "truncated record")
+                raise ShardCorruptionError(index, offset, "truncated record")
             if _masked_crc(payload) != struct.unpack("<I", footer)[0]:
-                raise ShardCorruption(index, offset, "bad data CRC")
+                raise ShardCorruptionError(index, offset, "bad data CRC")
             yield index, payload
             index += 1
             offset += 16 + length
 
 
 def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 22), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 22), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
 
 
 def _builder_dir(path: Path) -> Path:
     """Accept a builder version dir, or a dataset dir holding version dirs (the newest is taken)."""
     if (path / "dataset_info.json").is_file():
         return path
-    versions = sorted(
-        (p for p in path.iterdir() if p.is_dir() and (p / "dataset_info.json").is_file()),
-        key=lambda p: tuple(int(x) if x.isdigit() else 0 for x in p.name.split(".")),
-    ) if path.is_dir() else []
+    versions = (
+        sorted(
+            (p for p in path.iterdir() if p.is_dir() and (p / "dataset_info.json").is_file()),
+            key=lambda p: tuple(int(x) if x.isdigit() else 0 for x in p.name.split(".")),
+        )
+        if path.is_dir()
+        else []
+    )
     if versions:
         return versions[-1]
     raise SourceError(str(path), "not a tfds builder directory (no dataset_info.json)")
@@ -122,18 +126,23 @@ class SplitInfo:
     template: str
 
 
-def _read_info(p: Path) -> tuple[str, str, list[SplitInfo], str]:
+def _read_info(builder: Path) -> tuple[str, str, list[SplitInfo], str]:
     """(dataset name, file format, splits, version) from dataset_info.json; a malformed file is one
     error naming it."""
-    info_path = p / "dataset_info.json"
+    info_path = builder / "dataset_info.json"
     try:
         info = json.loads(info_path.read_text())
         name = info.get("name")
         file_format = info.get("fileFormat", "tfrecord")
-        splits = [SplitInfo(str(sp["name"]), tuple(int(x) for x in sp.get("shardLengths", [])),
-                            str(sp.get("filepathTemplate", "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}")))
-                  for sp in info.get("splits", [])]
-        version = str(info.get("version", p.name))
+        splits = [
+            SplitInfo(
+                str(sp["name"]),
+                tuple(int(x) for x in sp.get("shardLengths", [])),
+                str(sp.get("filepathTemplate", "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}")),
+            )
+            for sp in info.get("splits", [])
+        ]
+        version = str(info.get("version", builder.name))
     except (OSError, ValueError) as exc:
         raise SourceError(str(info_path), f"unreadable dataset_info.json: {exc}") from None
     except (KeyError, TypeError, AttributeError) as exc:
@@ -141,11 +150,11 @@ def _read_info(p: Path) -> tuple[str, str, list[SplitInfo], str]:
     if not name or not isinstance(name, str):
         raise SourceError(str(info_path), "dataset_info.json has no dataset name")
     if file_format != "tfrecord":
-        raise SourceError(str(p), f"unsupported file format {file_format!r} (only tfrecord)")
+        raise SourceError(str(builder), f"unsupported file format {file_format!r} (only tfrecord)")
     return name, file_format, splits, version
 
 
-def _split_shards(p: Path, name: str, file_format: str, split: SplitInfo) -> list[Shard]:
+def _split_shards(builder: Path, name: str, file_format: str, split: SplitInfo) -> list[Shard]:
     n = len(split.shard_lengths)
     shards = []
     for i, expected in enumerate(split.shard_lengths):
@@ -157,9 +166,9 @@ def _split_shards(p: Path, name: str, file_format: str, split: SplitInfo) -> lis
             .replace("{SHARD_INDEX}", f"{i:05d}")
             .replace("{NUM_SHARDS}", f"{n:05d}")
         )
-        fpath = p / fname
-        if fpath.resolve().parent != p.resolve():
-            raise SourceError(str(p / "dataset_info.json"), f"shard name {fname!r} points outside the builder directory")
+        fpath = builder / fname
+        if fpath.resolve().parent != builder.resolve():
+            raise SourceError(str(builder / "dataset_info.json"), f"shard name {fname!r} points outside the builder directory")
         if not fpath.is_file():
             raise SourceError(str(fpath), "shard listed in dataset_info.json is missing")
         shards.append(Shard(str(fpath), split.name, i, expected, fpath.stat().st_size, _sha256(fpath)))
@@ -169,22 +178,22 @@ def _split_shards(p: Path, name: str, file_format: str, split: SplitInfo) -> lis
 def resolve_source(path: str | Path, splits: Optional[Sequence[str]] = None) -> Source:
     """Check that `path` is a readable tfds builder dir and list its shards with checksums: every
     split by default, else the named ones (an unknown split name is an error naming the path)."""
-    p = Path(path).expanduser()
-    if not p.exists():
-        raise SourceError(str(p), "source directory does not exist")
-    p = _builder_dir(p)
-    if not (p / "features.json").is_file():
-        raise SourceError(str(p), "not a tfds builder directory (no features.json)")
-    name, file_format, all_splits, version = _read_info(p)
+    builder = Path(path).expanduser()
+    if not builder.exists():
+        raise SourceError(str(builder), "source directory does not exist")
+    builder = _builder_dir(builder)
+    if not (builder / "features.json").is_file():
+        raise SourceError(str(builder), "not a tfds builder directory (no features.json)")
+    name, file_format, all_splits, version = _read_info(builder)
     available = [sp.name for sp in all_splits]
     unknown = [sp for sp in (splits or ()) if sp not in available]
     if unknown:
-        raise SourceError(str(p), f"no split {unknown[0]!r} (has: {', '.join(available) or 'none'})")
+        raise SourceError(str(builder), f"no split {unknown[0]!r} (has: {', '.join(available) or 'none'})")
     chosen = [sp for sp in all_splits if not splits or sp.name in splits]
-    shards = [shard for sp in chosen for shard in _split_shards(p, name, file_format, sp)]
+    shards = [shard for sp in chosen for shard in _split_shards(builder, name, file_format, sp)]
     if not shards:
-        raise SourceError(str(p), "dataset_info.json lists no shards")
-    return Source(str(p), name, version, tuple(shards), tuple(sp.name for sp in chosen))
+        raise SourceError(str(builder), "dataset_info.json lists no shards")
+    return Source(str(builder), name, version, tuple(shards), tuple(sp.name for sp in chosen))
 
 
 def record_identifiers(raw: bytes, keys: tuple[str, ...]) -> Optional[str]:
@@ -203,12 +212,12 @@ def record_identifiers(raw: bytes, keys: tuple[str, ...]) -> Optional[str]:
     for key in keys:
         if key not in feature:
             continue
-        f = feature[key]
-        kind = f.WhichOneof("kind")
+        field = feature[key]
+        kind = field.WhichOneof("kind")
         if kind == "bytes_list":
-            values.append(b"/".join(f.bytes_list.value))
+            values.append(b"/".join(field.bytes_list.value))
         elif kind == "int64_list":
-            values.append("/".join(str(int(v)) for v in f.int64_list.value))
+            values.append("/".join(str(int(v)) for v in field.int64_list.value))
     return compose_identifiers(values)
 
 
@@ -279,7 +288,9 @@ def decode_episode(features, raw: bytes, decoders: dict[str, Any]) -> DecodedEpi
     except EpisodeError:
         raise
     except Exception as exc:
-        raise EpisodeError(f"record does not decode with the builder's features: {type(exc).__name__}: {exc}".splitlines()[0][:300]) from None
+        raise EpisodeError(
+            f"record does not decode with the builder's features: {type(exc).__name__}: {exc}".splitlines()[0][:300]
+        ) from None
     return DecodedEpisode(top=top, steps=steps, n_steps=n)
 
 

@@ -9,10 +9,10 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from lake.files import FileEntry
 from schemas.names import check_name, inside
 from transforms.ann import subcentroids
 from transforms.tasks import IndexParams
-from warehouse.lake import FileEntry
 
 ALL_CAMERAS = None  # camera value of dataset-wide centroids and samples
 
@@ -32,10 +32,10 @@ def routing_stats(sample: np.ndarray, centroid: np.ndarray) -> dict[str, float]:
     ranks it below tighter, unrelated datasets even for a query that is one of its own frames."""
     x = np.asarray(sample, np.float64)
     x = x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
-    c = np.asarray(centroid, np.float64)
-    c = c / max(float(np.linalg.norm(c)), 1e-12)
-    s = x @ c
-    return {"route_mean": round(float(s.mean()), 6) if len(s) else 0.0, "route_std": round(float(s.std()), 6) if len(s) else 0.0}
+    unit_centroid = np.asarray(centroid, np.float64)
+    unit_centroid = unit_centroid / max(float(np.linalg.norm(unit_centroid)), 1e-12)
+    scores = x @ unit_centroid
+    return {"route_mean": round(float(scores.mean()), 6) if len(scores) else 0.0, "route_std": round(float(scores.std()), 6) if len(scores) else 0.0}
 
 
 def write_mmap_sidecars(lake: str | Path, version_files: Sequence[FileEntry], params: IndexParams) -> dict[str, Any]:
@@ -51,25 +51,27 @@ def write_mmap_sidecars(lake: str | Path, version_files: Sequence[FileEntry], pa
 
     lake = Path(lake)
     out: dict[str, Any] = {}
-    files = [f for f in version_files if f.table == "local_index"]
-    tables = [pq.read_table(lake / f.path) for f in files]
+    files = [entry for entry in version_files if entry.table == "local_index"]
+    tables = [pq.read_table(lake / entry.path) for entry in files]
     if not tables:
         return out
     t = pa.concat_tables(tables)
     centroids: dict[tuple[str, Optional[str]], np.ndarray] = {}
-    for f in version_files:
-        if f.table == "centroids":
-            for r in pq.read_table(lake / f.path, columns=["dataset", "camera", "vector"]).to_pylist():
-                centroids[(r["dataset"], r["camera"])] = np.asarray(r["vector"], np.float64)
+    for entry in version_files:
+        if entry.table == "centroids":
+            for row in pq.read_table(lake / entry.path, columns=["dataset", "camera", "vector"]).to_pylist():
+                centroids[(row["dataset"], row["camera"])] = np.asarray(row["vector"], np.float64)
     for ds in sorted(set(t.column("dataset").to_pylist())):
         # named by the sample's own files: a later build or append writes new sidecars, never
         # rewriting those an older (pinned) version points at
-        mine = sorted(f.path for f in files if f.dataset == ds)
+        mine = sorted(entry.path for entry in files if entry.dataset == ds)
         tag = hashlib.sha1((params.key() + "|" + "|".join(mine)).encode()).hexdigest()[:12]
         sub_ds = t.filter(pc.equal(t["dataset"], ds))
         samples = []
         for cam in sorted(set(sub_ds.column("camera").to_pylist())):
-            sub = sub_ds.filter(pc.equal(sub_ds["camera"], cam)).sort_by([("priority", "ascending"), ("episode_id", "ascending"), ("step_id", "ascending")])
+            sub = sub_ds.filter(pc.equal(sub_ds["camera"], cam)).sort_by(
+                [("priority", "ascending"), ("episode_id", "ascending"), ("step_id", "ascending")]
+            )
             vec = sub.column("vector").combine_chunks()
             dim = len(vec[0]) if len(vec) else 0
             arr = vec.values.to_numpy(zero_copy_only=False).reshape(-1, dim).astype(np.float16)
@@ -78,8 +80,13 @@ def write_mmap_sidecars(lake: str | Path, version_files: Sequence[FileEntry], pa
             np.save(lake / f"{base}.npy", arr)
             pq.write_table(sub.select(["episode_id", "step_id"]), lake / f"{base}.ids.parquet")
             np.save(lake / f"{base}.centres.npy", subcentroids(arr, params.seed))
-            info = {"vectors": f"{base}.npy", "ids": f"{base}.ids.parquet", "centres": f"{base}.centres.npy",
-                    "rows": int(arr.shape[0]), "dim": dim}
+            info = {
+                "vectors": f"{base}.npy",
+                "ids": f"{base}.ids.parquet",
+                "centres": f"{base}.centres.npy",
+                "rows": int(arr.shape[0]),
+                "dim": dim,
+            }
             if (ds, cam) in centroids:
                 info.update(routing_stats(arr, centroids[(ds, cam)]))
             out.setdefault(ds, {})[cam] = info

@@ -32,15 +32,24 @@ class MongoStore:
     def _call(self, fn, what: str):
         import pymongo.errors
 
-        return with_retries(fn, self.endpoint, f"MongoDB ({what})",
-                            retry_on=(pymongo.errors.ConnectionFailure, pymongo.errors.ServerSelectionTimeoutError))
+        return with_retries(
+            fn,
+            self.endpoint,
+            f"MongoDB ({what})",
+            retry_on=(pymongo.errors.ConnectionFailure, pymongo.errors.ServerSelectionTimeoutError),
+        )
 
     def ensure_indexes(self) -> None:
         import pymongo
 
-        self._call(lambda: self.coll.create_index(
-            [("dataset", pymongo.ASCENDING), ("episode_id", pymongo.ASCENDING), ("step_id", pymongo.ASCENDING)],
-            unique=True, name="dataset_episode_step"), "create_index")
+        self._call(
+            lambda: self.coll.create_index(
+                [("dataset", pymongo.ASCENDING), ("episode_id", pymongo.ASCENDING), ("step_id", pymongo.ASCENDING)],
+                unique=True,
+                name="dataset_episode_step",
+            ),
+            "create_index",
+        )
 
     def upsert_steps(self, docs: Sequence[dict], batch: int = 1000) -> None:
         from pymongo import UpdateOne
@@ -57,9 +66,15 @@ class MongoStore:
         return {d["_id"] for d in self._call(lambda: list(self.coll.find({"_id": {"$in": ids}}, {"_id": 1})), "find")}
 
     def actions(self, dataset: str, episode_id: str, start: int, n: int) -> np.ndarray:
-        docs = self._call(lambda: list(self.coll.find(
-            {"dataset": dataset, "episode_id": episode_id, "step_id": {"$gte": start, "$lt": start + n}},
-            {"step_id": 1, "action": 1}).sort("step_id", 1)), "find")
+        docs = self._call(
+            lambda: list(
+                self.coll.find(
+                    {"dataset": dataset, "episode_id": episode_id, "step_id": {"$gte": start, "$lt": start + n}},
+                    {"step_id": 1, "action": 1},
+                ).sort("step_id", 1)
+            ),
+            "find",
+        )
         return np.asarray([d["action"] for d in docs], dtype=np.float32).reshape(-1, 7)
 
     def close(self) -> None:

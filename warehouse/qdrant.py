@@ -14,7 +14,7 @@ from typing import Iterable, Optional, Sequence
 
 import numpy as np
 
-from warehouse.retry import StoreUnavailable, with_retries
+from warehouse.retry import StoreUnavailableError, with_retries
 
 log = logging.getLogger("rtcache.qdrant")
 POINT_NAMESPACE = uuid.UUID("6f1c9b52-5a0e-4b8e-9a57-7d2f0c1e4a11")  # fixed: ids are stable across runs
@@ -63,14 +63,18 @@ class QdrantStore:
         self.target = target
         try:
             if target.url:
-                self.client = QdrantClient(url=target.url, api_key=os.environ.get("RTCACHE_QDRANT_API_KEY") or None,
-                                           timeout=timeout_s, check_compatibility=False)
+                self.client = QdrantClient(
+                    url=target.url,
+                    api_key=os.environ.get("RTCACHE_QDRANT_API_KEY") or None,
+                    timeout=timeout_s,
+                    check_compatibility=False,
+                )
             else:
                 os.makedirs(target.path, exist_ok=True)
                 self.client = QdrantClient(path=target.path)
         except Exception as exc:  # a held lock, a bad URL, a folder we cannot write: one line naming it
             cause = " ".join(str(exc).split())[:200] or type(exc).__name__
-            raise StoreUnavailable(f"Qdrant at {target.endpoint} cannot be opened: {cause}") from None
+            raise StoreUnavailableError(f"Qdrant at {target.endpoint} cannot be opened: {cause}") from None
 
     def _call(self, fn, what: str):
         return with_retries(fn, self.target.endpoint, f"Qdrant ({what})")
@@ -89,16 +93,23 @@ class QdrantStore:
                     replication_factor=int(os.environ.get("RTCACHE_QDRANT_REPLICAS", "1")),
                     hnsw_config=models.HnswConfigDiff(m=32, ef_construct=128),
                     quantization_config=models.ScalarQuantization(
-                        scalar=models.ScalarQuantizationConfig(type=models.ScalarType.INT8, quantile=0.99, always_ram=True)),
+                        scalar=models.ScalarQuantizationConfig(type=models.ScalarType.INT8, quantile=0.99, always_ram=True)
+                    ),
                 )
             else:
                 log.info("Qdrant local mode: exact search; HNSW, int8 quantization and payload indexes are not applied")
-            self._call(lambda: self.client.create_collection(
-                name, vectors_config=models.VectorParams(size=dim, distance=models.Distance.COSINE, on_disk=on_disk), **kwargs),
-                "create_collection")
+            self._call(
+                lambda: self.client.create_collection(
+                    name, vectors_config=models.VectorParams(size=dim, distance=models.Distance.COSINE, on_disk=on_disk), **kwargs
+                ),
+                "create_collection",
+            )
             if self.target.is_server:  # local mode ignores keyword payload indexes (and warns)
                 for field in ("dataset", "camera"):
-                    self._call(lambda f=field: self.client.create_payload_index(name, f, models.PayloadSchemaType.KEYWORD), "payload index")
+                    self._call(
+                        lambda f=field: self.client.create_payload_index(name, f, models.PayloadSchemaType.KEYWORD),
+                        "payload index",
+                    )
         else:
             info = self._call(lambda: self.client.get_collection(name), "get_collection")
             size = info.config.params.vectors.size
@@ -115,8 +126,13 @@ class QdrantStore:
             models.PointStruct(
                 id=point_id(r["dataset"], r["episode_id"], int(r["step_id"]), r["camera"]),
                 vector=vectors[i].astype(np.float32).tolist(),
-                payload={"dataset": r["dataset"], "episode_id": r["episode_id"], "step_id": int(r["step_id"]),
-                         "camera": r["camera"], "lake_version": version},
+                payload={
+                    "dataset": r["dataset"],
+                    "episode_id": r["episode_id"],
+                    "step_id": int(r["step_id"]),
+                    "camera": r["camera"],
+                    "lake_version": version,
+                },
             )
             for i, r in enumerate(rows)
         ]
@@ -125,7 +141,11 @@ class QdrantStore:
     def count(self, name: str, dataset: Optional[str] = None, camera: Optional[str] = None) -> int:
         from qdrant_client import models
 
-        must = [models.FieldCondition(key=k, match=models.MatchValue(value=v)) for k, v in (("dataset", dataset), ("camera", camera)) if v]
+        must = [
+            models.FieldCondition(key=k, match=models.MatchValue(value=v))
+            for k, v in (("dataset", dataset), ("camera", camera))
+            if v
+        ]
         flt = models.Filter(must=must) if must else None
         return self._call(lambda: self.client.count(name, count_filter=flt, exact=True).count, "count")
 
@@ -134,8 +154,9 @@ class QdrantStore:
         got = self._call(lambda: self.client.retrieve(name, ids=ids, with_payload=False, with_vectors=False), "retrieve")
         return {str(p.id) for p in got}
 
-    def search(self, name: str, vector: np.ndarray, k: int, datasets: Optional[Sequence[str]] = None,
-               camera: Optional[str] = None) -> list[tuple[float, dict]]:
+    def search(
+        self, name: str, vector: np.ndarray, k: int, datasets: Optional[Sequence[str]] = None, camera: Optional[str] = None
+    ) -> list[tuple[float, dict]]:
         from qdrant_client import models
 
         must = []
@@ -143,11 +164,22 @@ class QdrantStore:
             must.append(models.FieldCondition(key="dataset", match=models.MatchAny(any=list(datasets))))
         if camera:
             must.append(models.FieldCondition(key="camera", match=models.MatchValue(value=camera)))
-        params = models.SearchParams(hnsw_ef=max(128, k), quantization=models.QuantizationSearchParams(rescore=True, oversampling=2.0)) \
-            if self.target.is_server else None
-        res = self._call(lambda: self.client.query_points(
-            name, query=vector.astype(np.float32).tolist(), query_filter=models.Filter(must=must) if must else None,
-            limit=k, with_payload=True, search_params=params), "query_points")
+        params = (
+            models.SearchParams(hnsw_ef=max(128, k), quantization=models.QuantizationSearchParams(rescore=True, oversampling=2.0))
+            if self.target.is_server
+            else None
+        )
+        res = self._call(
+            lambda: self.client.query_points(
+                name,
+                query=vector.astype(np.float32).tolist(),
+                query_filter=models.Filter(must=must) if must else None,
+                limit=k,
+                with_payload=True,
+                search_params=params,
+            ),
+            "query_points",
+        )
         return [(float(p.score), dict(p.payload)) for p in res.points]
 
     def delete(self, name: str, ids: Sequence[str]) -> None:
@@ -169,8 +201,12 @@ class QdrantStore:
         current = self.identity()
         store_id = (current or {}).get("store_id") or str(uuid.uuid4())
         if current is None and not self._call(lambda: self.client.collection_exists(IDENTITY_COLLECTION), "collection_exists"):
-            self._call(lambda: self.client.create_collection(
-                IDENTITY_COLLECTION, vectors_config=models.VectorParams(size=1, distance=models.Distance.DOT)), "create_collection")
+            self._call(
+                lambda: self.client.create_collection(
+                    IDENTITY_COLLECTION, vectors_config=models.VectorParams(size=1, distance=models.Distance.DOT)
+                ),
+                "create_collection",
+            )
         point = models.PointStruct(id=IDENTITY_POINT, vector=[1.0], payload={"store_id": store_id, "owner_root": owner_root})
         self._call(lambda: self.client.upsert(IDENTITY_COLLECTION, points=[point], wait=True), "upsert")
         return store_id

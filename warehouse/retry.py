@@ -13,12 +13,18 @@ T = TypeVar("T")
 log = logging.getLogger("rtcache.warehouse")
 
 
-class StoreUnavailable(RTCacheError):
+class StoreUnavailableError(RTCacheError):
     """A Qdrant or MongoDB endpoint could not be reached after retries."""
 
 
-def with_retries(fn: Callable[[], T], endpoint: str, what: str, attempts: Optional[int] = None, base_delay_s: float = 0.5,
-                 retry_on: tuple[type[BaseException], ...] = (Exception,)) -> T:
+def with_retries(
+    fn: Callable[[], T],
+    endpoint: str,
+    what: str,
+    attempts: Optional[int] = None,
+    base_delay_s: float = 0.5,
+    retry_on: tuple[type[BaseException], ...] = (Exception,),
+) -> T:
     """fn(), retried with exponential backoff; attempts default to $RTCACHE_RETRY_ATTEMPTS (4)."""
     attempts = attempts or max(1, int(os.environ.get("RTCACHE_RETRY_ATTEMPTS", "4")))
     delay = base_delay_s
@@ -30,7 +36,7 @@ def with_retries(fn: Callable[[], T], endpoint: str, what: str, attempts: Option
         except retry_on as exc:
             if attempt == attempts:
                 cause = str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__
-                raise StoreUnavailable(f"{what} at {endpoint} unreachable after {attempts} attempts: {cause}") from None
+                raise StoreUnavailableError(f"{what} at {endpoint} unreachable after {attempts} attempts: {cause}") from None
             log.warning("%s at %s failed (attempt %d/%d), retrying in %.1fs", what, endpoint, attempt, attempts, delay)
             time.sleep(delay)
             delay *= 2

@@ -4,8 +4,9 @@ its database), logs, manifests, publish.json or artifacts.
 - A MongoDB URI given on the command line (or in $RTCACHE_MONGO_URI) reaches the flows as a
   `pydantic.SecretStr`, which Prefect records as `**********`; it is revealed only to open the
   connection.
-- A deployment (prefect.yaml) passes `mongo_uri: "prefect-secret:<block name>"`: the URI is read from
-  that Prefect Secret block on the worker when the connection opens.
+- A deployment (prefect.yaml) passes `mongo_uri: "prefect-secret:<block name>"`: the flow's task reads
+  the URI from that Prefect Secret block on the worker (flows/secrets.py) just before the connection
+  opens; this module never imports Prefect, so the runtime can use the stores without it.
 - Whatever is shown or recorded is `endpoint(uri)`: host, port and path, no user, no password."""
 
 from __future__ import annotations
@@ -32,18 +33,17 @@ def as_secret(value: Optional[str]):
 
 
 def reveal(value: SecretLike) -> Optional[str]:
-    """The plain credential: a SecretStr's value, a Secret block's value, or the string itself."""
+    """The plain credential: a SecretStr's value or the string itself. A Prefect Secret block
+    reference must have been resolved by the flow that received it (flows/secrets.py): this layer
+    never talks to Prefect."""
     if value is None:
         return None
     plain = value.get_secret_value() if hasattr(value, "get_secret_value") else str(value)
     if plain.startswith(SECRET_BLOCK):
-        from prefect.blocks.system import Secret
-
-        name = plain[len(SECRET_BLOCK):]
-        try:
-            plain = str(Secret.load(name).get())
-        except ValueError as exc:
-            raise RTCacheError(f"Prefect Secret block {name!r} cannot be read: {str(exc).splitlines()[0][:120]}") from None
+        raise RTCacheError(
+            f"{SECRET_BLOCK}{plain[len(SECRET_BLOCK) :]!s}: a Prefect Secret block reference reached a store "
+            "unresolved (resolve it with flows.secrets.resolve_secret_block)"
+        )
     return plain
 
 

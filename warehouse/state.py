@@ -42,14 +42,14 @@ def _checked(state: Any, path: Path) -> dict[str, Any]:
 
 
 def read_state(root: str) -> dict[str, Any]:
-    p = state_path(root)
-    if not p.is_file():
+    path = state_path(root)
+    if not path.is_file():
         return {}
     try:
-        data = json.loads(p.read_text())
+        data = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
-        raise RTCacheError(f"{p}: unreadable publish state: {str(exc).splitlines()[0][:120]}") from None
-    return _checked(data, p)
+        raise RTCacheError(f"{path}: unreadable publish state: {str(exc).splitlines()[0][:120]}") from None
+    return _checked(data, path)
 
 
 def record_state(root: str, key: str, value: dict[str, Any]) -> None:
@@ -66,10 +66,10 @@ def record_state(root: str, key: str, value: dict[str, Any]) -> None:
             if old and value.get("version") and int(old["version"][1:]) > int(value["version"][1:]):
                 return
             state[key] = value
-            p = state_path(root)
-            tmp = p.with_suffix(f".tmp{os.getpid()}")
+            path = state_path(root)
+            tmp = path.with_suffix(f".tmp{os.getpid()}")
             tmp.write_text(json.dumps(state, indent=1))
-            os.replace(tmp, p)
+            os.replace(tmp, path)
         finally:
             fcntl.flock(lock.fileno(), fcntl.LOCK_UN)
 
@@ -87,10 +87,11 @@ def state_version(root: str, key: str) -> Optional[str]:
 
 # --- Qdrant targets ----------------------------------------------------------------------------
 
+
 def inside_root(root: str, path: str) -> Optional[str]:
     """`path` relative to ROOT when it lies inside it, else None."""
-    r, p = Path(root).resolve(), Path(path).resolve()
-    return str(p.relative_to(r)) if p == r or r in p.parents else None
+    root_path, resolved = Path(root).resolve(), Path(path).resolve()
+    return str(resolved.relative_to(root_path)) if resolved == root_path or root_path in resolved.parents else None
 
 
 def target_endpoint(root: str, target: QdrantTarget) -> str:
@@ -113,14 +114,14 @@ def is_external(root: str, target: QdrantTarget) -> bool:
 def target_from_endpoint(root: str, endpoint: str) -> QdrantTarget:
     if not endpoint.startswith("local:"):
         return QdrantTarget(url=endpoint)
-    path = endpoint[len("local:"):]
+    path = endpoint[len("local:") :]
     return QdrantTarget(path=str(Path(root) / path) if not os.path.isabs(path) else path)
 
 
 def qdrant_targets_from_state(root: str) -> list[QdrantTarget]:
     """Qdrant targets this root was published to (an append keeps them in sync). MongoDB URIs are
     never stored (they may hold credentials): give them again."""
-    return [target_from_endpoint(root, key[len("qdrant:"):]) for key in sorted(read_state(root)) if key.startswith("qdrant:")]
+    return [target_from_endpoint(root, key[len("qdrant:") :]) for key in sorted(read_state(root)) if key.startswith("qdrant:")]
 
 
 def check_identity(root: str, target: QdrantTarget, identity: Optional[dict], recorded: Optional[dict]) -> None:
@@ -128,11 +129,15 @@ def check_identity(root: str, target: QdrantTarget, identity: Optional[dict], re
     external store shared with a copy of this root), or one other than the store publish.json says
     this root published to (replaced or wiped since)."""
     where = target_endpoint(root, target)
-    me = str(Path(root).resolve())
-    if is_external(root, target) and identity and identity.get("owner_root") != me:
-        raise RTCacheError(f"Qdrant target {where} belongs to the root at {identity.get('owner_root')}, not {me} "
-                           f"(a copied or moved root?): publish to it explicitly (rtcache publish) to take it over")
+    this_root = str(Path(root).resolve())
+    if is_external(root, target) and identity and identity.get("owner_root") != this_root:
+        raise RTCacheError(
+            f"Qdrant target {where} belongs to the root at {identity.get('owner_root')}, not {this_root} "
+            f"(a copied or moved root?): publish to it explicitly (rtcache publish) to take it over"
+        )
     if recorded and recorded.get("store_id") and (identity or {}).get("store_id") != recorded["store_id"]:
         held = (identity or {}).get("store_id") or "no RT-Cache identity"
-        raise RTCacheError(f"Qdrant target {where} is not the store this root published to (it holds {held}; "
-                           f"{STATE_FILE} recorded {recorded['store_id']}): publish to it again (rtcache publish)")
+        raise RTCacheError(
+            f"Qdrant target {where} is not the store this root published to (it holds {held}; "
+            f"{STATE_FILE} recorded {recorded['store_id']}): publish to it again (rtcache publish)"
+        )

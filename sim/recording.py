@@ -16,12 +16,12 @@ FPS = 10  # the control rate: one video frame per executed action
 
 def check_record_path(path: str) -> None:
     """Refuse a format we cannot write, or a folder that is not there, before the episode runs."""
-    p = Path(path)
-    if p.suffix.lower() not in FORMATS:
-        raise RTCacheError(f"{path}: --record writes {' or '.join(FORMATS)}, not {p.suffix or 'a file without a suffix'}")
-    if not p.parent.is_dir():
-        raise RTCacheError(f"{path}: folder {p.parent} does not exist")
-    if p.is_dir():
+    out = Path(path)
+    if out.suffix.lower() not in FORMATS:
+        raise RTCacheError(f"{path}: --record writes {' or '.join(FORMATS)}, not {out.suffix or 'a file without a suffix'}")
+    if not out.parent.is_dir():
+        raise RTCacheError(f"{path}: folder {out.parent} does not exist")
+    if out.is_dir():
         raise RTCacheError(f"{path}: is a folder, not a file to write")
 
 
@@ -35,19 +35,28 @@ def write_recording(path: str, frames: Sequence[np.ndarray], steps_per_frame: in
     if Path(path).suffix.lower() == ".gif":
         from PIL import Image
 
-        imgs = [Image.fromarray(f) for f in frames]
+        imgs = [Image.fromarray(frame) for frame in frames]
         imgs[0].save(path, save_all=True, append_images=imgs[1:], duration=int(1000 / FPS * hold), loop=0)
         return
     import imageio_ffmpeg
 
     Path(path).unlink(missing_ok=True)  # so a failed write cannot leave an older video looking new
-    h, w = frames[0].shape[:2]
-    writer = imageio_ffmpeg.write_frames(path, (w, h), fps=FPS, codec="libx264", pix_fmt_out="yuv420p", quality=None,
-                                         output_params=["-crf", "18"], macro_block_size=2, ffmpeg_log_level="error")
+    height, width = frames[0].shape[:2]
+    writer = imageio_ffmpeg.write_frames(
+        path,
+        (width, height),
+        fps=FPS,
+        codec="libx264",
+        pix_fmt_out="yuv420p",
+        quality=None,
+        output_params=["-crf", "18"],
+        macro_block_size=2,
+        ffmpeg_log_level="error",
+    )
     try:
         writer.send(None)
-        for f in frames:
-            data = np.ascontiguousarray(f[..., :3], dtype=np.uint8)
+        for frame in frames:
+            data = np.ascontiguousarray(frame[..., :3], dtype=np.uint8)
             for _ in range(hold):
                 writer.send(data)
     except (OSError, RuntimeError) as exc:

@@ -6,9 +6,9 @@ import json
 
 import numpy as np
 import pytest
+from conftest import builder
 
 from catalog.duck import query
-from conftest import builder
 from schemas.errors import RTCacheError
 
 NAMES = ["jaco_play", "bridge", "austin_buds_dataset_converted_externally_to_rlds"]
@@ -82,9 +82,9 @@ def test_read_ahead_and_stacked_batches_change_nothing(embedded, models):
     """Decoding one record batch ahead must give the same frames in the same order, and the
     stacked-batch embed path the same vectors."""
     from catalog.versions import current_version
+    from lake.files import lake_dir
     from transforms.embed import FramesTask, ReadFramesFn
     from transforms.encoders import Encoder, resolve_encoder
-    from warehouse.lake import lake_dir
 
     root, _ = embedded
     entry = current_version(root).files("frames")[0]
@@ -116,15 +116,18 @@ def test_embeddings_cover_every_frame_and_are_stored_float16(embedded):
     root, report = embedded
     frames = query(root, "SELECT count(*) AS n FROM frames").to_pylist()[0]["n"]
     assert report["frames_embedded"] == frames and report["frames_quarantined"] == 0 and report["dim"] == 2176
-    missing = query(root, """SELECT count(*) AS n FROM frames f ANTI JOIN embeddings e
-                              USING (dataset, episode_id, step_id, camera)""").to_pylist()[0]["n"]
+    missing = query(
+        root,
+        """SELECT count(*) AS n FROM frames f ANTI JOIN embeddings e
+                              USING (dataset, episode_id, step_id, camera)""",
+    ).to_pylist()[0]["n"]
     assert missing == 0
     norms = query(root, "SELECT sqrt(list_sum(list_transform(vector, lambda x: x * x))) AS n FROM embeddings")["n"].to_pylist()
     assert min(norms) > 0.995 and max(norms) < 1.005
     import pyarrow.parquet as pq
 
     from catalog.versions import current_version
-    from warehouse.lake import lake_dir
+    from lake.files import lake_dir
 
     f = current_version(root).files("embeddings")[0]
     assert pq.read_schema(lake_dir(root) / f.path).field("vector").type.value_type == "halffloat"
@@ -144,8 +147,12 @@ def test_incremental_rerun_embeds_only_new_frames(embedded, fixtures_dir, models
     new = embed_flow(encoder="dinov2-siglip", model_dir=str(models), root=str(root))
     taco = query(root, "SELECT count(*) AS n FROM frames WHERE dataset = 'taco_play'").to_pylist()[0]["n"]
     assert new["frames_embedded"] == taco and new["frames_files_embedded"] == 1
-    old = query(embedded[0], "SELECT episode_id, step_id, camera, vector FROM embeddings WHERE dataset = 'jaco_play' ORDER BY ALL").to_pylist()
-    now = query(root, "SELECT episode_id, step_id, camera, vector FROM embeddings WHERE dataset = 'jaco_play' ORDER BY ALL").to_pylist()
+    old = query(
+        embedded[0], "SELECT episode_id, step_id, camera, vector FROM embeddings WHERE dataset = 'jaco_play' ORDER BY ALL"
+    ).to_pylist()
+    now = query(
+        root, "SELECT episode_id, step_id, camera, vector FROM embeddings WHERE dataset = 'jaco_play' ORDER BY ALL"
+    ).to_pylist()
     assert old == now  # same frames, same vectors
 
 
@@ -192,7 +199,7 @@ def test_frame_decoder_refuses_truncated_and_garbage_jpeg():
     buf = io.BytesIO()
     Image.fromarray(_images(1)[0]).save(buf, format="JPEG")
     for bad in (buf.getvalue()[: len(buf.getvalue()) // 2], b"\xff\xd8\xff\xe0 not a jpeg body \xff\xd9"):
-        with pytest.raises(Exception):
+        with pytest.raises(Exception):  # noqa: B017 (PIL raises OSError or SyntaxError, by corruption)
             decode_rgb(bad)
 
 
@@ -202,7 +209,7 @@ def test_undecodable_frame_is_quarantined_and_the_rest_embedded(fixtures_dir, pr
     from catalog.versions import current_version
     from flows.embed import embed_flow
     from flows.ingest import ingest_flow
-    from warehouse.lake import lake_dir
+    from lake.files import lake_dir
 
     root = tmp_path / "root"
     ingest_flow(sources=[str(builder(fixtures_dir, "jaco_play"))], root=str(root))
@@ -241,13 +248,16 @@ def indexed(embedded):
 def test_centroid_equals_the_duckdb_mean_of_stored_vectors(indexed):
     root, _ = indexed
     ours = query(root, "SELECT dataset, camera, count, vector FROM centroids ORDER BY dataset, camera NULLS FIRST").to_pylist()
-    direct = query(root, """
+    direct = query(
+        root,
+        """
         WITH u AS (SELECT dataset, camera, unnest(vector) AS x, generate_subscripts(vector, 1) AS i FROM embeddings),
         per_cam AS (SELECT dataset, camera, i, avg(x::DOUBLE) AS m, count(*) AS n FROM u GROUP BY ALL),
         per_ds AS (SELECT dataset, NULL::VARCHAR AS camera, i, avg(x::DOUBLE) AS m, count(*) AS n FROM u GROUP BY dataset, i),
         allm AS (SELECT * FROM per_cam UNION ALL SELECT * FROM per_ds)
         SELECT dataset, camera, max(n) AS count, list(m ORDER BY i) AS vector FROM allm GROUP BY dataset, camera
-        ORDER BY dataset, camera NULLS FIRST""").to_pylist()
+        ORDER BY dataset, camera NULLS FIRST""",
+    ).to_pylist()
     assert [(r["dataset"], r["camera"], r["count"]) for r in ours] == [(r["dataset"], r["camera"], r["count"]) for r in direct]
     for a, b in zip(ours, direct):
         np.testing.assert_allclose(a["vector"], b["vector"], atol=1e-9)
@@ -257,9 +267,12 @@ def test_local_index_is_a_seeded_sample_within_its_dataset(indexed, embedded):
     from flows.index import index_flow
 
     root, report = indexed
-    rows = query(root, """SELECT l.dataset, l.camera, count(*) AS n, count(e.vector) AS found
+    rows = query(
+        root,
+        """SELECT l.dataset, l.camera, count(*) AS n, count(e.vector) AS found
                           FROM local_index l LEFT JOIN embeddings e USING (dataset, episode_id, step_id, camera)
-                          GROUP BY ALL""").to_pylist()
+                          GROUP BY ALL""",
+    ).to_pylist()
     assert rows and all(r["n"] == min(25, r["n"]) and r["n"] == r["found"] for r in rows)
     stats = query(root, "SELECT * FROM local_index_stats WHERE camera IS NOT NULL").to_pylist()
     assert all(abs(s["fraction"] - s["sampled"] / s["frames"]) < 1e-6 for s in stats)
@@ -282,7 +295,9 @@ def test_sample_larger_than_dataset_takes_it_whole_and_says_so(embedded, tmp_pat
     shutil.copytree(embedded[0], root)
     r = index_flow(root=str(root), encoder="dinov2-siglip", sample_size=100000, sampling="random", seed=0)
     assert r["notes"] and all("whole dataset taken" in n for n in r["notes"])
-    rows = query(root, "SELECT dataset, camera, frames, sampled, fraction FROM local_index_stats WHERE camera IS NOT NULL").to_pylist()
+    rows = query(
+        root, "SELECT dataset, camera, frames, sampled, fraction FROM local_index_stats WHERE camera IS NOT NULL"
+    ).to_pylist()
     assert all(x["sampled"] == x["frames"] and x["fraction"] == 1.0 for x in rows)
 
 
@@ -317,10 +332,10 @@ def test_embed_and_index_on_dask_runner_match_direct(embedded, models, tmp_path)
     from distributed import Client, LocalCluster
 
     from catalog.versions import current_version
+    from lake.files import lake_dir
     from transforms.embed import FramesTask, run_embed_pipeline
     from transforms.encoders import resolve_encoder
     from transforms.index import EmbeddingsTask, IndexParams, run_index_pipeline
-    from warehouse.lake import lake_dir
 
     root, _ = embedded
     v = current_version(root)

@@ -9,13 +9,16 @@ from schemas.spec import SPEC_SCHEMA_PATH, load_spec_file, spec_from_dict
 from transforms.registry import REGISTRY_PATH, registry, resolve_specs
 
 LAB = {
-    "name": "my_lab_reach", "hz": 5,
+    "name": "my_lab_reach",
+    "hz": 5,
     "cameras": {"front": "image", "wrist": "wrist_image"},
     "language": "language_instruction",
-    "action": {"kind": "eef_delta",
-               "translation": {"key": "action", "start": 0},
-               "rotation": {"key": "action", "start": 3, "repr": "euler"},
-               "gripper": {"key": "action", "index": 6, "convention": "open_is_1"}},
+    "action": {
+        "kind": "eef_delta",
+        "translation": {"key": "action", "start": 0},
+        "rotation": {"key": "action", "start": 3, "repr": "euler"},
+        "gripper": {"key": "action", "index": 6, "convention": "open_is_1"},
+    },
 }
 
 

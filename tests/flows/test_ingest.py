@@ -6,10 +6,10 @@ import io
 
 import numpy as np
 import pytest
+from conftest import builder
 from scipy.spatial.transform import Rotation
 
 from catalog.duck import query
-from conftest import builder
 from transforms.fixtures import DEFAULT_DATASETS, LAYOUTS, motion_for
 from transforms.registry import registry
 
@@ -28,7 +28,7 @@ def lake(fixtures_dir, prefect_harness, tmp_path_factory):
 def test_counts_add_up_and_unifiable_datasets_are_filtered(lake):
     root, report = lake
     assert report["created"] and report["version"] == "v1"
-    for name, d in report["datasets"].items():
+    for d in report["datasets"].values():
         assert d["episodes_in"] == 2
         assert d["episodes_in"] == d["episodes_ingested"] + d["episodes_quarantined"] + d["episodes_filtered"]
     for name in ("language_table", "toto"):
@@ -46,11 +46,15 @@ def test_unified_path_recovers_the_source_motion(lake, name):
     root, _ = lake
     layout = LAYOUTS[name]
     spec = registry()[name]
-    eps = query(root, f"SELECT episode_id, record_index, source_n_steps, n_steps FROM episodes WHERE dataset = '{name}'").to_pylist()
+    eps = query(
+        root, f"SELECT episode_id, record_index, source_n_steps, n_steps FROM episodes WHERE dataset = '{name}'"
+    ).to_pylist()
     assert len(eps) == 2
     for ep in eps:
         truth = motion_for(layout, 0, ep["record_index"])
-        steps = query(root, f"SELECT t, action FROM steps WHERE dataset = '{name}' AND episode_id = '{ep['episode_id']}' ORDER BY step_id")
+        steps = query(
+            root, f"SELECT t, action FROM steps WHERE dataset = '{name}' AND episode_id = '{ep['episode_id']}' ORDER BY step_id"
+        )
         t = np.array(steps["t"].to_pylist())
         a = np.array(steps["action"].to_pylist(), dtype=np.float64)
         np.testing.assert_allclose(np.diff(t), 0.1, atol=1e-6)  # one rate for everyone
@@ -73,11 +77,14 @@ def test_unified_path_recovers_the_source_motion(lake, name):
 
 def test_every_step_has_one_frame_per_camera(lake):
     root, _ = lake
-    rows = query(root, """
+    rows = query(
+        root,
+        """
         SELECT s.dataset, count(*) AS n, count(f.jpeg) AS with_frame
         FROM steps s JOIN (SELECT DISTINCT dataset, camera FROM frames) c USING (dataset)
         LEFT JOIN frames f ON f.dataset = s.dataset AND f.episode_id = s.episode_id AND f.step_id = s.step_id AND f.camera = c.camera
-        GROUP BY s.dataset""").to_pylist()
+        GROUP BY s.dataset""",
+    ).to_pylist()
     assert rows and all(r["n"] == r["with_frame"] for r in rows)
     cams = query(root, "SELECT dataset, list(DISTINCT camera ORDER BY camera) AS cams FROM frames GROUP BY dataset").to_pylist()
     for r in cams:
@@ -96,8 +103,11 @@ def _source_images(builder_dir, key):
 def test_jpeg_passes_through_byte_for_byte(lake, fixtures_dir):
     root, _ = lake
     src = _source_images(builder(fixtures_dir, "fractal20220817_data"), "image")
-    stored = query(root, """SELECT f.jpeg FROM frames f JOIN episodes e USING (dataset, episode_id)
-                            WHERE dataset = 'fractal20220817_data' AND e.record_index = 0 ORDER BY step_id""")["jpeg"].to_pylist()
+    stored = query(
+        root,
+        """SELECT f.jpeg FROM frames f JOIN episodes e USING (dataset, episode_id)
+                            WHERE dataset = 'fractal20220817_data' AND e.record_index = 0 ORDER BY step_id""",
+    )["jpeg"].to_pylist()
     assert set(stored) <= set(src) and len(set(stored)) > 1
 
 
@@ -110,9 +120,12 @@ def test_png_and_bgr_sources_are_stored_as_rgb_jpeg(lake, fixtures_dir):
     # stanford_hydra stores BGR; the lake must hold RGB (close to the source with channels swapped)
     src = _source_images(builder(fixtures_dir, "stanford_hydra_dataset_converted_externally_to_rlds"), "image")[0]
     src_rgb = np.asarray(Image.open(io.BytesIO(src)).convert("RGB"))[..., ::-1].astype(float)
-    row = query(root, """SELECT f.jpeg FROM frames f JOIN episodes e USING (dataset, episode_id)
+    row = query(
+        root,
+        """SELECT f.jpeg FROM frames f JOIN episodes e USING (dataset, episode_id)
                          WHERE dataset = 'stanford_hydra_dataset_converted_externally_to_rlds' AND camera = 'front'
-                         AND e.record_index = 0 AND step_id = 0""")["jpeg"].to_pylist()[0]
+                         AND e.record_index = 0 AND step_id = 0""",
+    )["jpeg"].to_pylist()[0]
     lake_rgb = np.asarray(Image.open(io.BytesIO(row)).convert("RGB")).astype(float)
     assert np.abs(lake_rgb - src_rgb).mean() < 6
     assert np.abs(lake_rgb - src_rgb[..., ::-1]).mean() > 2 * np.abs(lake_rgb - src_rgb).mean()
@@ -120,16 +133,24 @@ def test_png_and_bgr_sources_are_stored_as_rgb_jpeg(lake, fixtures_dir):
 
 def test_language_and_step_flags(lake):
     root, _ = lake
-    rows = query(root, """SELECT dataset, bool_and(language_instruction <> '') AS lang,
+    rows = query(
+        root,
+        """SELECT dataset, bool_and(language_instruction <> '') AS lang,
                                  sum(is_first::INT) AS firsts, sum(is_last::INT) AS lasts, sum(is_terminal::INT) AS terms
-                          FROM steps GROUP BY dataset""").to_pylist()
+                          FROM steps GROUP BY dataset""",
+    ).to_pylist()
     for r in rows:
         assert r["lang"] and r["firsts"] == 2 and r["lasts"] == 2 and r["terms"] == 2, r
 
 
 def test_rate_changes_step_counts_as_expected(lake):
     root, _ = lake
-    rows = {r["dataset"]: r for r in query(root, "SELECT dataset, sum(n_steps)::DOUBLE AS n, sum(source_n_steps)::DOUBLE AS src FROM episodes GROUP BY dataset").to_pylist()}
+    rows = {
+        r["dataset"]: r
+        for r in query(
+            root, "SELECT dataset, sum(n_steps)::DOUBLE AS n, sum(source_n_steps)::DOUBLE AS src FROM episodes GROUP BY dataset"
+        ).to_pylist()
+    }
     fractal = rows["fractal20220817_data"]  # 3 Hz: about 10/3 as many steps
     assert abs(fractal["n"] / fractal["src"] - 10 / 3) < 0.2
     taco = rows["taco_play"]  # 15 Hz: about 2/3

@@ -9,10 +9,10 @@ import subprocess
 import sys
 
 import pytest
+from conftest import builder, copy_builder, edit_example, rewrite_records, shard_paths
 
 from catalog.duck import query
 from catalog.versions import list_versions
-from conftest import builder, copy_builder, edit_example, rewrite_records, shard_paths
 from schemas.errors import SourceError
 from transforms.registry import registry
 
@@ -166,9 +166,12 @@ def test_cli_prints_one_line_and_exits_non_zero(tmp_path, prefect_harness):
     (tmp_path / "plain").mkdir()
     out = subprocess.run(
         [sys.executable, "-m", "flows.cli", "ingest", "--source", str(tmp_path / "plain"), "--root", str(tmp_path / "root")],
-        capture_output=True, text=True, env=env, timeout=300,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
     )
     assert out.returncode == 2
-    lines = [l for l in out.stderr.splitlines() if l.strip()]
+    lines = [line for line in out.stderr.splitlines() if line.strip()]
     assert lines == [f"rtcache: error: {tmp_path / 'plain'}: not a tfds builder directory (no dataset_info.json)"], out.stderr
     assert not (tmp_path / "root" / "lake" / "versions").exists()

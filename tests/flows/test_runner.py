@@ -16,22 +16,30 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture
 def env(tmp_path, prefect_harness):
     home = tmp_path / "prefect"
-    e = {**os.environ, "RTCACHE_RUNNER": "on", "RTCACHE_RUNNER_PRELOAD": "light", "PREFECT_HOME": str(home),
-         "PREFECT_API_URL": prefect_harness, "HOME": str(tmp_path / "home"), "PYTHONPATH": str(REPO)}
+    e = {
+        **os.environ,
+        "RTCACHE_RUNNER": "on",
+        "RTCACHE_RUNNER_PRELOAD": "light",
+        "PREFECT_HOME": str(home),
+        "PREFECT_API_URL": prefect_harness,
+        "HOME": str(tmp_path / "home"),
+        "PYTHONPATH": str(REPO),
+    }
     (tmp_path / "home").mkdir()
     yield e
     subprocess.run([sys.executable, "-m", "flows.cli", "server", "stop"], env=e, cwd=REPO, capture_output=True, timeout=60)
 
 
 def rtcache(env, *args, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "flows.cli", *args], env=env, cwd=REPO, capture_output=True,
-                          text=True, timeout=300, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", "flows.cli", *args], env=env, cwd=REPO, capture_output=True, text=True, timeout=300, **kw
+    )
 
 
 def served(env) -> list[tuple[int, str]]:
@@ -83,17 +91,35 @@ def test_runner_ingest_lands_a_version(env, tmp_path, fixtures_dir):
 
 def _long_ingest(env, tmp_path) -> tuple[subprocess.Popen, int]:
     out = tmp_path / "many"
-    assert rtcache(env, "fixtures", "--out", str(out), "--datasets", "fractal20220817_data", "--episodes", "300",
-                   "--image-size", "16").returncode == 0
+    assert (
+        rtcache(
+            env, "fixtures", "--out", str(out), "--datasets", "fractal20220817_data", "--episodes", "300", "--image-size", "16"
+        ).returncode
+        == 0
+    )
     rtcache(env, "server", "start")
     wait_for_runner(env)
-    proc = subprocess.Popen([sys.executable, "-m", "flows.cli", "ingest", "--root", str(tmp_path / "root"),
-                             "--source", str(out / "fractal20220817_data" / "0.1.0")], env=env, cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "flows.cli",
+            "ingest",
+            "--root",
+            str(tmp_path / "root"),
+            "--source",
+            str(out / "fractal20220817_data" / "0.1.0"),
+        ],
+        env=env,
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.monotonic() + 60
     while not served(env) and time.monotonic() < deadline:
         time.sleep(0.1)
-    (child, _), = served(env)
+    ((child, _),) = served(env)
     time.sleep(1.0)
     assert proc.poll() is None and alive(child), "the command ended before the test could interrupt it"
     return proc, child
@@ -125,7 +151,7 @@ def test_a_code_change_makes_the_runner_stale(env, tmp_path, monkeypatch):
     rtcache(env, "server", "start")
     wait_for_runner(env)
     monkeypatch.setenv("PREFECT_HOME", env["PREFECT_HOME"])
-    state = runner.read_state(Path(env["PREFECT_HOME"]))
+    state = runner.read_runner_state(Path(env["PREFECT_HOME"]))
     state["fingerprint"] = "0" * 40  # as if a source file changed after the runner started
     (Path(env["PREFECT_HOME"]) / runner.STATE).write_text(json.dumps(state))
     before = len(served(env))
@@ -133,3 +159,15 @@ def test_a_code_change_makes_the_runner_stale(env, tmp_path, monkeypatch):
     assert res.returncode == 2 and len(served(env)) == before  # ran in-process
     status = json.loads(rtcache(env, "server", "status", "--json").stdout)["runner"]
     assert not status.get("fresh", False) or status["pid"] != state["pid"]
+
+
+def test_the_runner_fingerprints_every_room_the_layer_contracts_name():
+    """A stale runner is detected by hashing the sources of every room: the same list the
+    import-linter contracts (pyproject.toml) name, so a new room cannot be left out of either."""
+    import tomllib
+
+    from flows.runner import PACKAGES
+
+    config = tomllib.loads((REPO / "pyproject.toml").read_text())
+    assert tuple(config["tool"]["importlinter"]["root_packages"]) == PACKAGES
+    assert set(config["tool"]["setuptools"]["packages"]) >= set(PACKAGES)

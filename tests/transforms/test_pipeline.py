@@ -7,8 +7,8 @@ import pytest
 from apache_beam.options.pipeline_options import StandardOptions
 from apache_beam.testing.test_pipeline import TestPipeline
 from apache_beam.testing.util import assert_that, equal_to
-
 from conftest import builder
+
 from transforms.ingest import IngestShards, run_ingest_pipeline
 from transforms.plan import plan_ingest
 from transforms.registry import resolve_specs
@@ -49,11 +49,7 @@ def test_ingest_transform_on_a_test_pipeline(fixtures_dir, tmp_path):
     assert all(len(t.identities) == t.shard.expected_records for t in tasks)
     with TestPipeline() as p:
         files = p | "Tasks" >> beam.Create(tasks) | "Ingest" >> IngestShards(specs, str(tmp_path), "staging/t")
-        counts = (
-            files
-            | "Key" >> beam.Map(lambda e: ((e.table, e.dataset), e.rows))
-            | "Sum" >> beam.CombinePerKey(sum)
-        )
+        counts = files | "Key" >> beam.Map(lambda e: ((e.table, e.dataset), e.rows)) | "Sum" >> beam.CombinePerKey(sum)
         assert_that(counts, equal_to(sorted(expected.items())))
 
 
@@ -97,10 +93,16 @@ def test_same_pipeline_on_dask_runner_gives_the_same_rows(fixtures_dir, tmp_path
     specs = {p.name: p.spec for p in plans}
     direct = run_ingest_pipeline(tasks, specs, str(tmp_path / "direct"), "staging/d")
     dask = run_ingest_pipeline(
-        tasks, specs, str(tmp_path / "dask"), "staging/k",
+        tasks,
+        specs,
+        str(tmp_path / "dask"),
+        "staging/k",
         pipeline_args=["--runner=DaskRunner", f"--dask_client_address={dask_cluster}"],
     )
-    summary = lambda files: sorted((f.table, f.dataset, f.rows) for f in files)
+
+    def summary(files):
+        return sorted((f.table, f.dataset, f.rows) for f in files)
+
     assert summary(dask) == summary(direct)
     import pyarrow.parquet as pq
 

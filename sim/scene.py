@@ -19,7 +19,7 @@ from typing import Optional
 
 import numpy as np
 
-from schemas.errors import RTCacheError
+from schemas.errors import check_choice
 
 VIEWS = ("wrist", "side", "front")
 OBJECTS = ("bottle", "mug", "bowl")
@@ -49,12 +49,6 @@ OBJECT_SPECS = {
 }
 
 
-def check_choice(kind: str, value: str, allowed: tuple[str, ...]) -> str:
-    if value not in allowed:
-        raise RTCacheError(f"unknown {kind} {value!r} (choose from: {', '.join(allowed)})")
-    return value
-
-
 @dataclass
 class Conditions:
     """One trial's conditions: where the object stands, its yaw, and camera jitter (m)."""
@@ -70,6 +64,15 @@ class Conditions:
         xs = np.linspace(PLACE_LOW[0] + 0.02, PLACE_HIGH[0] - 0.02, 3)
         ys = np.linspace(PLACE_LOW[1] + 0.02, PLACE_HIGH[1] - 0.02, 3)
         return [Conditions(obj, (float(x), float(y))) for x in xs for y in ys]
+
+    @staticmethod
+    def near(spot: "Conditions", rng: np.random.Generator, offset_m: float, jitter_m: float = 0.015) -> "Conditions":
+        """A placement re-set by hand at `spot`: up to `offset_m` off on each axis (kept on the
+        placement area), random yaw, small random camera pose jitter."""
+        xy = np.clip(np.asarray(spot.xy) + rng.uniform(-offset_m, offset_m, 2), PLACE_LOW, PLACE_HIGH)
+        yaw = float(rng.uniform(-math.pi, math.pi))
+        jitter = {v: tuple(float(x) for x in rng.uniform(-jitter_m, jitter_m, 6)) for v in VIEWS}
+        return Conditions(spot.obj, (float(xy[0]), float(xy[1])), yaw, jitter)
 
     @staticmethod
     def test_draw(obj: str, rng: np.random.Generator, jitter_m: float = 0.015) -> "Conditions":
@@ -124,7 +127,16 @@ def bowl_mesh() -> str:
     out = _asset_dir() / "bowl.obj"
     if out.exists():
         return str(out)
-    profile = [(0.035, 0.0), (0.06, 0.02), (0.075, 0.05), (0.078, 0.055), (0.07, 0.055), (0.055, 0.025), (0.03, 0.008), (0.0, 0.008)]
+    profile = [
+        (0.035, 0.0),
+        (0.06, 0.02),
+        (0.075, 0.05),
+        (0.078, 0.055),
+        (0.07, 0.055),
+        (0.055, 0.025),
+        (0.03, 0.008),
+        (0.0, 0.008),
+    ]
     seg = 24
     verts, faces = [], []
     for r, z in profile:
@@ -190,19 +202,30 @@ class PandaScene:
         pos = [cond.xy[0], cond.xy[1], TABLE_Z]
         orn = p.getQuaternionFromEuler([0, 0, cond.yaw])
         if cond.obj == "mug":
-            self.obj_id = p.loadURDF("objects/mug.urdf", [pos[0], pos[1], TABLE_Z + 0.0], orn, useFixedBase=True,
-                                     globalScaling=1.4, physicsClientId=self.cid)
+            self.obj_id = p.loadURDF(
+                "objects/mug.urdf",
+                [pos[0], pos[1], TABLE_Z + 0.0],
+                orn,
+                useFixedBase=True,
+                globalScaling=1.4,
+                physicsClientId=self.cid,
+            )
             p.changeVisualShape(self.obj_id, -1, rgbaColor=list(spec.rgba), physicsClientId=self.cid)
         elif cond.obj == "bottle":
             vis = p.createVisualShapeArray(
                 shapeTypes=[p.GEOM_CYLINDER, p.GEOM_CYLINDER, p.GEOM_BOX],
-                radii=[0.032, 0.013, 0], lengths=[0.15, 0.06, 0], halfExtents=[[0, 0, 0], [0, 0, 0], [0.034, 0.006, 0.02]],
+                radii=[0.032, 0.013, 0],
+                lengths=[0.15, 0.06, 0],
+                halfExtents=[[0, 0, 0], [0, 0, 0], [0.034, 0.006, 0.02]],
                 visualFramePositions=[[0, 0, 0.075], [0, 0, 0.18], [0, 0.03, 0.08]],
-                rgbaColors=[list(spec.rgba), list(spec.rgba), [0.95, 0.95, 0.95, 1]], physicsClientId=self.cid)
+                rgbaColors=[list(spec.rgba), list(spec.rgba), [0.95, 0.95, 0.95, 1]],
+                physicsClientId=self.cid,
+            )
             self.obj_id = p.createMultiBody(0, -1, vis, pos, orn, physicsClientId=self.cid)
         else:
-            vis = p.createVisualShape(p.GEOM_MESH, fileName=bowl_mesh(), meshScale=[1.2, 1.2, 1.2],
-                                      rgbaColor=list(spec.rgba), physicsClientId=self.cid)
+            vis = p.createVisualShape(
+                p.GEOM_MESH, fileName=bowl_mesh(), meshScale=[1.2, 1.2, 1.2], rgbaColor=list(spec.rgba), physicsClientId=self.cid
+            )
             self.obj_id = p.createMultiBody(0, -1, vis, pos, orn, physicsClientId=self.cid)
         self.cond = cond
         for j, q in enumerate(self.rest):
@@ -217,8 +240,15 @@ class PandaScene:
 
     def _move_to(self, target: np.ndarray) -> None:
         p = self.p
-        q = p.calculateInverseKinematics(self.robot, self.EE_LINK, target.tolist(), self.down, maxNumIterations=60,
-                                         residualThreshold=1e-5, physicsClientId=self.cid)
+        q = p.calculateInverseKinematics(
+            self.robot,
+            self.EE_LINK,
+            target.tolist(),
+            self.down,
+            maxNumIterations=60,
+            residualThreshold=1e-5,
+            physicsClientId=self.cid,
+        )
         for j in range(self.ARM_JOINTS):
             p.resetJointState(self.robot, j, q[j], physicsClientId=self.cid)
         state = p.getLinkState(self.robot, self.EE_LINK, computeForwardKinematics=True, physicsClientId=self.cid)
@@ -260,8 +290,9 @@ class PandaScene:
         p = self.p
         eye, target, up = self.camera_pose(view)
         vm = p.computeViewMatrix(eye, target, up)
-        _, _, rgba, _, _ = p.getCameraImage(self.size, self.size, vm, self.proj, renderer=p.ER_TINY_RENDERER,
-                                            physicsClientId=self.cid)
+        _, _, rgba, _, _ = p.getCameraImage(
+            self.size, self.size, vm, self.proj, renderer=p.ER_TINY_RENDERER, physicsClientId=self.cid
+        )
         return np.asarray(rgba, np.uint8).reshape(self.size, self.size, 4)[..., :3].copy()
 
 

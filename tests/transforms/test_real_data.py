@@ -8,10 +8,10 @@ import json
 
 import numpy as np
 import pytest
+from conftest import TEST_IMAGE_SIZE, copy_builder, edit_example, rewrite_records, run_cli
 
 from catalog.duck import query
 from catalog.versions import current_version, list_versions
-from conftest import TEST_IMAGE_SIZE, copy_builder, edit_example, rewrite_records, run_cli
 from transforms.identity import EpisodeKey, Identity, assign_identities, compose_identifiers, value_text
 
 QUIRKY = "bridge_dataset"
@@ -24,6 +24,7 @@ def _key(index, sha, ids, split="train", order=0, shard=0):
 
 # --- the identity rule, as pure functions ------------------------------------------------------
 
+
 def test_identifiers_are_composed_as_readable_text():
     assert value_text(np.int32(0)) == "0" and value_text(np.int64(12)) == "12"  # decimal, 0 included
     assert value_text(b"/data/raw/traj.npy") == "/data/raw/traj.npy"  # bytes as UTF-8
@@ -33,8 +34,10 @@ def test_identifiers_are_composed_as_readable_text():
 
 def test_identity_rule_dedupes_content_and_hashes_ids_that_do_not_tell_episodes_apart():
     keys = [
-        _key(0, "a" * 40, "f.npy:0"), _key(1, "b" * 40, "f.npy:1"),
-        _key(2, "c" * 40, "g.npy:0"), _key(3, "d" * 40, "g.npy:0"),  # same identifiers, other content
+        _key(0, "a" * 40, "f.npy:0"),
+        _key(1, "b" * 40, "f.npy:1"),
+        _key(2, "c" * 40, "g.npy:0"),
+        _key(3, "d" * 40, "g.npy:0"),  # same identifiers, other content
         _key(4, "e" * 40, None),  # no identifiers at all
         _key(0, "a" * 40, "f.npy:0", split="val", order=1),  # val repeats train: a copy
         _key(1, "b" * 40, "f.npy:1", split="val", order=1),
@@ -53,9 +56,11 @@ def test_identity_rule_dedupes_content_and_hashes_ids_that_do_not_tell_episodes_
 
 def test_identity_rule_against_episodes_already_in_the_lake():
     existing = {"f.npy:0": "a" * 40}
-    keys = [_key(0, "a" * 40, "f.npy:0"),  # the very episode again: a duplicate of the landed one
-            _key(1, "z" * 40, "f.npy:0"),  # a re-export with the same identifiers, other content
-            _key(2, "y" * 40, "f.npy:7")]
+    keys = [
+        _key(0, "a" * 40, "f.npy:0"),  # the very episode again: a duplicate of the landed one
+        _key(1, "z" * 40, "f.npy:0"),  # a re-export with the same identifiers, other content
+        _key(2, "y" * 40, "f.npy:7"),
+    ]
     got = assign_identities(keys, existing)
     assert got[keys[0].reference] == Identity(duplicate_of="f.npy:0")
     assert got[keys[1].reference].episode_id == "f.npy:0#" + "z" * 12  # never the id already taken
@@ -65,6 +70,7 @@ def test_identity_rule_against_episodes_already_in_the_lake():
 
 
 # --- fixtures with each quirk ------------------------------------------------------------------
+
 
 def test_fixture_quirks_are_options_of_their_own(tmp_path):
     import tensorflow_datasets as tfds
@@ -76,8 +82,10 @@ def test_fixture_quirks_are_options_of_their_own(tmp_path):
     b = write_fixture(tmp_path / "a", name, episodes=6, image_size=16, quirks=["int_ids", "val_repeats_train"])
     builder = tfds.builder_from_directory(str(b))
     assert builder.info.splits["train"].num_examples == builder.info.splits["val"].num_examples == 6
-    ids = [(bytes(e["episode_metadata"]["file_path"].numpy()), int(e["episode_metadata"]["episode_id"]))
-           for e in builder.as_dataset(split="train")]
+    ids = [
+        (bytes(e["episode_metadata"]["file_path"].numpy()), int(e["episode_metadata"]["episode_id"]))
+        for e in builder.as_dataset(split="train")
+    ]
     assert len(set(ids)) == 6 and len({p for p, _ in ids}) == 2 and sorted({i for _, i in ids}) == [0, 1, 2, 3]
     d = write_fixture(tmp_path / "d", QUIRKY, episodes=3, image_size=16, quirks=["dummy_frames"])
     ep = list(tfds.builder_from_directory(str(d)).as_dataset(split="train"))[1]  # every third episode, from the 2nd
@@ -96,8 +104,9 @@ def quirky(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("quirky")
     base = write_fixture(out / "base", QUIRKY, episodes=12, seed=0, image_size=TEST_IMAGE_SIZE, quirks=ALL_QUIRKS.split(","))
-    more = write_fixture(out / "more", QUIRKY, episodes=6, seed=0, image_size=TEST_IMAGE_SIZE,
-                         quirks=ALL_QUIRKS.split(","), start_index=12)
+    more = write_fixture(
+        out / "more", QUIRKY, episodes=6, seed=0, image_size=TEST_IMAGE_SIZE, quirks=ALL_QUIRKS.split(","), start_index=12
+    )
     return base, more, spec_path(out / "base", QUIRKY)
 
 
@@ -120,8 +129,25 @@ def _err() -> str:
 
 
 def test_fixtures_command_writes_quirks_and_the_spec(tmp_path):
-    assert rtcache(["fixtures", "--out", str(tmp_path), "--datasets", QUIRKY, "--episodes", "2", "--image-size", "16",
-                    "--quirks", ALL_QUIRKS, "--json"]) == 0
+    assert (
+        rtcache(
+            [
+                "fixtures",
+                "--out",
+                str(tmp_path),
+                "--datasets",
+                QUIRKY,
+                "--episodes",
+                "2",
+                "--image-size",
+                "16",
+                "--quirks",
+                ALL_QUIRKS,
+                "--json",
+            ]
+        )
+        == 0
+    )
     doc = _json()
     assert doc["quirks"] == ALL_QUIRKS.split(",") and json.loads(open(doc["specs"][QUIRKY]).read())["name"] == QUIRKY
 
@@ -133,19 +159,26 @@ def test_ingest_of_a_real_format_dataset_adds_up(quirky, tmp_path, prefect_harne
     d = _json()["datasets"][QUIRKY]
     assert d["splits"] == ["train", "val"] and d["episodes_in"] == 24
     assert (d["episodes_ingested"], d["episodes_duplicate"], d["episodes_quarantined"]) == (12, 12, 0)
-    assert d["episodes_in"] == d["episodes_ingested"] + d["episodes_quarantined"] + d["episodes_filtered"] + d["episodes_duplicate"]
+    assert (
+        d["episodes_in"] == d["episodes_ingested"] + d["episodes_quarantined"] + d["episodes_filtered"] + d["episodes_duplicate"]
+    )
     view = query(root, "SELECT * FROM datasets").to_pylist()[0]
     assert view["episodes_duplicate"] == 12 and view["frames_dummy"] == d["frames_dummy"] > 0
     eps = query(root, "SELECT episode_id, split FROM episodes ORDER BY episode_id").to_pylist()
     assert len({e["episode_id"] for e in eps}) == 12 and {e["split"] for e in eps} == {"train"}
     assert all(e["episode_id"].split(":")[-1] in "0123" and e["episode_id"].isprintable() for e in eps)
-    dups = query(root, "SELECT d.split, d.duplicate_of, e.episode_id FROM duplicates d "
-                       "LEFT JOIN episodes e ON e.dataset = d.dataset AND e.episode_id = d.duplicate_of").to_pylist()
+    dups = query(
+        root,
+        "SELECT d.split, d.duplicate_of, e.episode_id FROM duplicates d "
+        "LEFT JOIN episodes e ON e.dataset = d.dataset AND e.episode_id = d.duplicate_of",
+    ).to_pylist()
     assert len(dups) == 12 and all(r["split"] == "val" and r["episode_id"] == r["duplicate_of"] for r in dups)
     keys = query(root, "SELECT count(*) AS n, count(DISTINCT (episode_id, step_id)) AS k FROM steps").to_pylist()[0]
     assert keys["n"] == keys["k"] == d["steps"]
     dummy = query(root, "SELECT count(*) AS n FROM frames WHERE dummy").to_pylist()[0]["n"]
-    assert dummy == d["frames_dummy"] and query(root, "SELECT DISTINCT camera FROM frames WHERE dummy").to_pylist() == [{"camera": "wrist"}]
+    assert dummy == d["frames_dummy"] and query(root, "SELECT DISTINCT camera FROM frames WHERE dummy").to_pylist() == [
+        {"camera": "wrist"}
+    ]
     state = query(root, "SELECT state FROM steps LIMIT 1").to_pylist()[0]["state"]
     assert len(state) == 3
     # --split selects; the selection is part of the input, so it is a new version
@@ -170,21 +203,46 @@ def test_build_then_append_with_every_quirk_verifies_and_finds_the_appended_fram
     assert rtcache(["verify", "--root", root, "--json"]) == 0 and _json()["ok"]
     assert rtcache(["verify", "--lake", "--root", root, "--json"]) == 0 and _json()["ok"]
     # placeholders are kept in frames, never embedded, indexed or published
-    counts = query(root, """SELECT (SELECT count(*) FROM frames WHERE NOT dummy) AS real_frames,
+    counts = query(
+        root,
+        """SELECT (SELECT count(*) FROM frames WHERE NOT dummy) AS real_frames,
                                    (SELECT count(*) FROM embeddings) AS embedded,
                                    (SELECT count(*) FROM embeddings e JOIN frames f USING (dataset, episode_id, step_id, camera)
                                     WHERE f.dummy) AS dummies_embedded,
                                    (SELECT count(*) FROM local_index l JOIN frames f USING (dataset, episode_id, step_id)
-                                    WHERE f.dummy AND f.camera = l.camera) AS dummies_indexed""").to_pylist()[0]
+                                    WHERE f.dummy AND f.camera = l.camera) AS dummies_indexed""",
+    ).to_pylist()[0]
     assert counts["real_frames"] == counts["embedded"] and counts["dummies_embedded"] == counts["dummies_indexed"] == 0
-    row = query(root, """SELECT f.episode_id, f.jpeg FROM frames f JOIN episodes e USING (dataset, episode_id)
+    row = query(
+        root,
+        """SELECT f.episode_id, f.jpeg FROM frames f JOIN episodes e USING (dataset, episode_id)
                          WHERE e.source LIKE '%/more/%' AND f.camera = 'front' AND f.step_id = 0
-                         ORDER BY f.episode_id LIMIT 1""").to_pylist()[0]
+                         ORDER BY f.episode_id LIMIT 1""",
+    ).to_pylist()[0]
     img = tmp_path / "appended.jpg"
     img.write_bytes(row["jpeg"])
     for mode in ("hierarchical", "filtered", "exact"):
-        assert rtcache(["search", "--image", str(img), "--camera", "front", "--k", "3", "--mode", mode, "--encoder", "pixels",
-                        "--root", root, "--json"]) == 0
+        assert (
+            rtcache(
+                [
+                    "search",
+                    "--image",
+                    str(img),
+                    "--camera",
+                    "front",
+                    "--k",
+                    "3",
+                    "--mode",
+                    mode,
+                    "--encoder",
+                    "pixels",
+                    "--root",
+                    root,
+                    "--json",
+                ]
+            )
+            == 0
+        )
         top = _json()["neighbours"][0]
         assert (top["episode_id"], top["step_id"]) == (row["episode_id"], 0) and top["score"] > 0.999, mode
     # a black frame (what the placeholders are) never brings a placeholder back
@@ -192,10 +250,32 @@ def test_build_then_append_with_every_quirk_verifies_and_finds_the_appended_fram
     from PIL import Image
 
     Image.fromarray(np.zeros((32, 32, 3), np.uint8)).save(black)
-    assert rtcache(["search", "--image", str(black), "--camera", "wrist", "--k", "20", "--mode", "exact", "--encoder", "pixels",
-                    "--root", root, "--json"]) == 0
+    assert (
+        rtcache(
+            [
+                "search",
+                "--image",
+                str(black),
+                "--camera",
+                "wrist",
+                "--k",
+                "20",
+                "--mode",
+                "exact",
+                "--encoder",
+                "pixels",
+                "--root",
+                root,
+                "--json",
+            ]
+        )
+        == 0
+    )
     hits = {(n["episode_id"], n["step_id"]) for n in _json()["neighbours"]}
-    dummies = {(r["episode_id"], r["step_id"]) for r in query(root, "SELECT episode_id, step_id FROM frames WHERE dummy AND camera = 'wrist'").to_pylist()}
+    dummies = {
+        (r["episode_id"], r["step_id"])
+        for r in query(root, "SELECT episode_id, step_id FROM frames WHERE dummy AND camera = 'wrist'").to_pylist()
+    }
     assert hits and not hits & dummies
 
 
@@ -225,7 +305,7 @@ def _tamper(root, table, dataset, edit):
     the manifest (a lake whose content breaks an invariant while every listed file is intact)."""
     import pyarrow.parquet as pq
 
-    from warehouse.lake import lake_dir
+    from lake.files import lake_dir
 
     v = current_version(root)
     entry = next(e for e in v.files(table) if e.dataset == dataset)
@@ -248,7 +328,9 @@ def test_a_commit_that_breaks_a_key_invariant_is_refused_and_verify_lake_reports
     _tamper(root, "steps", QUIRKY, lambda t: pa.concat_tables([t, t.slice(0, 5)]))
     assert rtcache(["verify", "--lake", "--root", root, "--json"]) == 1
     r = _json()
-    assert r["violations"] == [{"table": "steps", "dataset": QUIRKY, "rule": "duplicate keys (dataset, episode_id, step_id)", "count": 5}]
+    assert r["violations"] == [
+        {"table": "steps", "dataset": QUIRKY, "rule": "duplicate keys (dataset, episode_id, step_id)", "count": 5}
+    ]
     n = len(list_versions(root))
     assert rtcache(["embed", "--encoder", "pixels", "--root", root]) == 2
     err = _err().strip().splitlines()
@@ -262,11 +344,13 @@ def test_a_commit_that_breaks_a_key_invariant_is_refused_and_verify_lake_reports
 
 
 def test_commit_refuses_duplicate_frame_and_embedding_keys(tmp_path):
+    from catalog.artifacts import DatasetRecord
+
     """The same check at the function level, on each keyed table (a bench's hand-written commit too)."""
     from catalog.versions import VersionDraft, commit_version
+    from lake.files import lake_dir, write_partition_file
     from schemas.errors import RTCacheError
     from schemas.lake import LAKE_TABLES
-    from warehouse.lake import lake_dir, write_partition_file
 
     lake = lake_dir(tmp_path)
 
@@ -283,13 +367,24 @@ def test_commit_refuses_duplicate_frame_and_embedding_keys(tmp_path):
             cols["vector"] = [[0.0] * 4] * n
         return write_partition_file(lake, "data", table, "d", cols, f"{table}{dup}")
 
-    ep = write_partition_file(lake, "data", "episodes", "d", {f.name: [None] for f in LAKE_TABLES["episodes"]} | {
-        "dataset": ["d"], "episode_id": ["e"]}, "ep")
+    ep = write_partition_file(
+        lake,
+        "data",
+        "episodes",
+        "d",
+        {f.name: [None] for f in LAKE_TABLES["episodes"]} | {"dataset": ["d"], "episode_id": ["e"]},
+        "ep",
+    )
     base = [ep, rows("steps", 3)]
     for table in ("frames", "embeddings"):
-        draft = VersionDraft("test", {"d": {"input_hash": table}}, {"episodes": [ep], "steps": base[1:], table: [rows(table, 3, dup=True)]}, [], "")
+        record = DatasetRecord(
+            hz=10.0, kind="eef_delta", status="ingested", reason=None, source="test", input_hash=table, spec_hash=""
+        )
+        draft = VersionDraft(
+            "test", {"d": record}, {"episodes": [ep], "steps": base[1:], table: [rows(table, 3, dup=True)]}, [], ""
+        )
         with pytest.raises(RTCacheError, match=f"{table} of dataset 'd': 1 duplicate keys"):
-            commit_version(tmp_path, lambda parent: draft)
+            commit_version(tmp_path, lambda parent, draft=draft: draft)
     assert list_versions(tmp_path) == []
 
 

@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import TEST_IMAGE_SIZE, builder, edit_example, rewrite_records
 
 from catalog.duck import connect, query
 from catalog.versions import current_version, list_versions
-from conftest import TEST_IMAGE_SIZE, builder, edit_example, rewrite_records
 from flows.cli import main as rtcache
 
 BASE = ["bridge", "jaco_play"]
@@ -35,8 +35,9 @@ def lab_sources(tmp_path_factory) -> list[Path]:
 def _build(root, fixtures_dir, **kw):
     from flows.build_memory import build_memory_flow
 
-    return build_memory_flow(sources=[str(builder(fixtures_dir, n)) for n in BASE], root=str(root), encoder=ENCODER,
-                             sample_size=S, **kw)
+    return build_memory_flow(
+        sources=[str(builder(fixtures_dir, n)) for n in BASE], root=str(root), encoder=ENCODER, sample_size=S, **kw
+    )
 
 
 def _append(root, src, **kw):
@@ -62,13 +63,17 @@ def test_build_flow_end_to_end_with_artifacts(built, prefect_harness):
     assert set(r["stages_s"]) == {"ingest", "embed", "index", "publish_qdrant"}
     rows = {d["dataset"]: d for d in r["datasets"]}
     assert set(rows) == set(BASE) and all(rows[n]["episodes"] == 2 and rows[n]["frames"] > 0 for n in BASE)
-    assert r["qdrant"]["collections"][ENCODER]["points"] == query(root, "SELECT count(*) AS n FROM embeddings").to_pylist()[0]["n"]
+    assert (
+        r["qdrant"]["collections"][ENCODER]["points"] == query(root, "SELECT count(*) AS n FROM embeddings").to_pylist()[0]["n"]
+    )
     assert "| dataset |" in r["report_markdown"] and r["version"] in r["report_markdown"]
     from prefect.client.orchestration import get_client
     from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
 
     with get_client(sync_client=True) as client:
-        arts = client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=["rtcache-build-report", "rtcache-build-datasets"])))
+        arts = client.read_artifacts(
+            artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=["rtcache-build-report", "rtcache-build-datasets"]))
+        )
     assert {a.type for a in arts} >= {"markdown", "table"}
 
 
@@ -97,8 +102,10 @@ def memory(fixtures_dir, tmp_path, prefect_harness):
 def _recomputed_centroids(root):
     con, _ = connect(root)
     try:
-        got = {(r[0], r[1]): (r[2], np.asarray(r[3])) for r in con.execute(
-            "SELECT dataset, camera, count, vector FROM centroids").fetchall()}
+        got = {
+            (r[0], r[1]): (r[2], np.asarray(r[3]))
+            for r in con.execute("SELECT dataset, camera, count, vector FROM centroids").fetchall()
+        }
         emb = con.execute("SELECT dataset, camera, vector FROM embeddings").fetchall()
     finally:
         con.close()
@@ -116,15 +123,30 @@ def test_append_then_search_finds_the_new_frames_and_qdrant_follows(memory, lab_
     before = current_version(memory)
     r = _append(memory, lab_sources[0])
     assert r["created"] and r["parent"] == before.id and r["new_episodes"] == 2 and r["already_present"] == 0
-    assert r["dataset_totals"]["episodes_in"] == r["dataset_totals"]["episodes_ingested"] + r["dataset_totals"]["episodes_quarantined"]
+    assert (
+        r["dataset_totals"]["episodes_in"]
+        == r["dataset_totals"]["episodes_ingested"] + r["dataset_totals"]["episodes_quarantined"]
+    )
     qd = next(iter(r["published"].values()))
-    assert qd["incremental"] and qd["collections"][ENCODER]["points"] == query(
-        memory, "SELECT count(*) AS n FROM embeddings e JOIN episodes p USING (dataset, episode_id) WHERE p.source LIKE '%batch0%'").to_pylist()[0]["n"]
+    assert (
+        qd["incremental"]
+        and qd["collections"][ENCODER]["points"]
+        == query(
+            memory,
+            "SELECT count(*) AS n FROM embeddings e JOIN episodes p USING (dataset, episode_id) WHERE p.source LIKE '%batch0%'",
+        ).to_pylist()[0]["n"]
+    )
     assert verify(str(memory), current_version(memory), qdrant_target(str(memory)), None)["ok"]
-    new = query(memory, """SELECT e.episode_id, e.step_id, e.camera, e.vector FROM embeddings e JOIN episodes p
-                           USING (dataset, episode_id) WHERE p.source LIKE '%batch0%' ORDER BY 1, 2 LIMIT 3""").to_pylist()
-    sampled = query(memory, """SELECT l.episode_id, l.step_id, l.camera, l.vector FROM local_index l JOIN episodes p
-                               USING (dataset, episode_id) WHERE p.source LIKE '%batch0%' LIMIT 2""").to_pylist()
+    new = query(
+        memory,
+        """SELECT e.episode_id, e.step_id, e.camera, e.vector FROM embeddings e JOIN episodes p
+                           USING (dataset, episode_id) WHERE p.source LIKE '%batch0%' ORDER BY 1, 2 LIMIT 3""",
+    ).to_pylist()
+    sampled = query(
+        memory,
+        """SELECT l.episode_id, l.step_id, l.camera, l.vector FROM local_index l JOIN episodes p
+                               USING (dataset, episode_id) WHERE p.source LIKE '%batch0%' LIMIT 2""",
+    ).to_pylist()
     assert sampled  # the fold let some new frames into the sample (bridge outgrew S, so not all)
     mem = Memory(str(memory), ENCODER)
     for mode, rows in (("filtered", new), ("hierarchical", sampled)):  # every new frame / the sampled ones
@@ -140,7 +162,7 @@ def _ann_rows(root) -> dict:
     import pyarrow.parquet as pq
 
     out = {}
-    for ds, cams in current_version(root).artifacts["ann"][ENCODER]["datasets"].items():
+    for ds, cams in current_version(root).artifacts.ann[ENCODER].datasets.items():
         for cam, segs in cams.items():
             rows: list = []
             for seg in segs:
@@ -176,8 +198,10 @@ def test_centroids_and_local_index_after_appends_equal_a_rebuild(memory, lab_sou
     for k, (n, mean) in want.items():
         assert got[k][0] == n and np.allclose(got[k][1], mean, atol=1e-9), k
     sample = query(memory, "SELECT dataset, camera, episode_id, step_id FROM local_index ORDER BY ALL").to_pylist()
-    frames = {(r["dataset"], r["camera"], r["episode_id"], r["step_id"]) for r in query(
-        memory, "SELECT dataset, camera, episode_id, step_id FROM embeddings").to_pylist()}
+    frames = {
+        (r["dataset"], r["camera"], r["episode_id"], r["step_id"])
+        for r in query(memory, "SELECT dataset, camera, episode_id, step_id FROM embeddings").to_pylist()
+    }
     per_scope: dict = {}
     for r in sample:
         assert (r["dataset"], r["camera"], r["episode_id"], r["step_id"]) in frames  # within its dataset
@@ -189,9 +213,9 @@ def test_centroids_and_local_index_after_appends_equal_a_rebuild(memory, lab_sou
     copy = memory.parent / "rebuilt"
     shutil.copytree(memory, copy)
     v = current_version(copy)
-    art = v.artifacts["index"][ENCODER]
-    art["built_from"] = []  # force the rebuild
-    (copy / "lake" / "versions" / f"{v.seq:06d}.json").write_text(json.dumps(v.to_dict()))
+    doc = v.to_dict()
+    doc["artifacts"]["index"][ENCODER]["built_from"] = []  # force the rebuild
+    (copy / "lake" / "versions" / f"{v.seq:06d}.json").write_text(json.dumps(doc))
     index_flow(root=str(copy), encoder=ENCODER, sample_size=S)
     assert query(copy, "SELECT dataset, camera, episode_id, step_id FROM local_index ORDER BY ALL").to_pylist() == sample
     # the ANN segments (one per block from the build, one more per append) hold exactly the rebuild's rows
@@ -199,8 +223,8 @@ def test_centroids_and_local_index_after_appends_equal_a_rebuild(memory, lab_sou
     assert {k: rows for k, (rows, _) in folded_ann.items()} == {k: rows for k, (rows, _) in rebuilt_ann.items()}
     assert all(n == 1 for _, n in rebuilt_ann.values()) and any(n > 1 for _, n in folded_ann.values())
     # and so are the router's statistics (the folded sample against the folded centroid)
-    folded = current_version(memory).artifacts["index"][ENCODER]["datasets"]
-    rebuilt = current_version(copy).artifacts["index"][ENCODER]["datasets"]
+    folded = current_version(memory).artifacts.index[ENCODER].datasets
+    rebuilt = current_version(copy).artifacts.index[ENCODER].datasets
     for ds, cams in rebuilt.items():
         for cam, st in cams.items():
             assert abs(folded[ds][cam]["route_mean"] - st["route_mean"]) < 1e-5, (ds, cam)
@@ -241,9 +265,16 @@ def test_killed_append_leaves_the_old_version_current_and_reruns(memory, lab_sou
 
 
 def test_concurrent_appends_both_land(memory, lab_sources, prefect_harness):
-    procs = [subprocess.Popen([sys.executable, "-m", "flows.cli", "append", "--source", str(src), "--root", str(memory), "--json"],
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                              env={**os.environ, "PREFECT_API_URL": prefect_harness}) for src in lab_sources[:2]]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "flows.cli", "append", "--source", str(src), "--root", str(memory), "--json"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env={**os.environ, "PREFECT_API_URL": prefect_harness},
+        )
+        for src in lab_sources[:2]
+    ]
     outs = [p.communicate(timeout=300) for p in procs]
     assert all(p.returncode == 0 for p in procs), [o[1][-1500:] for o in outs]
     reports = [json.loads(o[0]) for o in outs]
@@ -287,12 +318,20 @@ def test_pinned_versions_and_diff_through_the_cli(memory, lab_sources, capsys):
 
 
 def test_prefect_deploy_all_registers_the_deployments(prefect_harness, tmp_path):
-    repo = Path(__file__).resolve().parents[1]
+    repo = Path(__file__).resolve().parents[2]
     env = {**os.environ, "PREFECT_API_URL": prefect_harness, "RTCACHE_REPO": str(repo)}
     prefect = [sys.executable, "-m", "prefect"]
-    subprocess.run([*prefect, "work-pool", "create", "rtcache-process", "--type", "process"], cwd=repo, env=env,
-                   capture_output=True, text=True, timeout=120)
-    out = subprocess.run([*prefect, "--no-prompt", "deploy", "--all"], cwd=repo, env=env, capture_output=True, text=True, timeout=300)
+    subprocess.run(
+        [*prefect, "work-pool", "create", "rtcache-process", "--type", "process"],
+        cwd=repo,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    out = subprocess.run(
+        [*prefect, "--no-prompt", "deploy", "--all"], cwd=repo, env=env, capture_output=True, text=True, timeout=300
+    )
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     from prefect.client.orchestration import get_client
 

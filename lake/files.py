@@ -67,8 +67,14 @@ def write_partition_file(
     # spend no CPU on compression, dictionaries or statistics for them; zstd for everything else
     compression = {f.name: ("none" if f.name in INCOMPRESSIBLE else "zstd") for f in schema}
     plain = [f.name for f in schema if f.name not in INCOMPRESSIBLE]
-    pq.write_table(arrow, tmp, compression=compression, use_dictionary=plain, write_statistics=plain,
-                   row_group_size=4096 if table == "frames" else 65536)
+    pq.write_table(
+        arrow,
+        tmp,
+        compression=compression,
+        use_dictionary=plain,
+        write_statistics=plain,
+        row_group_size=4096 if table == "frames" else 65536,
+    )
     os.replace(tmp, path)
     return FileEntry(table, dataset, rel, arrow.num_rows, path.stat().st_size)
 

@@ -11,10 +11,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import builder, run_cli
 
 from catalog.duck import query
 from catalog.versions import current_version, list_versions
-from conftest import builder, run_cli
 from transforms.registry import registry
 
 A, B = "jaco_play", "austin_buds_dataset_converted_externally_to_rlds"
@@ -27,8 +27,11 @@ def _one_line_error(code, err, expect_code=2):
 
 
 def _lake_snapshot(root: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted((root / "lake").rglob("*"))
-            if p.is_file() and not p.name.startswith(".")}
+    return {
+        str(p.relative_to(root)): p.read_bytes()
+        for p in sorted((root / "lake").rglob("*"))
+        if p.is_file() and not p.name.startswith(".")
+    }
 
 
 @pytest.fixture
@@ -39,6 +42,7 @@ def lake(fixtures_dir, tmp_path, prefect_harness):
 
 
 # --- 1. rtcache query is read-only and sandboxed -------------------------------------------------
+
 
 def test_query_refuses_every_write_read_and_escape(lake, tmp_path):
     steps_file = next(str(lake / "lake" / e.path) for e in current_version(lake).files("steps"))
@@ -72,15 +76,25 @@ def test_query_refuses_every_write_read_and_escape(lake, tmp_path):
     # what a user is there for still works: one SELECT over the version's views
     code, out, _ = run_cli(["query", "SELECT dataset, count(*) AS n FROM steps GROUP BY ALL", "--root", str(lake), "--json"])
     assert code == 0 and json.loads(out)[0]["dataset"] == A
-    code, out, _ = run_cli(["query", "WITH s AS (SELECT * FROM steps) SELECT count(*) AS n FROM s JOIN episodes USING (dataset, episode_id)",
-                            "--root", str(lake), "--json"])
+    code, out, _ = run_cli(
+        [
+            "query",
+            "WITH s AS (SELECT * FROM steps) SELECT count(*) AS n FROM s JOIN episodes USING (dataset, episode_id)",
+            "--root",
+            str(lake),
+            "--json",
+        ]
+    )
     assert code == 0 and json.loads(out)[0]["n"] > 0
 
 
 # --- 2. names never escape ROOT ----------------------------------------------------------------
 
-@pytest.mark.parametrize("field,value", [("name", "../../x/ESCAPED"), ("name", "lab/reach"), ("name", ".hidden"),
-                                         ("camera", "../../x/ESCAPED"), ("camera", "a/b")])
+
+@pytest.mark.parametrize(
+    "field,value",
+    [("name", "../../x/ESCAPED"), ("name", "lab/reach"), ("name", ".hidden"), ("camera", "../../x/ESCAPED"), ("camera", "a/b")],
+)
 def test_names_that_would_escape_root_are_refused(fixtures_dir, tmp_path, prefect_harness, field, value):
     spec = registry()[A].to_dict()
     if field == "name":
@@ -97,9 +111,9 @@ def test_names_that_would_escape_root_are_refused(fixtures_dir, tmp_path, prefec
 
 
 def test_paths_built_from_names_stay_under_their_folder(tmp_path):
+    from lake.files import partition_dir, write_partition_file
     from schemas.errors import RTCacheError
     from schemas.names import inside
-    from warehouse.lake import partition_dir, write_partition_file
 
     for bad in ("../x", "a/b", ".x", "", "x" * 200):
         with pytest.raises(RTCacheError, match="invalid dataset name"):
@@ -110,7 +124,9 @@ def test_paths_built_from_names_stay_under_their_folder(tmp_path):
     with pytest.raises(RTCacheError, match="path leaves"):
         inside(tmp_path, "link/x")
     with pytest.raises(RTCacheError):
-        write_partition_file(tmp_path, "staging", "quarantine", "../../x", {"dataset": [], "source": [], "reference": [], "reason": []}, "k")
+        write_partition_file(
+            tmp_path, "staging", "quarantine", "../../x", {"dataset": [], "source": [], "reference": [], "reason": []}, "k"
+        )
     from transforms.encoders import encoder_parts
 
     with pytest.raises(RTCacheError, match="invalid encoder name"):
@@ -118,6 +134,7 @@ def test_paths_built_from_names_stay_under_their_folder(tmp_path):
 
 
 # --- 3. no credential is stored anywhere -------------------------------------------------------
+
 
 def _grep(folder: Path, needle: bytes) -> list[str]:
     hits = []
@@ -158,6 +175,7 @@ def test_a_mongodb_password_is_stored_nowhere(fixtures_dir, tmp_path, prefect_ha
 
 
 # --- 4. a copied root is self-contained ---------------------------------------------------------
+
 
 def test_a_copied_root_writes_its_own_store_and_never_the_originals(fixtures_dir, tmp_path, prefect_harness):
     from warehouse.publish import qdrant_target, verify
@@ -204,6 +222,7 @@ def test_a_store_outside_the_root_is_refused_to_a_copy_until_published_explicitl
 
 # --- 5. never build on a broken version; repair by re-ingesting ------------------------------------
 
+
 def test_a_damaged_version_is_refused_as_a_parent_reported_by_file_and_repaired(lake, fixtures_dir):
     damaged = current_version(lake).files("steps")[0]
     (lake / "lake" / damaged.path).unlink()
@@ -224,6 +243,7 @@ def test_a_damaged_version_is_refused_as_a_parent_reported_by_file_and_repaired(
 
 # --- 6. bounds ---------------------------------------------------------------------------------
 
+
 def test_rates_are_bounded_and_an_overlong_episode_is_refused_before_it_is_resampled(fixtures_dir, tmp_path, prefect_harness):
     root = tmp_path / "root"
     spec = registry()[A].to_dict()
@@ -233,7 +253,9 @@ def test_rates_are_bounded_and_an_overlong_episode_is_refused_before_it_is_resam
         code, _, err = run_cli(["ingest", "--source", str(builder(fixtures_dir, A)), "--spec", str(path), "--root", str(root)])
         assert "invalid dataset spec at hz" in _one_line_error(code, err)
     path.write_text(json.dumps({**spec, "hz": 0.01}))
-    code, out, _ = run_cli(["ingest", "--source", str(builder(fixtures_dir, A)), "--spec", str(path), "--root", str(root), "--json"])
+    code, out, _ = run_cli(
+        ["ingest", "--source", str(builder(fixtures_dir, A)), "--spec", str(path), "--root", str(root), "--json"]
+    )
     d = json.loads(out)["datasets"][A]
     assert code == 0 and d["episodes_quarantined"] == d["episodes_in"] == 2 and d["steps"] == 0
     reasons = {r["reason"] for r in query(root, "SELECT reason FROM quarantine").to_pylist()}
@@ -241,6 +263,7 @@ def test_rates_are_bounded_and_an_overlong_episode_is_refused_before_it_is_resam
 
 
 # --- 7. malformed root files: one line naming the file ------------------------------------------
+
 
 def test_malformed_root_files_are_one_line_naming_the_file(lake, tmp_path):
     manifest = lake / "lake" / "versions" / "000001.json"
@@ -263,19 +286,22 @@ def test_malformed_root_files_are_one_line_naming_the_file(lake, tmp_path):
         assert str(state) in _one_line_error(code, err) and len(list_versions(lake)) == n  # refused before any commit
     state.unlink()
     bomb = tmp_path / "bomb.yaml"
-    bomb.write_text("a: &a [lol, lol, lol, lol, lol, lol, lol, lol, lol]\n" +
-                    "".join(f"{c}: &{c} [{', '.join([f'*{p}'] * 9)}]\n" for p, c in zip("abcdefgh", "bcdefghi")))
+    bomb.write_text(
+        "a: &a [lol, lol, lol, lol, lol, lol, lol, lol, lol]\n"
+        + "".join(f"{c}: &{c} [{', '.join([f'*{p}'] * 9)}]\n" for p, c in zip("abcdefgh", "bcdefghi"))
+    )
     code, _, err = run_cli(["ingest", "--source", str(builder_of(lake, A)), "--spec", str(bomb), "--root", str(lake)])
     assert "aliases are not allowed" in _one_line_error(code, err)
 
 
 def builder_of(lake: Path, name: str) -> Path:
     """The fixtures folder the lake's first source came from (the session's fixtures)."""
-    src = Path(current_version(lake).datasets[A]["source"])
+    src = Path(current_version(lake).datasets[A].source)
     return src.parent.parent / name / src.name
 
 
 # --- 8. gc removes what no version lists, never what one does --------------------------------------
+
 
 def test_gc_removes_only_what_no_version_references(lake, fixtures_dir, prefect_harness):
     env = {**os.environ, "PREFECT_API_URL": prefect_harness, "RTCACHE_KILL_AT": "ingest:published"}

@@ -8,10 +8,10 @@ import subprocess
 import sys
 
 import pytest
+from conftest import builder, copy_builder
 
 from catalog.duck import query
 from catalog.versions import current_version, list_versions
-from conftest import builder, copy_builder
 from flows.cli import main as rtcache
 from schemas.errors import RTCacheError
 
@@ -31,7 +31,9 @@ def test_same_inputs_give_the_same_hash_on_a_fresh_root_in_any_order(fixtures_di
     moved = copy_builder(builder(fixtures_dir, A), tmp_path / "elsewhere")  # same bytes, other path
     from flows.ingest import ingest_flow
 
-    two = ingest_flow(sources=[str(builder(fixtures_dir, C)), str(builder(fixtures_dir, B)), str(moved)], root=str(tmp_path / "two"))
+    two = ingest_flow(
+        sources=[str(builder(fixtures_dir, C)), str(builder(fixtures_dir, B)), str(moved)], root=str(tmp_path / "two")
+    )
     assert one["content_hash"] == two["content_hash"]
     # one dataset at a time reaches the same content as all at once
     _ingest(tmp_path / "three", [A], fixtures_dir)
@@ -57,11 +59,19 @@ def test_reingest_is_a_no_op_and_changes_create_a_child_version(fixtures_dir, tm
 
     child = ingest_flow(sources=[str(builder(fixtures_dir, B))], specs=[str(spec)], root=str(root))
     assert child["version"] == "v2" and child["parent"] == "v1" and child["content_hash"] != first["content_hash"]
-    counts = lambda v: {r["dataset"]: r["n"] for r in query(root, "SELECT dataset, count(*) AS n FROM steps GROUP BY dataset", v).to_pylist()}
+
+    def counts(v):
+        return {
+            r["dataset"]: r["n"] for r in query(root, "SELECT dataset, count(*) AS n FROM steps GROUP BY dataset", v).to_pylist()
+        }
+
     old, new = counts("v1"), counts("v2")
     assert old[A] == new[A]  # carried over untouched
     assert new[B] < old[B]  # 10 Hz instead of 5 Hz: half as many unified steps
-    assert query(root, "SELECT count(*) AS n FROM episodes", "v1").to_pylist() == query(root, "SELECT count(*) AS n FROM episodes", "v2").to_pylist()
+    assert (
+        query(root, "SELECT count(*) AS n FROM episodes", "v1").to_pylist()
+        == query(root, "SELECT count(*) AS n FROM episodes", "v2").to_pylist()
+    )
 
 
 def test_cli_query_versions_and_pinning(fixtures_dir, tmp_path, prefect_harness, capsys):
@@ -69,10 +79,16 @@ def test_cli_query_versions_and_pinning(fixtures_dir, tmp_path, prefect_harness,
     _ingest(root, [A], fixtures_dir)
     _ingest(root, [B], fixtures_dir)
     capsys.readouterr()
-    assert rtcache(["query", "SELECT dataset, count(*) AS n FROM steps GROUP BY dataset ORDER BY 1", "--root", str(root), "--json"]) == 0
+    assert (
+        rtcache(["query", "SELECT dataset, count(*) AS n FROM steps GROUP BY dataset ORDER BY 1", "--root", str(root), "--json"])
+        == 0
+    )
     rows = json.loads(capsys.readouterr().out)
     assert [r["dataset"] for r in rows] == [B, A] and all(r["n"] > 0 for r in rows)
-    assert rtcache(["query", "SELECT count(DISTINCT dataset) AS n FROM steps", "--root", str(root), "--json", "--version", "v1"]) == 0
+    assert (
+        rtcache(["query", "SELECT count(DISTINCT dataset) AS n FROM steps", "--root", str(root), "--json", "--version", "v1"])
+        == 0
+    )
     assert json.loads(capsys.readouterr().out) == [{"n": 1}]
     assert rtcache(["query", "SELECT jpeg FROM frames LIMIT 1", "--root", str(root), "--json"]) == 0
     import base64
@@ -110,3 +126,69 @@ def test_killed_ingest_leaves_the_previous_version_current_and_reruns(fixtures_d
 def test_empty_root_is_a_clear_error(tmp_path):
     with pytest.raises(RTCacheError, match="no lake version yet"):
         query(tmp_path, "SELECT 1")
+
+
+def test_typed_artifacts_are_the_manifest_json_exactly():
+    """A manifest read into the typed records and written back is the same JSON (the content hash
+    is computed from that shape), unknown keys of a newer writer are dropped on read, and the
+    records are frozen: a draft cannot edit its parent's."""
+    import dataclasses
+
+    from catalog.artifacts import Artifacts, DatasetRecord
+
+    doc = {
+        "embeddings": {
+            "pixels": {
+                "dim": 4,
+                "weights_hash": "w",
+                "dtype": "float16",
+                "tiny": False,
+                "files": {"data/frames/dataset=a/part-1.parquet": "a"},
+                "outputs": ["data/embeddings/dataset=a/part-2.parquet"],
+            }
+        },
+        "index": {
+            "pixels": {
+                "sample_size": 10,
+                "sampling": "random",
+                "seed": 0,
+                "clusters": 16,
+                "built_from": ["data/embeddings/dataset=a/part-2.parquet"],
+                "outputs": ["data/centroids/dataset=a/part-3.parquet"],
+                "datasets": {"a": {"front": {"rows": 3, "frames": 3, "fraction": 1.0}}},
+                "folded_appends": 2,
+            }
+        },
+        "ann": {
+            "pixels": {
+                "params": {"connectivity": 32},
+                "built_from": ["data/embeddings/dataset=a/part-2.parquet"],
+                "datasets": {"a": {"front": [{"rows": 3, "vectors": "data/ann/x.f16.npy", "ids": "data/ann/x.ids.parquet"}]}},
+            }
+        },
+    }
+    arts = Artifacts.from_dict(doc)
+    assert arts.to_dict() == doc and Artifacts.from_dict(arts.to_dict()) == arts
+    assert arts.ann["pixels"].segments("a")[0]["rows"] == 3 and arts.index["pixels"].folded_appends == 2
+    dropped = arts.without_datasets({"a"})
+    assert dropped.embeddings["pixels"].outputs == () and dropped.ann["pixels"].datasets == {}
+    assert arts.embeddings["pixels"].outputs  # the original is untouched
+    record = DatasetRecord.from_dict(
+        {
+            "hz": 10.0,
+            "kind": "eef_delta",
+            "status": "ingested",
+            "reason": None,
+            "source": "s",
+            "input_hash": "h",
+            "spec_hash": "p",
+            "episodes_in": 3,
+            "episodes_ingested": 2,
+            "episodes_duplicate": 1,
+            "splits": ["train"],
+            "a_future_field": 1,
+        }
+    )
+    assert record.accounted_episodes() == 3 and record.splits == ("train",) and "a_future_field" not in record.to_dict()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        record.steps = 5

@@ -6,8 +6,8 @@ from __future__ import annotations
 import json
 
 import pytest
-
 from conftest import builder
+
 from transforms.fixtures import DEFAULT_DATASETS, LAYOUTS
 
 
@@ -60,7 +60,10 @@ def test_fixtures_are_deterministic_by_seed(tmp_path):
     a = write_fixture(tmp_path / "a", "jaco_play", episodes=1, seed=3, image_size=16)
     b = write_fixture(tmp_path / "b", "jaco_play", episodes=1, seed=3, image_size=16)
     c = write_fixture(tmp_path / "c", "jaco_play", episodes=1, seed=4, image_size=16)
-    shard = lambda d: next(p for p in d.iterdir() if ".tfrecord-" in p.name).read_bytes()
+
+    def shard(d):
+        return next(p for p in d.iterdir() if ".tfrecord-" in p.name).read_bytes()
+
     assert shard(a) == shard(b) != shard(c)
 
 

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from runtime.sim import OBJECT_SPECS, OBJECTS, VIEWS, Conditions, PandaScene, classify, expert_action
 from schemas.errors import RTCacheError
+from sim.scene import OBJECT_SPECS, OBJECTS, START_EE, VIEWS, Conditions, PandaScene, classify, expert_action
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +32,7 @@ def test_expert_reaches_every_object_at_every_demo_placement(scene):
 def test_nearest_demo_replay_ceiling_on_crafted_placements():
     """On a demo placement (or within the radius of one) a replay of that demo succeeds; at the
     centre of four demo placements, farther than the radius from each, no single demo's does."""
-    from runtime.evaluate import nearest_demo_replay
+    from sim.conditions import nearest_demo_replay
 
     grid = Conditions.demo_grid("mug")
     (x0, y0), (x1, y1) = grid[0].xy, grid[4].xy
@@ -45,7 +45,7 @@ def test_nearest_demo_replay_ceiling_on_crafted_placements():
 
 
 def test_a_trial_is_reproducible_by_seed(scene):
-    from runtime.evaluate import trial_conditions
+    from sim.conditions import trial_conditions
 
     a, b = trial_conditions(3, "side", "mug", 1), trial_conditions(3, "side", "mug", 1)
     assert a == b and trial_conditions(4, "side", "mug", 1) != a
@@ -83,7 +83,7 @@ def test_decisions_run_numpy_blas_on_one_thread(scene):
     from threadpoolctl import ThreadpoolController
 
     from runtime.control import Decision
-    from runtime.evaluate import rollout
+    from sim.rollout import rollout
 
     def blas_threads():
         return [i["num_threads"] for i in ThreadpoolController().info() if i["user_api"] == "blas"]
@@ -91,7 +91,7 @@ def test_decisions_run_numpy_blas_on_one_thread(scene):
     seen = []
 
     class Recorder:
-        def decide(self, image):
+        def decide(self, image, state=None):
             seen.append(blas_threads())
             actions = np.array([[0.01, 0.0, 0.0]]) if len(seen) < 3 else np.zeros((1, 3))
             return Decision(actions, {"embed": 0.0, "retrieve": 0.0, "fetch_snippet": 0.0})
@@ -108,15 +108,15 @@ def test_completion_time_is_sim_seconds_plus_the_compute_of_decisions_up_to_succ
     completion time counts the steps to the first one inside the region at 10 Hz plus 5 ms for each
     decision made up to then, not the decisions after it."""
     from runtime.control import Decision
-    from runtime.evaluate import run_episode
-    from runtime.sim import HZ
+    from sim.rollout import run_episode
+    from sim.scene import HZ
 
     cond = Conditions("mug", (0.55, 0.05))
 
     class TwoExpertSteps:
         name, horizon = "scripted", 2
 
-        def decide(self, image):
+        def decide(self, image, state=None):
             ee, goal, acts = scene.ee.copy(), scene.goal(), []
             for _ in range(2):
                 acts.append(expert_action(ee, goal))
@@ -132,7 +132,7 @@ def test_completion_time_is_sim_seconds_plus_the_compute_of_decisions_up_to_succ
 
 
 def test_bad_choices_are_clear_errors(tmp_path):
-    from runtime.evaluate import EvalConfig
+    from flows.evaluation.config import EvalConfig
 
     for kw, word in (({"views": ["top"]}, "view"), ({"objects": ["cup"]}, "object"), ({"controllers": ["bc"]}, "controller")):
         with pytest.raises(RTCacheError, match=f"unknown {word}"):
@@ -142,7 +142,7 @@ def test_bad_choices_are_clear_errors(tmp_path):
 @pytest.fixture(scope="module")
 def sim_root(tmp_path_factory, prefect_harness):
     """A memory prepared by the evaluation itself: background fixtures (build), demos (append)."""
-    from runtime.evaluate import prepare_memory
+    from flows.evaluation.memory import prepare_memory
 
     root = str(tmp_path_factory.mktemp("sim") / "root")
     prep = prepare_memory(root, "pixels", None, image_size=64, background_episodes=1)
@@ -151,8 +151,8 @@ def sim_root(tmp_path_factory, prefect_harness):
 
 def test_demos_round_trip_through_append_into_search(sim_root):
     from catalog.duck import query
-    from runtime.demos import DEMO_DATASET
     from runtime.memory import Memory
+    from sim.demos import DEMO_DATASET
 
     root, prep = sim_root
     assert prep["steps"][-1].startswith("recorded the expert demos")
@@ -160,8 +160,11 @@ def test_demos_round_trip_through_append_into_search(sim_root):
     assert d["episodes"] == 27
     cams = query(root, f"SELECT DISTINCT camera FROM frames WHERE dataset = '{DEMO_DATASET}' ORDER BY 1").to_pylist()
     assert [c["camera"] for c in cams] == sorted(VIEWS)
-    row = query(root, f"""SELECT episode_id, step_id, vector FROM embeddings WHERE dataset = '{DEMO_DATASET}'
-                          AND camera = 'side' ORDER BY episode_id, step_id LIMIT 1""").to_pylist()[0]
+    row = query(
+        root,
+        f"""SELECT episode_id, step_id, vector FROM embeddings WHERE dataset = '{DEMO_DATASET}'
+                          AND camera = 'side' ORDER BY episode_id, step_id LIMIT 1""",
+    ).to_pylist()[0]
     hits, _ = Memory(root, "pixels").search(np.asarray(row["vector"], np.float32), k=3, m=2, camera="side")
     assert hits[0].dataset == DEMO_DATASET and hits[0].score > 0.999
 
@@ -171,8 +174,26 @@ def test_tiny_protocol_runs_and_its_json_has_every_key(sim_root, tmp_path, capsy
 
     root, _ = sim_root
     out = tmp_path / "report"
-    argv = ["eval", "--root", root, "--encoder", "pixels", "--views", "front", "--objects", "mug", "--trials", "2",
-            "--horizons", "3", "--image-size", "64", "--out", str(out), "--json"]
+    argv = [
+        "eval",
+        "--root",
+        root,
+        "--encoder",
+        "pixels",
+        "--views",
+        "front",
+        "--objects",
+        "mug",
+        "--trials",
+        "2",
+        "--horizons",
+        "3",
+        "--image-size",
+        "64",
+        "--out",
+        str(out),
+        "--json",
+    ]
     assert rtcache(argv) == 0
     doc = json.loads(capsys.readouterr().out)
     assert {"protocol", "seed", "encoder", "rows"} <= set(doc) and doc["protocol"] == "few-shot"
@@ -197,6 +218,82 @@ def test_tiny_protocol_runs_and_its_json_has_every_key(sim_root, tmp_path, capsy
     zero = json.loads(capsys.readouterr().out)
     assert all(r["controller"] == "rtcache" for r in zero["rows"])
     assert zero["config"]["router"] == "centroid" and "nearest_demo_replay" not in zero
+    # every rate carries its 95% Wilson interval, and the report compares RT-Cache with VINN by them
+    for r in doc["rows"] + doc["nearest_demo_replay"]:
+        low, high = r["ci95"]
+        assert 0.0 <= low <= r["success_rate"] <= high <= 1.0
+    assert [c["view"] for c in doc["comparisons"]] == ["front", "all"]
+    assert all(isinstance(c["intervals_overlap"], bool) for c in doc["comparisons"])
+    assert (out / "success_rates.png").stat().st_size > 0 and "[95% CI]" in (out / "report.md").read_text()
+
+
+def test_paper_protocol_and_the_image_state_key_run_end_to_end(sim_root, tmp_path, capsys):
+    """--protocol paper puts each test object near a demo's spot (so the one-demo ceiling is 1);
+    --key image+state ranks by the end-effector position too, and the strip shows that distance."""
+    from flows.cli import main as rtcache
+
+    root, _ = sim_root
+    out = tmp_path / "report"
+    argv = [
+        "eval",
+        "--root",
+        root,
+        "--encoder",
+        "pixels",
+        "--views",
+        "side",
+        "--objects",
+        "bowl",
+        "--trials",
+        "3",
+        "--horizons",
+        "3",
+        "--image-size",
+        "64",
+        "--protocol",
+        "paper",
+        "--key",
+        "image+state",
+        "--out",
+        str(out),
+        "--json",
+    ]
+    assert rtcache(argv) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["protocol"] == "paper" and doc["config"]["key"] == "image+state"
+    ceiling = {(r["view"], r["object"]): r["success_rate"] for r in doc["nearest_demo_replay"]}
+    assert ceiling["all", "all"] == 1.0
+    assert (out / "retrieved_side.png").stat().st_size > 0
+
+
+def test_paper_placements_are_the_demo_spots_a_few_cm_off_each_spot_before_any_twice():
+    from sim.conditions import SPOT_OFFSET_M, trial_conditions
+
+    spots = [c.xy for c in Conditions.demo_grid("mug")]
+    drawn = [trial_conditions(3, "side", "mug", t, "demo_spots") for t in range(len(spots))]
+    nearest = [min(range(len(spots)), key=lambda i, c=c: np.linalg.norm(np.subtract(c.xy, spots[i]))) for c in drawn]
+    assert sorted(nearest) == list(range(len(spots)))  # every spot once
+    for c, i in zip(drawn, nearest):
+        assert np.all(np.abs(np.subtract(c.xy, spots[i])) <= SPOT_OFFSET_M + 1e-9) and c.jitter
+    assert trial_conditions(3, "side", "mug", 4, "demo_spots") == trial_conditions(3, "side", "mug", 4, "demo_spots")
+    with pytest.raises(ValueError, match="unknown placement"):
+        trial_conditions(3, "side", "mug", 0, "grid")
+
+
+def test_the_demos_keep_their_end_effector_positions_for_the_state_key(sim_root):
+    from catalog.duck import query
+    from runtime.records import LakeRecordStore
+    from sim.demos import DEMO_DATASET
+
+    root, _ = sim_root
+    row = query(
+        root, f"SELECT episode_id, step_id, state FROM steps WHERE dataset = '{DEMO_DATASET}' AND step_id = 0 LIMIT 1"
+    ).to_pylist()[0]
+    assert row["state"] is not None and len(row["state"]) == 3
+    np.testing.assert_allclose(row["state"], START_EE, atol=2e-3)  # every demo starts at the start pose (IK: < 1 mm off)
+    np.testing.assert_allclose(LakeRecordStore(root).state(DEMO_DATASET, row["episode_id"], 0), row["state"], atol=1e-6)
+    other = query(root, f"SELECT dataset, episode_id FROM steps WHERE dataset <> '{DEMO_DATASET}' LIMIT 1").to_pylist()[0]
+    assert LakeRecordStore(root).state(other["dataset"], other["episode_id"], 0) is None  # fixtures record none
 
 
 def test_sim_command_records_and_reports(sim_root, tmp_path, capsys):
@@ -204,16 +301,56 @@ def test_sim_command_records_and_reports(sim_root, tmp_path, capsys):
 
     root, _ = sim_root
     gif = tmp_path / "ep.gif"
-    assert rtcache(["sim", "--root", root, "--encoder", "pixels", "--view", "wrist", "--object", "bowl",
-                    "--image-size", "64", "--record", str(gif), "--json"]) == 0
+    assert (
+        rtcache(
+            [
+                "sim",
+                "--root",
+                root,
+                "--encoder",
+                "pixels",
+                "--view",
+                "wrist",
+                "--object",
+                "bowl",
+                "--image-size",
+                "64",
+                "--record",
+                str(gif),
+                "--json",
+            ]
+        )
+        == 0
+    )
     r = json.loads(capsys.readouterr().out)
     assert r["outcome"] in {"success", "near_miss", "wrong_turn", "out_of_workspace"} and gif.stat().st_size > 0
     # the same seeded episode as H.264 MP4: one video frame per executed action, at the control rate
     import imageio_ffmpeg
 
     mp4 = tmp_path / "ep.mp4"
-    assert rtcache(["sim", "--root", root, "--encoder", "pixels", "--view", "wrist", "--object", "bowl",
-                    "--image-size", "64", "--horizon", "3", "--record", str(mp4), "--json"]) == 0
+    assert (
+        rtcache(
+            [
+                "sim",
+                "--root",
+                root,
+                "--encoder",
+                "pixels",
+                "--view",
+                "wrist",
+                "--object",
+                "bowl",
+                "--image-size",
+                "64",
+                "--horizon",
+                "3",
+                "--record",
+                str(mp4),
+                "--json",
+            ]
+        )
+        == 0
+    )
     r3 = json.loads(capsys.readouterr().out)
     reader = imageio_ffmpeg.read_frames(str(mp4))
     meta = next(reader)
@@ -229,12 +366,15 @@ def test_sim_command_records_and_reports(sim_root, tmp_path, capsys):
 
 
 def test_recording_refuses_what_it_cannot_write(tmp_path):
-    from runtime.recording import write_recording
+    from sim.recording import write_recording
 
     frame = np.zeros((32, 32, 3), np.uint8)
     (tmp_path / "taken.mp4").mkdir()
-    for path, why in ((tmp_path / "taken.mp4", "is a folder"), (tmp_path / "no" / "ep.mp4", "does not exist"),
-                      (tmp_path / "ep.webm", "writes .gif or .mp4")):
+    for path, why in (
+        (tmp_path / "taken.mp4", "is a folder"),
+        (tmp_path / "no" / "ep.mp4", "does not exist"),
+        (tmp_path / "ep.webm", "writes .gif or .mp4"),
+    ):
         with pytest.raises(RTCacheError, match=why):
             write_recording(str(path), [frame])
     with pytest.raises(RTCacheError, match="no frames"):
@@ -244,9 +384,9 @@ def test_recording_refuses_what_it_cannot_write(tmp_path):
 
 
 def test_expert_push_is_reproducible_and_reaches_the_target():
-    from runtime.push import PushConditions, _fresh, expert_push_actions
+    from sim.push import PushConditions, expert_push_actions, in_fresh_push_scene
 
-    runs = [_fresh(64, lambda s: (expert_push_actions(s, PushConditions())[2][-1], s.block_xy())) for _ in range(2)]
+    runs = [in_fresh_push_scene(64, lambda s: (expert_push_actions(s, PushConditions())[2][-1], s.block_xy())) for _ in range(2)]
     assert np.array_equal(runs[0][0], runs[1][0]) and np.array_equal(runs[0][1], runs[1][1])
     assert np.linalg.norm(runs[0][1] - np.asarray(PushConditions().target_xy)) < 0.01
 
@@ -255,8 +395,12 @@ def test_single_episode_anchoring_moves_the_block_after_the_append(sim_root, cap
     from flows.cli import main as rtcache
 
     root, _ = sim_root
-    assert rtcache(["anchor", "--root", root, "--encoder", "pixels", "--views", "front", "--trials", "1",
-                    "--image-size", "64", "--json"]) == 0
+    assert (
+        rtcache(
+            ["anchor", "--root", root, "--encoder", "pixels", "--views", "front", "--trials", "1", "--image-size", "64", "--json"]
+        )
+        == 0
+    )
     r = json.loads(capsys.readouterr().out)
     by = {s["phase"]: s for s in r["summary"] if s["view"] == "all"}
     assert set(by) == {"before", "after"} and all(s["trials"] == 1 for s in by.values())
@@ -268,10 +412,14 @@ def test_single_episode_anchoring_moves_the_block_after_the_append(sim_root, cap
     # the query finds itself few-shot and nothing of the scene zero-shot
     import numpy as np
 
-    from runtime.evaluate import EvalConfig, load_runtime
+    from flows.evaluation.config import EvalConfig
+    from flows.evaluation.memory import load_runtime
 
-    row = query(root, "SELECT vector FROM embeddings WHERE dataset = 'sim_panda_push' AND encoder = 'pixels' "
-                      "AND camera = 'front' ORDER BY step_id LIMIT 1").to_pylist()[0]
+    row = query(
+        root,
+        "SELECT vector FROM embeddings WHERE dataset = 'sim_panda_push' AND encoder = 'pixels' "
+        "AND camera = 'front' ORDER BY step_id LIMIT 1",
+    ).to_pylist()[0]
     q = np.asarray(row["vector"], np.float32)
     for protocol, expect_scene in (("few-shot", True), ("zero-shot", False)):
         memory = load_runtime(root, EvalConfig(protocol=protocol, encoder="pixels"))[0]

@@ -8,9 +8,9 @@ import shutil
 
 import numpy as np
 import pytest
+from conftest import builder
 
 from catalog.duck import query
-from conftest import builder
 from schemas.errors import RTCacheError
 
 NAMES = ["jaco_play", "bridge", "austin_buds_dataset_converted_externally_to_rlds", "taco_play"]
@@ -44,8 +44,10 @@ def test_calibrated_and_subcentroid_routers_find_a_diverse_dataset_that_the_cent
     diverse = unit(np.eye(dim)[:8] + rng.normal(0, 0.05, (8, dim)))  # 8 unrelated scenes
     tight_dir = unit(np.eye(dim)[0] + np.eye(dim)[8] + np.eye(dim)[9])
     tight = unit(tight_dir + rng.normal(0, 0.02, (40, dim)))
-    blocks = [Block("diverse", "front", [f"d{i}" for i in range(8)], np.arange(8), diverse),
-              Block("tight", "front", [f"t{i}" for i in range(40)], np.arange(40), tight)]
+    blocks = [
+        Block("diverse", "front", [f"d{i}" for i in range(8)], np.arange(8), diverse),
+        Block("tight", "front", [f"t{i}" for i in range(40)], np.arange(40), tight),
+    ]
     mem = Memory.from_blocks("synthetic", blocks, blocks)
     q = diverse[0]
     assert mem.top_datasets(q, 1, "front", "centroid") == ["tight"]
@@ -61,7 +63,7 @@ def test_index_artifact_records_each_samples_routing_statistics(memory_root):
     from catalog.versions import current_version
     from runtime.memory import Memory
 
-    stats = current_version(memory_root).artifacts["index"]["pixels"]["datasets"]
+    stats = current_version(memory_root).artifacts.index["pixels"].datasets
     mem = Memory(str(memory_root), "pixels")
     for ds, cams in stats.items():
         for cam, st in cams.items():
@@ -84,8 +86,12 @@ def test_hierarchical_matches_a_brute_force_reimplementation(memory_root, router
     from runtime.memory import Memory
 
     mem = Memory(str(memory_root), "pixels")
-    cents = query(memory_root, "SELECT dataset, camera, vector FROM centroids WHERE camera = 'front' ORDER BY dataset").to_pylist()
-    local = query(memory_root, "SELECT dataset, camera, episode_id, step_id, vector FROM local_index WHERE camera = 'front'").to_pylist()
+    cents = query(
+        memory_root, "SELECT dataset, camera, vector FROM centroids WHERE camera = 'front' ORDER BY dataset"
+    ).to_pylist()
+    local = query(
+        memory_root, "SELECT dataset, camera, episode_id, step_id, vector FROM local_index WHERE camera = 'front'"
+    ).to_pylist()
     rows, vecs = _vectors(memory_root, "WHERE camera = 'front'")
     c = np.asarray([r["vector"] for r in cents])
     c = c / np.linalg.norm(c, axis=1, keepdims=True)
@@ -102,8 +108,10 @@ def test_hierarchical_matches_a_brute_force_reimplementation(memory_root, router
         pool = [r for r in local if r["dataset"] in top]
         pv = np.asarray([r["vector"] for r in pool], dtype=np.float32)
         s = (pv / np.linalg.norm(pv, axis=1, keepdims=True)) @ q
-        expected = sorted(((float(s[i]), pool[i]["dataset"], pool[i]["episode_id"], pool[i]["step_id"]) for i in range(len(pool))),
-                          key=lambda x: -x[0])[:7]
+        expected = sorted(
+            ((float(s[i]), pool[i]["dataset"], pool[i]["episode_id"], pool[i]["step_id"]) for i in range(len(pool))),
+            key=lambda x: -x[0],
+        )[:7]
         assert mem.top_datasets(q, 2, "front", router) == top
         got, timing = mem.search(q, k=7, m=2, mode="hierarchical", camera="front", router=router)
         assert [(n.dataset, n.episode_id, n.step_id) for n in got] == [e[1:] for e in expected]
@@ -118,16 +126,21 @@ def test_index_writes_ann_segments_that_open_memory_mapped_and_cover_every_frame
     from runtime.memory import Memory
 
     v = current_version(memory_root)
-    ann = v.artifacts["ann"]["pixels"]
-    frames = {(r["dataset"], r["camera"], r["episode_id"], r["step_id"]) for r in query(
-        memory_root, "SELECT dataset, camera, episode_id, step_id FROM embeddings").to_pylist()}
+    ann = v.artifacts.ann["pixels"]
+    frames = {
+        (r["dataset"], r["camera"], r["episode_id"], r["step_id"])
+        for r in query(memory_root, "SELECT dataset, camera, episode_id, step_id FROM embeddings").to_pylist()
+    }
     seen = []
-    for ds, cams in ann["datasets"].items():
+    for ds, cams in ann.datasets.items():
         for cam, segs in cams.items():
             for seg in segs:
                 t = pq.read_table(memory_root / "lake" / seg["ids"])
                 seen += [(ds, cam, e, s) for e, s in zip(t.column("episode_id").to_pylist(), t.column("step_id").to_pylist())]
-                assert np.load(memory_root / "lake" / seg["vectors"], mmap_mode="r").shape == (seg["rows"], v.artifacts["embeddings"]["pixels"]["dim"])
+                assert np.load(memory_root / "lake" / seg["vectors"], mmap_mode="r").shape == (
+                    seg["rows"],
+                    v.artifacts.embeddings["pixels"].dim,
+                )
     assert len(seen) == len(set(seen)) and set(seen) == frames
     mem = Memory(str(memory_root), "pixels")
     segs = mem._all_segments()
@@ -137,13 +150,14 @@ def test_index_writes_ann_segments_that_open_memory_mapped_and_cover_every_frame
 def test_verify_lake_names_a_missing_ann_file(memory_root, tmp_path):
     import json
 
-    from catalog.versions import current_version
     from conftest import run_cli
+
+    from catalog.versions import current_version
 
     copy = tmp_path / "copy"
     shutil.copytree(memory_root, copy)
     assert run_cli(["verify", "--lake", "--root", str(copy), "--json"])[0] == 0
-    seg = next(iter(next(iter(current_version(copy).artifacts["ann"]["pixels"]["datasets"].values())).values()))[0]
+    seg = next(iter(next(iter(current_version(copy).artifacts.ann["pixels"].datasets.values())).values()))[0]
     (copy / "lake" / seg["vectors"]).unlink()
     code, out, _ = run_cli(["verify", "--lake", "--root", str(copy), "--json"])
     assert code == 1 and seg["vectors"] in [d["path"] for d in json.loads(out)["damaged_files"]]
@@ -175,18 +189,29 @@ def test_snippets_are_cut_at_episode_end_and_mean_is_the_numpy_average(memory_ro
 
     store = LakeRecordStore(str(memory_root))
     ep = query(memory_root, "SELECT episode_id, n_steps FROM episodes WHERE dataset = 'jaco_play' LIMIT 1").to_pylist()[0]
-    acts = np.asarray(query(memory_root, f"""SELECT action FROM steps WHERE dataset = 'jaco_play'
-                                             AND episode_id = '{ep['episode_id']}' ORDER BY step_id""")["action"].to_pylist(), dtype=np.float32)
+    acts = np.asarray(
+        query(
+            memory_root,
+            f"""SELECT action FROM steps WHERE dataset = 'jaco_play'
+                                             AND episode_id = '{ep["episode_id"]}' ORDER BY step_id""",
+        )["action"].to_pylist(),
+        dtype=np.float32,
+    )
     mid = snippet(store, "jaco_play", ep["episode_id"], 2, 3)
     np.testing.assert_array_equal(mid.actions, acts[2:5])
     assert not mid.short
     end = snippet(store, "jaco_play", ep["episode_id"], ep["n_steps"] - 2, 5)
     assert end.short and len(end.actions) == 2
     s = [snippet(store, "jaco_play", ep["episode_id"], i, 3) for i in (0, 3, 6)]
-    np.testing.assert_allclose(choose_actions(s, np.array([0.9, 0.5, 0.1]), 3, "mean"), np.mean([x.actions for x in s], axis=0), atol=1e-6)
+    np.testing.assert_allclose(
+        choose_actions(s, np.array([0.9, 0.5, 0.1]), 3, "mean"), np.mean([x.actions for x in s], axis=0), atol=1e-6
+    )
     w = np.array([0.9, 0.5, 0.1])
-    np.testing.assert_allclose(choose_actions(s, w, 3, "mean", weighted=True),
-                               np.tensordot(w / w.sum(), np.stack([x.actions for x in s]), axes=1), atol=1e-6)
+    np.testing.assert_allclose(
+        choose_actions(s, w, 3, "mean", weighted=True),
+        np.tensordot(w / w.sum(), np.stack([x.actions for x in s]), axes=1),
+        atol=1e-6,
+    )
     np.testing.assert_array_equal(choose_actions(s, w, 3, "best"), s[0].actions)
 
 
@@ -210,7 +235,9 @@ def test_publish_is_idempotent_ids_are_stable_and_verify_catches_a_deleted_point
     store.close()
     v = current_version(root)
     assert verify(str(root), v, target, None)["ok"]
-    row = query(root, "SELECT dataset, episode_id, step_id, camera FROM embeddings WHERE dataset = 'bridge' LIMIT 1").to_pylist()[0]
+    row = query(root, "SELECT dataset, episode_id, step_id, camera FROM embeddings WHERE dataset = 'bridge' LIMIT 1").to_pylist()[
+        0
+    ]
     store = QdrantStore(target)
     store.delete(name, [point_id(row["dataset"], row["episode_id"], row["step_id"], row["camera"])])
     store.close()
@@ -285,27 +312,75 @@ def test_search_command_end_to_end(memory_root, tmp_path, capsys):
     import json
 
     from flows.cli import main as rtcache
-
     from runtime.memory import Memory
+    from runtime.records import LakeRecordStore
 
     # a frame the hierarchical index sampled (15 of the dataset's frames), so a search can find it
-    # itself; a bare LIMIT 1 returned whichever row DuckDB's parallel scan met first (a flaky test)
+    # itself, at least 3 steps before its episode's end (the sample, like the episode ids, depends on
+    # the fixture's paths: its first frame was sometimes a last step, whose snippet is short)
     sampled = Memory(str(memory_root), "pixels")._local_block("taco_play", "wrist")
-    episode, step = sampled.episodes[0], int(sampled.steps[0])
-    row = query(memory_root, "SELECT jpeg FROM frames WHERE dataset = 'taco_play' AND camera = 'wrist' "
-                f"AND episode_id = '{episode}' AND step_id = {step}").to_pylist()[0]
+    store = LakeRecordStore(str(memory_root))
+    episode, step = next(
+        (ep, int(st)) for ep, st in zip(sampled.episodes, sampled.steps) if len(store.actions("taco_play", ep, int(st), 3)) == 3
+    )
+    row = query(
+        memory_root,
+        "SELECT jpeg FROM frames WHERE dataset = 'taco_play' AND camera = 'wrist' "
+        f"AND episode_id = '{episode}' AND step_id = {step}",
+    ).to_pylist()[0]
     img = tmp_path / "q.jpg"
     img.write_bytes(row["jpeg"])
-    code = rtcache(["search", "--image", str(img), "--camera", "wrist", "--k", "5", "--m", "2", "--n", "3",
-                    "--mode", "hierarchical", "--encoder", "pixels", "--root", str(memory_root), "--json"])
+    code = rtcache(
+        [
+            "search",
+            "--image",
+            str(img),
+            "--camera",
+            "wrist",
+            "--k",
+            "5",
+            "--m",
+            "2",
+            "--n",
+            "3",
+            "--mode",
+            "hierarchical",
+            "--encoder",
+            "pixels",
+            "--root",
+            str(memory_root),
+            "--json",
+        ]
+    )
     out = json.loads(capsys.readouterr().out)
     assert code == 0 and len(out["neighbours"]) == 5 and len(out["snippet"]) == 3
     assert all(len(a) == 7 for a in out["snippet"]) and {"embed", "centroids", "local_knn", "snippets"} <= set(out["timing_ms"])
     assert set(out["neighbours"][0]) >= {"score", "dataset", "episode_id", "step_id", "camera", "actions"}
     # the query is a taco_play frame: both routers keep its dataset in the top 2 and find the frame itself
     for router in ("centroid", "calibrated"):
-        assert rtcache(["search", "--image", str(img), "--camera", "wrist", "--k", "1", "--m", "2", "--router", router,
-                        "--encoder", "pixels", "--root", str(memory_root), "--json"]) == 0
+        assert (
+            rtcache(
+                [
+                    "search",
+                    "--image",
+                    str(img),
+                    "--camera",
+                    "wrist",
+                    "--k",
+                    "1",
+                    "--m",
+                    "2",
+                    "--router",
+                    router,
+                    "--encoder",
+                    "pixels",
+                    "--root",
+                    str(memory_root),
+                    "--json",
+                ]
+            )
+            == 0
+        )
         top = json.loads(capsys.readouterr().out)["neighbours"][0]
         assert top["dataset"] == "taco_play" and top["score"] > 0.99, router
     (tmp_path / "bad.png").write_bytes(b"not an image")
@@ -319,7 +394,10 @@ def test_search_command_end_to_end(memory_root, tmp_path, capsys):
 MONGO = os.environ.get("RTCACHE_TEST_MONGO_URI")
 
 
-@pytest.mark.skipif(not MONGO, reason="MongoDB integration: set RTCACHE_TEST_MONGO_URI to a reachable server (none can be installed on our machines)")
+@pytest.mark.skipif(
+    not MONGO,
+    reason="MongoDB integration: set RTCACHE_TEST_MONGO_URI to a reachable server (none can be installed on our machines)",
+)
 def test_mongo_publish_is_idempotent_and_serves_snippets(memory_root, tmp_path, prefect_harness):
     import uuid
 
@@ -337,8 +415,9 @@ def test_mongo_publish_is_idempotent_and_serves_snippets(memory_root, tmp_path, 
         store = MongoStore(MONGO, db)
         assert store.count() == steps
         ep = query(memory_root, "SELECT episode_id FROM episodes WHERE dataset = 'bridge' LIMIT 1").to_pylist()[0]["episode_id"]
-        np.testing.assert_allclose(MongoRecordStore(store).actions("bridge", ep, 1, 3),
-                                   LakeRecordStore(str(memory_root)).actions("bridge", ep, 1, 3))
+        np.testing.assert_allclose(
+            MongoRecordStore(store).actions("bridge", ep, 1, 3), LakeRecordStore(str(memory_root)).actions("bridge", ep, 1, 3)
+        )
         assert verify(str(memory_root), current_version(memory_root), None, (MONGO, db, "steps"))["ok"]
     finally:
         import pymongo
@@ -353,21 +432,34 @@ def test_filtered_hnsw_on_a_large_block_keeps_recall():
     centers = rng.normal(0, 1, (40, 64)).astype(np.float32)
     big = centers[rng.integers(0, 40, 6000)] + 0.3 * rng.normal(0, 1, (6000, 64)).astype(np.float32)
     small = rng.normal(0, 1, (500, 64)).astype(np.float32) + 3
-    unit = lambda v: v / np.linalg.norm(v, axis=1, keepdims=True)
-    blocks = [Block("big", "front", [f"e{i // 30}" for i in range(6000)], np.arange(6000) % 30, unit(big)),
-              Block("small", "front", [f"e{i // 30}" for i in range(500)], np.arange(500) % 30, unit(small))]
+
+    def unit(v):
+        return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+    blocks = [
+        Block("big", "front", [f"e{i // 30}" for i in range(6000)], np.arange(6000) % 30, unit(big)),
+        Block("small", "front", [f"e{i // 30}" for i in range(500)], np.arange(500) % 30, unit(small)),
+    ]
     mem = Memory.from_blocks("synthetic", blocks, blocks)
     assert mem._segments[("big", "front")][0].index is not None and mem._segments[("small", "front")][0].index is None
     queries = unit(centers[rng.integers(0, 40, 20)] + 0.3 * rng.normal(0, 1, (20, 64)).astype(np.float32))
-    exact = [{(n.dataset, n.episode_id, n.step_id) for n in mem.search(q, k=20, mode="exact", camera="front")[0]} for q in queries]
+    exact = [
+        {(n.dataset, n.episode_id, n.step_id) for n in mem.search(q, k=20, mode="exact", camera="front")[0]} for q in queries
+    ]
     brute = Memory.from_blocks("synthetic", blocks, blocks, ann=False)
     for q, want in zip(queries, exact):  # exact mode is exact: the same as a float32 scan
         s = unit(big) @ q
         top = {("big", f"e{i // 30}", int(i % 30)) for i in np.argsort(-s)[:20]}
         assert want == top or len(want & top) >= 19  # float16 storage may swap a near-tie at the border
-    got = [{(n.dataset, n.episode_id, n.step_id) for n in mem.search(q, k=20, m=2, mode="filtered", camera="front")[0]} for q in queries]
+    got = [
+        {(n.dataset, n.episode_id, n.step_id) for n in mem.search(q, k=20, m=2, mode="filtered", camera="front")[0]}
+        for q in queries
+    ]
     assert np.mean([len(a & b) / 20 for a, b in zip(got, exact)]) >= 0.95
-    scanned = [{(n.dataset, n.episode_id, n.step_id) for n in brute.search(q, k=20, m=2, mode="filtered", camera="front")[0]} for q in queries]
+    scanned = [
+        {(n.dataset, n.episode_id, n.step_id) for n in brute.search(q, k=20, m=2, mode="filtered", camera="front")[0]}
+        for q in queries
+    ]
     assert scanned == exact  # without the graph, filtered over both datasets is the exact scan
 
 
@@ -379,15 +471,23 @@ def test_subcentroid_router_keeps_a_tight_dataset_that_the_calibrated_router_dro
 
     rng = np.random.default_rng(1)
     dim = 64
-    unit = lambda v: (v / np.linalg.norm(v, axis=-1, keepdims=True)).astype(np.float32)
+
+    def unit(v):
+        return (v / np.linalg.norm(v, axis=-1, keepdims=True)).astype(np.float32)
+
     scene = rng.normal(0, 1, dim)
     tight = unit(scene + 0.5 * rng.normal(0, 1, (300, dim)))
     blocks = [Block("lab", "front", [f"l{i}" for i in range(300)], np.arange(300), tight)]
     for d in range(12):
-        blocks.append(Block(f"noise{d:02d}", "front", [f"n{i}" for i in range(300)], np.arange(300), unit(rng.normal(0, 1, (300, dim)))))
+        blocks.append(
+            Block(f"noise{d:02d}", "front", [f"n{i}" for i in range(300)], np.arange(300), unit(rng.normal(0, 1, (300, dim))))
+        )
     mem = Memory.from_blocks("synthetic", blocks, blocks)
     queries = unit(scene + 0.5 * rng.normal(0, 1, (30, dim)))
-    hit = lambda router: np.mean(["lab" in mem.top_datasets(q, 3, "front", router) for q in queries])
+
+    def hit(router):
+        return np.mean(["lab" in mem.top_datasets(q, 3, "front", router) for q in queries])
+
     assert hit("subcentroid") == 1.0
     assert hit("calibrated") < 0.5
 
@@ -395,7 +495,10 @@ def test_subcentroid_router_keeps_a_tight_dataset_that_the_calibrated_router_dro
 QDRANT_URL = os.environ.get("RTCACHE_TEST_QDRANT_URL")
 
 
-@pytest.mark.skipif(not QDRANT_URL, reason="Qdrant server integration: set RTCACHE_TEST_QDRANT_URL (no Qdrant server binary can be installed on our machines)")
+@pytest.mark.skipif(
+    not QDRANT_URL,
+    reason="Qdrant server integration: set RTCACHE_TEST_QDRANT_URL (no Qdrant server binary can be installed on our machines)",
+)
 def test_qdrant_server_publish_verify_and_filtered_search(memory_root, prefect_harness):
     from catalog.versions import current_version
     from flows.publish import publish_flow
@@ -421,3 +524,66 @@ def test_qdrant_server_publish_verify_and_filtered_search(memory_root, prefect_h
     finally:
         store.client.delete_collection(name)
         store.close()
+
+
+def test_the_image_state_key_reranks_within_the_query_dataset_only():
+    """cosine - weight x distance for candidates of the query's dataset; others are charged the pool's
+    mean distance, so among themselves they keep their image order."""
+    from runtime.memory import Neighbour
+    from runtime.search import StateQuery, rank_by_state
+
+    class States:
+        positions = {("lab", "a", 0): [0.5, 0.0, 0.8], ("lab", "b", 0): [0.4, 0.0, 0.8], ("lab", "c", 0): None}
+
+        def state(self, dataset, episode_id, step_id):
+            found = self.positions.get((dataset, episode_id, step_id))
+            return None if found is None else np.asarray(found)
+
+    cands = [
+        Neighbour(0.99, "lab", "a", 0, "side"),
+        Neighbour(0.98, "lab", "b", 0, "side"),
+        Neighbour(0.97, "other", "x", 0, "side"),
+        Neighbour(0.96, "lab", "c", 0, "side"),
+        Neighbour(0.95, "other", "y", 0, "side"),
+    ]
+    query = StateQuery(np.array([0.4, 0.0, 0.8], np.float32), "lab")
+    ranked = rank_by_state(cands, States(), query, weight=1.0)
+    assert [r.neighbour.episode_id for r in ranked] == ["b", "x", "c", "y", "a"]
+    by_id = {r.neighbour.episode_id: r for r in ranked}
+    assert by_id["a"].state_distance_m == pytest.approx(0.1, abs=1e-6) and by_id["b"].state_distance_m == pytest.approx(
+        0.0, abs=1e-6
+    )
+    assert by_id["x"].state_distance_m is None and by_id["x"].key_score == pytest.approx(0.97 - 0.05, abs=1e-6)
+    assert [r.neighbour.episode_id for r in rank_by_state(cands, States(), query, weight=0.0)] == ["a", "b", "x", "c", "y"]
+
+
+def test_search_refuses_the_state_key_without_a_state(memory_root, tmp_path):
+    from conftest import run_cli
+
+    from catalog.duck import query
+
+    jpeg = query(memory_root, "SELECT jpeg FROM frames LIMIT 1").to_pylist()[0]["jpeg"]
+    img = tmp_path / "q.jpg"
+    img.write_bytes(jpeg)
+    code, _, err = run_cli(
+        ["search", "--image", str(img), "--encoder", "pixels", "--key", "image+state", "--root", str(memory_root)]
+    )
+    assert code != 0 and "--state x,y,z --state-dataset" in err
+    code, _, err = run_cli(
+        [
+            "search",
+            "--image",
+            str(img),
+            "--encoder",
+            "pixels",
+            "--key",
+            "image+state",
+            "--state",
+            "1,2",
+            "--state-dataset",
+            "bridge",
+            "--root",
+            str(memory_root),
+        ]
+    )
+    assert code != 0 and "--state: not 3 finite" in err
