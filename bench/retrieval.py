@@ -76,6 +76,12 @@ def memory_split() -> dict[str, float]:
 
 
 def rss_gb() -> float:
+    """This process's peak resident memory (VmHWM). Not getrusage's ru_maxrss: Linux carries the
+    parent's peak across fork + exec into it, so a child of the process that built a 1M lake
+    reported that builder's 7.1 GB as its own."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1e6
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
 
 
@@ -112,6 +118,7 @@ def serve(root: str, n: int, datasets: int, seed: int, queries: int, recall_quer
 
     mem = Memory(root, ENCODER)
     open_s = time.perf_counter() - t0
+    samples = [memory_split()]  # heap and mapped file pages at each phase's end: which one peaks
     spec, _ = synth(n, datasets, seed)
     qrng = np.random.default_rng(seed + 1)
     weights = np.array([s for _, s, _ in spec], float)
@@ -119,15 +126,18 @@ def serve(root: str, n: int, datasets: int, seed: int, queries: int, recall_quer
     qs = [frames(qrng, spec[d][2], 1)[0] for d in owner]
     mem.search(qs[0], k=50, m=m, mode="filtered", camera="front")
     first_s = time.perf_counter() - t0
+    samples.append(memory_split())
     out: dict = {"open_s": round(open_s, 3), "open_plus_first_filtered_s": round(first_s, 3)}
     index_ms, filtered = [], []
     for q in qs:
         got, timing = mem.search(q, k=50, m=m, mode="filtered", camera="front")
         index_ms.append(timing["knn"])
         filtered.append([(x.dataset, x.episode_id, x.step_id) for x in got])
+    samples.append(memory_split())
     warm_ms = []
     for q in qs:  # again, every page these queries touch now mapped into the process
         warm_ms.append(mem.search(q, k=50, m=m, mode="filtered", camera="front")[1]["knn"])
+    samples.append(memory_split())
     records = LakeRecordStore(root)
     whole, hier_ms, hier = [], [], []
     for q in qs:
@@ -140,6 +150,7 @@ def serve(root: str, n: int, datasets: int, seed: int, queries: int, recall_quer
         hier.append([(x.dataset, x.episode_id, x.step_id) for x in got])
     serving_rss = rss_gb()  # before exact mode, which reads every vector (file-backed pages count in RSS)
     serving_mem = memory_split()
+    samples.append(serving_mem)
     exact_ms, truth = [], []
     for q in qs[:recall_queries]:
         t = time.perf_counter()
@@ -179,6 +190,7 @@ def serve(root: str, n: int, datasets: int, seed: int, queries: int, recall_quer
             },
             "peak_rss_gb_serving": round(serving_rss, 2),
             **{f"{k}_gb_serving": v for k, v in serving_mem.items()},
+            **{f"{k}_gb_max_over_phases": max(s.get(k, 0.0) for s in samples) for k in ("rss_anon", "rss_file")},
             "peak_rss_gb_with_exact": round(rss_gb(), 2),
         }
     )

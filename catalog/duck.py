@@ -29,14 +29,14 @@ from schemas.lake import DATASETS, LAKE_TABLES
 def _duckdb_compatible(schema: pa.Schema) -> pa.Schema:
     """DuckDB reads float16 Parquet as FLOAT but cannot register float16 Arrow: widen for empty views."""
 
-    def widen(t: pa.DataType) -> pa.DataType:
-        if pa.types.is_float16(t):
+    def widen(arrow_type: pa.DataType) -> pa.DataType:
+        if pa.types.is_float16(arrow_type):
             return pa.float32()
-        if pa.types.is_list(t):
-            return pa.list_(widen(t.value_type))
-        if pa.types.is_fixed_size_list(t):
-            return pa.list_(widen(t.value_type), t.list_size)
-        return t
+        if pa.types.is_list(arrow_type):
+            return pa.list_(widen(arrow_type.value_type))
+        if pa.types.is_fixed_size_list(arrow_type):
+            return pa.list_(widen(arrow_type.value_type), arrow_type.list_size)
+        return arrow_type
 
     return pa.schema([pa.field(f.name, widen(f.type)) for f in schema])
 

@@ -81,9 +81,9 @@ def find_garbage(root: str | Path) -> Garbage:
 
 
 def _prune_empty(folder: Path) -> None:
-    for d in sorted((p for p in folder.rglob("*") if p.is_dir()), key=lambda p: len(p.parts), reverse=True):
-        if not any(d.iterdir()):
-            d.rmdir()
+    for folder_path in sorted((p for p in folder.rglob("*") if p.is_dir()), key=lambda p: len(p.parts), reverse=True):
+        if not any(folder_path.iterdir()):
+            folder_path.rmdir()
 
 
 def collect(root: str | Path, dry_run: bool = False) -> dict[str, Any]:

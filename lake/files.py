@@ -33,8 +33,8 @@ class FileEntry:
         return asdict(self)
 
     @staticmethod
-    def from_dict(d: dict) -> "FileEntry":
-        return FileEntry(d["table"], d["dataset"], d["path"], int(d["rows"]), int(d["bytes"]))
+    def from_dict(doc: dict) -> "FileEntry":
+        return FileEntry(doc["table"], doc["dataset"], doc["path"], int(doc["rows"]), int(doc["bytes"]))
 
 
 INCOMPRESSIBLE = {"jpeg", "vector"}
@@ -89,8 +89,8 @@ def publish_staged(lake: str | Path, staged: Iterable[FileEntry], staging_subdir
         dst = lake / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
         if src.exists():
-            with open(src, "rb") as f:
-                os.fsync(f.fileno())
+            with open(src, "rb") as handle:
+                os.fsync(handle.fileno())
             os.replace(src, dst)
         elif not dst.exists():
             raise FileNotFoundError(f"staged file vanished: {src}")

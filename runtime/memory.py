@@ -55,9 +55,9 @@ class Block:
     vectors: np.ndarray
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    v = np.asarray(v, dtype=np.float32)
-    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+def _unit(vectors: np.ndarray) -> np.ndarray:
+    vectors = np.asarray(vectors, dtype=np.float32)
+    return vectors / np.maximum(np.linalg.norm(vectors, axis=-1, keepdims=True), 1e-12)
 
 
 class Memory:
@@ -265,7 +265,11 @@ class Memory:
             mats, owner = [], []
             for j, i in enumerate(idx):
                 ds, cam = self._cent_keys[i]
-                cams = [cam] if cam is not None else [cam_name for d, cam_name in self._cent_keys if d == ds and cam_name is not None]
+                cams = (
+                    [cam]
+                    if cam is not None
+                    else [cam_name for d, cam_name in self._cent_keys if d == ds and cam_name is not None]
+                )
                 for cam_name in cams:
                     m = self.centres(ds, cam_name)
                     mats.append(m)
@@ -315,7 +319,15 @@ class Memory:
             if len(block.steps):
                 scores = block.vectors @ q
                 rows = np.argpartition(-scores, k - 1)[:k] if len(scores) > k else np.arange(len(scores))
-                parts.append((scores[rows], rows, block.dataset, block.camera, lambda r, block=block: (block.episodes[r], int(block.steps[r]))))
+                parts.append(
+                    (
+                        scores[rows],
+                        rows,
+                        block.dataset,
+                        block.camera,
+                        lambda r, block=block: (block.episodes[r], int(block.steps[r])),
+                    )
+                )
         return _pool(parts, k)
 
     def _knn_segments(self, keys: list[tuple[str, str]], q: np.ndarray, k: int, ann: bool) -> list[Neighbour]:

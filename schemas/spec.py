@@ -201,19 +201,19 @@ def _load_yaml(text: str) -> Any:
 
 def load_spec_file(path: str | Path) -> DatasetSpec:
     """Read a spec file (JSON, or YAML with the same keys)."""
-    p = Path(path)
-    if not p.is_file():
-        raise RTCacheError(f"{p}: spec file not found")
-    if p.stat().st_size > MAX_SPEC_BYTES:
-        raise RTCacheError(f"{p}: a spec file is at most {MAX_SPEC_BYTES} bytes")
+    spec_path = Path(path)
+    if not spec_path.is_file():
+        raise RTCacheError(f"{spec_path}: spec file not found")
+    if spec_path.stat().st_size > MAX_SPEC_BYTES:
+        raise RTCacheError(f"{spec_path}: a spec file is at most {MAX_SPEC_BYTES} bytes")
     try:
-        text = p.read_text()
-        if p.suffix.lower() in (".yaml", ".yml"):
+        text = spec_path.read_text()
+        if spec_path.suffix.lower() in (".yaml", ".yml"):
             data = _load_yaml(text)
         else:
             data = json.loads(text)
     except Exception as exc:  # parse errors of either format
-        raise RTCacheError(f"{p}: cannot parse spec: {_bounded(exc)}") from None
+        raise RTCacheError(f"{spec_path}: cannot parse spec: {_bounded(exc)}") from None
     if not isinstance(data, dict):
-        raise RTCacheError(f"{p}: a spec must be a JSON/YAML object")
-    return spec_from_dict(data, origin=str(p))
+        raise RTCacheError(f"{spec_path}: a spec must be a JSON/YAML object")
+    return spec_from_dict(data, origin=str(spec_path))

@@ -101,9 +101,9 @@ def _quiet_stdout():
 
 
 def _asset_dir() -> Path:
-    d = Path(os.environ.get("RTCACHE_SIM_ASSETS") or Path(tempfile.gettempdir()) / "rtcache-sim-assets-v1")
-    d.mkdir(parents=True, exist_ok=True)
-    return d
+    assets = Path(os.environ.get("RTCACHE_SIM_ASSETS") or Path(tempfile.gettempdir()) / "rtcache-sim-assets-v1")
+    assets.mkdir(parents=True, exist_ok=True)
+    return assets
 
 
 def low_poly_panda_urdf() -> str:
@@ -240,7 +240,7 @@ class PandaScene:
 
     def _move_to(self, target: np.ndarray) -> None:
         p = self.p
-        q = p.calculateInverseKinematics(
+        joints = p.calculateInverseKinematics(
             self.robot,
             self.EE_LINK,
             target.tolist(),
@@ -250,7 +250,7 @@ class PandaScene:
             physicsClientId=self.cid,
         )
         for j in range(self.ARM_JOINTS):
-            p.resetJointState(self.robot, j, q[j], physicsClientId=self.cid)
+            p.resetJointState(self.robot, j, joints[j], physicsClientId=self.cid)
         state = p.getLinkState(self.robot, self.EE_LINK, computeForwardKinematics=True, physicsClientId=self.cid)
         self.ee = np.array(state[4])
 
@@ -289,18 +289,18 @@ class PandaScene:
     def render(self, view: str) -> np.ndarray:
         p = self.p
         eye, target, up = self.camera_pose(view)
-        vm = p.computeViewMatrix(eye, target, up)
+        view_matrix = p.computeViewMatrix(eye, target, up)
         _, _, rgba, _, _ = p.getCameraImage(
-            self.size, self.size, vm, self.proj, renderer=p.ER_TINY_RENDERER, physicsClientId=self.cid
+            self.size, self.size, view_matrix, self.proj, renderer=p.ER_TINY_RENDERER, physicsClientId=self.cid
         )
         return np.asarray(rgba, np.uint8).reshape(self.size, self.size, 4)[..., :3].copy()
 
 
 def expert_action(ee: np.ndarray, goal: np.ndarray) -> np.ndarray:
     """The scripted expert: straight toward the grasp point, at most MAX_STEP_M a step."""
-    d = goal - ee
-    n = np.linalg.norm(d)
-    return d if n <= MAX_STEP_M else d * (MAX_STEP_M / n)
+    delta = goal - ee
+    n = np.linalg.norm(delta)
+    return delta if n <= MAX_STEP_M else delta * (MAX_STEP_M / n)
 
 
 def classify(ee: np.ndarray, goal: np.ndarray, radius: float, stopped_out: bool) -> str:
@@ -308,9 +308,9 @@ def classify(ee: np.ndarray, goal: np.ndarray, radius: float, stopped_out: bool)
     or out_of_workspace (the controller was stopped for leaving the allowed box)."""
     if stopped_out:
         return "out_of_workspace"
-    d = float(np.linalg.norm(np.asarray(ee) - np.asarray(goal)))
-    if d <= radius:
+    distance = float(np.linalg.norm(np.asarray(ee) - np.asarray(goal)))
+    if distance <= radius:
         return "success"
-    if d <= 2 * radius:
+    if distance <= 2 * radius:
         return "near_miss"
     return "wrong_turn"

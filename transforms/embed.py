@@ -47,7 +47,9 @@ def _decode_record_batch(task: FramesTask, batch) -> list[tuple[FrameKey, Any]]:
     Placeholder frames (dummy) are never embedded: they are not in the output."""
     columns = batch.to_pydict()
     out: list[tuple[FrameKey, Any]] = []
-    for ds, episode_id, step_id, cam, jpeg, dummy in zip(columns["dataset"], columns["episode_id"], columns["step_id"], columns["camera"], columns["jpeg"], columns["dummy"]):
+    for ds, episode_id, step_id, cam, jpeg, dummy in zip(
+        columns["dataset"], columns["episode_id"], columns["step_id"], columns["camera"], columns["jpeg"], columns["dummy"]
+    ):
         if dummy:
             continue
         key = FrameKey(ds, episode_id, int(step_id), cam, task.rel_path)

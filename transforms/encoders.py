@@ -377,7 +377,9 @@ def write_random_models(out: str | Path, specs, seed: int = 0, tiny_marker: bool
         getattr(transformers, spec.model_class)(config).save_pretrained(model_dir)
         (model_dir / "preprocessor_config.json").write_text(json.dumps(pre, indent=1))
         if tiny_marker:
-            (model_dir / "RTCACHE_TINY").write_text("Randomly initialised by `rtcache models init-tiny`: a weak key, for tests only.\n")
+            (model_dir / "RTCACHE_TINY").write_text(
+                "Randomly initialised by `rtcache models init-tiny`: a weak key, for tests only.\n"
+            )
         written[spec.repo] = str(model_dir)
     return written
 

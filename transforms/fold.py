@@ -67,15 +67,18 @@ def fold_local_index(
     """New local-index rows of `dataset`: per camera, the `sample_size` smallest priorities of the old
     sample and the new frames (ties broken as the index build breaks them)."""
     new = new_embeddings.filter(pc.equal(new_embeddings["dataset"], dataset))
-    d = new.select(["episode_id", "step_id", "camera"]).to_pydict()
-    prios = [priority(seed, dataset, cam, ep, int(st), cam) for ep, st, cam in zip(d["episode_id"], d["step_id"], d["camera"])]
+    columns = new.select(["episode_id", "step_id", "camera"]).to_pydict()
+    prios = [
+        priority(seed, dataset, cam, ep, int(st), cam)
+        for ep, st, cam in zip(columns["episode_id"], columns["step_id"], columns["camera"])
+    ]
     fresh = pa.table(
         {
             "dataset": [dataset] * new.num_rows,
-            "camera": d["camera"],
+            "camera": columns["camera"],
             "encoder": [encoder] * new.num_rows,
-            "episode_id": d["episode_id"],
-            "step_id": pa.array(d["step_id"], pa.int32()),
+            "episode_id": columns["episode_id"],
+            "step_id": pa.array(columns["step_id"], pa.int32()),
             "priority": pa.array(prios, pa.float64()),
             "vector": new.column("vector"),
         },

@@ -28,8 +28,8 @@ class ReadEmbeddingsFn(beam.DoFn):
     def process(self, task: EmbeddingsTask):
         import pyarrow.parquet as pq
 
-        pf = pq.ParquetFile(task.path)
-        for batch in pf.iter_batches(batch_size=1024, columns=["dataset", "episode_id", "step_id", "camera", "vector"]):
+        parquet_file = pq.ParquetFile(task.path)
+        for batch in parquet_file.iter_batches(batch_size=1024, columns=["dataset", "episode_id", "step_id", "camera", "vector"]):
             vec = batch.column("vector")
             dim = len(vec[0]) if len(vec) else 0
             values = vec.values.to_numpy(zero_copy_only=False).reshape(-1, dim) if dim else np.zeros((0, 0), np.float16)
@@ -44,10 +44,10 @@ class MeanCombineFn(beam.CombineFn):
     def create_accumulator(self):
         return None, 0
 
-    def add_input(self, acc, v):
+    def add_input(self, acc, vector):
         total, n = acc
-        v = np.asarray(v, dtype=np.float64)
-        return (v.copy() if total is None else total + v), n + 1
+        vector = np.asarray(vector, dtype=np.float64)
+        return (vector.copy() if total is None else total + vector), n + 1
 
     def merge_accumulators(self, accs):
         total, n = None, 0
@@ -181,7 +181,10 @@ class BuildIndex(beam.PTransform):
             sampled = (
                 prioritised
                 | "GroupScope" >> beam.GroupByKey()
-                | "ClusterDraw" >> beam.Map(lambda kv: (kv[0], cluster_sample(list(kv[1]), pipeline.sample_size, pipeline.clusters, pipeline.seed)))
+                | "ClusterDraw"
+                >> beam.Map(
+                    lambda kv: (kv[0], cluster_sample(list(kv[1]), pipeline.sample_size, pipeline.clusters, pipeline.seed))
+                )
             )
         samples = sampled | "SampleRows" >> beam.FlatMap(_sample_rows, pipeline.encoder, pipeline.key())
         table_files = (

@@ -35,7 +35,10 @@ def routing_stats(sample: np.ndarray, centroid: np.ndarray) -> dict[str, float]:
     unit_centroid = np.asarray(centroid, np.float64)
     unit_centroid = unit_centroid / max(float(np.linalg.norm(unit_centroid)), 1e-12)
     scores = x @ unit_centroid
-    return {"route_mean": round(float(scores.mean()), 6) if len(scores) else 0.0, "route_std": round(float(scores.std()), 6) if len(scores) else 0.0}
+    return {
+        "route_mean": round(float(scores.mean()), 6) if len(scores) else 0.0,
+        "route_std": round(float(scores.std()), 6) if len(scores) else 0.0,
+    }
 
 
 def write_mmap_sidecars(lake: str | Path, version_files: Sequence[FileEntry], params: IndexParams) -> dict[str, Any]:
