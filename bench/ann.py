@@ -89,24 +89,32 @@ def usearch_rows(x16, queries, truth, work: str) -> list[dict]:
     from usearch.index import Index
 
     rows = []
-    for dtype in ("i8", "f16"):
+    # int8 under `cos` too: usearch scales each vector for it, the best int8 can do with unit rows
+    for dtype, metric in (("i8", "ip"), ("i8", "cos"), ("f16", "ip")):
         for m in (16, 32):
             t = time.perf_counter()
-            index = Index(ndim=DIM, metric="ip", dtype=dtype, connectivity=m, expansion_add=128)
+            index = Index(ndim=DIM, metric=metric, dtype=dtype, connectivity=m, expansion_add=128)
             index.add(np.arange(len(x16), dtype=np.uint64), x16, threads=2)
             build = time.perf_counter() - t
-            path = f"{work}/hnsw-{dtype}-{m}.usearch"
+            path = f"{work}/hnsw-{dtype}-{metric}-{m}.usearch"
             index.save(path)
             t = time.perf_counter()
             view = Index.restore(path, view=True)
             open_ms = (time.perf_counter() - t) * 1e3
-            for ef in (32, 64, 128):
+            for ef, cands in ((32, 50), (64, 50), (128, 50)) + (((64, 100),) if dtype == "i8" else ()):
                 view.expansion_search = ef
-                p50, got = timed(lambda q, view=view: view.search(q.astype(np.float16), 50, threads=1).keys, queries)
+
+                def one(q, cands=cands, view=view):
+                    keys = view.search(q.astype(np.float16), cands, threads=1).keys
+                    if cands > 50:  # rescore from the stored float16 vectors
+                        keys = keys[np.argsort(-(x16[keys].astype(np.float32) @ q))[:50]]
+                    return keys
+
+                p50, got = timed(one, queries)
                 rows.append(
                     {
                         "library": "usearch",
-                        "config": f"HNSW {dtype} M {m} ef {ef}",
+                        "config": f"HNSW {dtype} {metric} M {m} ef {ef}" + (f" rescore {cands}" if cands > 50 else ""),
                         "p50_ms": p50,
                         "recall_at_10": recall(got, truth, 10),
                         "recall_at_50": recall(got, truth, 50),
