@@ -38,6 +38,11 @@ def timed(fn, queries) -> tuple[float, list]:
     return round(float(np.median(lat)), 3), got
 
 
+def rescore(x16: np.ndarray, ids: np.ndarray, q: np.ndarray, k: int = 50) -> np.ndarray:
+    """The k best of the candidate `ids` by their stored float16 vectors against the float32 query."""
+    return ids[np.argsort(-(x16[ids].astype(np.float32) @ q))[:k]]
+
+
 def faiss_rows(x16, xf, queries, truth, work: str, rng) -> list[dict]:
     import faiss
 
@@ -66,7 +71,7 @@ def faiss_rows(x16, xf, queries, truth, work: str, rng) -> list[dict]:
                     _, ids = mapped.search(q[None], cands)
                     ids = ids[0][ids[0] >= 0]
                     if cands > 50:  # rescore from the stored float16 vectors
-                        ids = ids[np.argsort(-(x16[ids].astype(np.float32) @ q))[:50]]
+                        ids = rescore(x16, ids, q)
                     return ids
 
                 p50, got = timed(one, queries)
@@ -107,7 +112,7 @@ def usearch_rows(x16, queries, truth, work: str) -> list[dict]:
                 def one(q, cands=cands, view=view):
                     keys = view.search(q.astype(np.float16), cands, threads=1).keys
                     if cands > 50:  # rescore from the stored float16 vectors
-                        keys = keys[np.argsort(-(x16[keys].astype(np.float32) @ q))[:50]]
+                        keys = rescore(x16, keys, q)
                     return keys
 
                 p50, got = timed(one, queries)

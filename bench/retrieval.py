@@ -64,25 +64,31 @@ def frames(rng, clusters, count: int, episode_len: int = 30):
     return out
 
 
+def proc_status_gb() -> dict[str, float]:
+    """This process's memory fields of /proc/self/status (the kB ones), in GB; empty off Linux."""
+    try:
+        lines = Path("/proc/self/status").read_text().splitlines()
+    except OSError:
+        return {}
+    fields = (line.split() for line in lines)
+    return {f[0].rstrip(":"): int(f[1]) / 1e6 for f in fields if len(f) == 3 and f[2] == "kB"}
+
+
 def memory_split() -> dict[str, float]:
     """The process's resident memory now: heap and other private pages (RssAnon) and mapped file
     pages (RssFile: page cache the kernel may drop and re-read, shared between processes)."""
-    out = {}
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith(("RssAnon:", "RssFile:")):
-            key, kb = line.split(":")[0], int(line.split()[1])
-            out[{"RssAnon": "rss_anon", "RssFile": "rss_file"}[key]] = round(kb / 1e6, 2)
-    return out
+    status = proc_status_gb()
+    return {
+        name: round(status[field], 2) for name, field in (("rss_anon", "RssAnon"), ("rss_file", "RssFile")) if field in status
+    }
 
 
 def rss_gb() -> float:
     """This process's peak resident memory (VmHWM). Not getrusage's ru_maxrss: Linux carries the
     parent's peak across fork + exec into it, so a child of the process that built a 1M lake
     reported that builder's 7.1 GB as its own."""
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1e6
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
+    peak = proc_status_gb().get("VmHWM")
+    return peak if peak is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
 
 
 def build_lake(root: Path, n: int, datasets: int, seed: int, sample_size: int) -> dict:
