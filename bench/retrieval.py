@@ -9,7 +9,8 @@ opened by a fresh process that measures what a controller that restarts waits fo
 
 Printed per size, all measured in one run: build (lake write, index stage) and disk; in the fresh
 process: open time, open + first filtered query, p50/p99 of the filtered index query (first pass:
-each query's pages mapped on first touch; warm: the same queries again) and of a whole
+each query's pages mapped on first touch; warm: the same queries again; unprobed: warm again
+with every routed segment searched in full, so `probe_gain_warm` is the skip's gain) and of a whole
 search call (routing, k-NN, N=3 snippets from the lake; embedding excluded), hierarchical p50,
 recall@10/@50 of filtered and hierarchical against exact (a float16 scan of everything), routing
 accuracy (the query's own dataset in the top m) per router, and the process's peak RSS while
@@ -144,6 +145,9 @@ def serve(root: str, n: int, datasets: int, seed: int, queries: int, recall_quer
     for q in qs:  # again, every page these queries touch now mapped into the process
         warm_ms.append(mem.search(q, k=50, m=m, mode="filtered", camera="front")[1]["knn"])
     samples.append(memory_split())
+    mem.probe_segments = False  # the same warm queries searching every routed segment in full: the probe's gain
+    unpruned_ms = [mem.search(q, k=50, m=m, mode="filtered", camera="front")[1]["knn"] for q in qs]
+    mem.probe_segments = True
     records = LakeRecordStore(root)
     whole, hier_ms, hier = [], [], []
     for q in qs:
@@ -177,6 +181,8 @@ def serve(root: str, n: int, datasets: int, seed: int, queries: int, recall_quer
             "filtered_index_p99_ms": pct(index_ms, 99),
             "filtered_index_warm_p50_ms": pct(warm_ms, 50),
             "filtered_index_warm_p99_ms": pct(warm_ms, 99),
+            "filtered_index_warm_unprobed_p50_ms": pct(unpruned_ms, 50),
+            "probe_gain_warm": round(pct(unpruned_ms, 50) / max(pct(warm_ms, 50), 1e-9), 2),
             "whole_search_p50_ms": pct(whole, 50),
             "whole_search_p99_ms": pct(whole, 99),
             "hierarchical_p50_ms": pct(hier_ms, 50),

@@ -92,6 +92,7 @@ def main(argv=None) -> int:
                         "ci95": r["ci95"],
                         "ceiling": ceiling.get(r["view"]),
                         "median_time_s": r["median_time_s"],
+                        "ended_at_a_demo_goal": r["ended_at_a_demo_goal"],
                     }
                 )
             print(f"{protocol} {key} w {weight} {choice}: {time.perf_counter() - started:.0f} s", file=sys.stderr)
@@ -100,6 +101,7 @@ def main(argv=None) -> int:
             print(
                 f"{r['protocol']:<9} {r['key']:<12} w {r['state_weight']:<4} {r['choice']:<5} {r['controller']:<8} {r['view']:<6} "
                 f"{r['success_rate']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}] ceiling {r['ceiling']}"
+                f" ended at a demo's goal {r['ended_at_a_demo_goal']}"
             )
     print_result(
         {

@@ -43,7 +43,7 @@ def _quiet_environment(verbose: bool, orchestrated: bool) -> None:
 # file or option and the cause); 3 an internal error (a bug: RTCACHE_DEBUG=1 shows the trace).
 EXIT_MISMATCH, EXIT_BAD_INPUT, EXIT_INTERNAL = 1, 2, 3
 MAX_ERROR_CHARS = 500
-ENCODER_HELP = f"{defaults.DEFAULT_ENCODER} (default), clip, clip.<model name> (a CLIP model in --model-dir), pixels"
+ENCODER_HELP = f"{defaults.DEFAULT_ENCODER} (default), clip, clip.<model name> (a CLIP model in --model-dir), pixels, pixels.<side> (16 by default)"
 MODEL_DIR_HELP = f"local model directory (default ${defaults.MODEL_DIR_ENV}, else the Hugging Face cache)"
 
 
@@ -856,7 +856,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     ctl = argparse.ArgumentParser(add_help=False)
     ctl.add_argument(
-        "--encoder", default=defaults.DEFAULT_ENCODER, help="dinov2-siglip (tiny random models unless --model-dir), clip, pixels"
+        "--encoder",
+        default=defaults.DEFAULT_ENCODER,
+        help="dinov2-siglip (tiny random models unless --model-dir), clip, pixels, pixels.<side>",
     )
     ctl.add_argument("--model-dir", default=None, help=MODEL_DIR_HELP)
     add_search_options(ctl, defaults.CONTROL_K)

@@ -61,6 +61,8 @@ def _unit(vectors: np.ndarray) -> np.ndarray:
 
 
 class Memory:
+    probe_segments = True  # filtered: probe routed segments and skip those that cannot contribute (bench/retrieval measures both)
+
     def __init__(self, root: str, encoder: str, version: Optional[str] = None):
         from catalog.versions import get_version, require_readable
 
@@ -307,11 +309,12 @@ class Memory:
         return _unit(flat)
 
     def _keys(self, datasets: Optional[list[str]], camera: Optional[str]) -> list[tuple[str, str]]:
-        return [
-            k
-            for k in self._cent_keys
-            if k[1] is not None and (camera is None or k[1] == camera) and (datasets is None or k[0] in datasets)
-        ]
+        """The (dataset, camera) blocks to search: those of `datasets` in its (the router's) order."""
+        keys = [k for k in self._cent_keys if k[1] is not None and (camera is None or k[1] == camera)]
+        if datasets is None:
+            return keys
+        rank = {ds: i for i, ds in enumerate(datasets)}
+        return sorted((k for k in keys if k[0] in rank), key=lambda k: rank[k[0]])
 
     def _knn_local(self, blocks: list[Block], q: np.ndarray, k: int) -> list[Neighbour]:
         parts = []
@@ -331,13 +334,25 @@ class Memory:
         return _pool(parts, k)
 
     def _knn_segments(self, keys: list[tuple[str, str]], q: np.ndarray, k: int, ann: bool) -> list[Neighbour]:
+        """The k best over the segments of `keys` (the router's order). Through the graphs (`ann`),
+        the first dataset's segments are searched in full; every other segment is probed first
+        (Segment.best_score, ~0.15 ms against ~0.5-0.9 for a full search) and skipped when its best
+        is below the k-th score already found: nothing it holds could enter the result, up to the
+        probe's own error, which recall@k against exact measures (bench/retrieval.py). Routed
+        datasets rarely all hold neighbours, so most queries make one full search instead of m."""
         segments = self._all_segments()
-        parts = []
-        for ds, cam in keys:
-            for seg in segments.get((ds, cam), []):
-                if len(seg):
-                    scores, rows = seg.search(q, k) if ann else seg.exact(q, k)
-                    parts.append((scores, rows, ds, cam, lambda r, seg=seg: (seg.ids()[0][r], int(seg.ids()[1][r]))))
+        todo = [(ds, cam, seg) for ds, cam in keys for seg in segments.get((ds, cam), []) if len(seg)]
+        first = keys[0][0] if keys else None
+        probe = ann and self.probe_segments
+        bounds = [seg.best_score(q) if probe and ds != first else float("inf") for ds, _, seg in todo]
+        parts, found = [], np.zeros(0, np.float32)
+        for i in np.argsort(-np.asarray(bounds), kind="stable"):
+            ds, cam, seg = todo[i]
+            if len(found) >= k and bounds[i] < np.partition(found, len(found) - k)[len(found) - k]:
+                continue
+            scores, rows = seg.search(q, k) if ann else seg.exact(q, k)
+            found = np.concatenate([found, np.asarray(scores, np.float32)])
+            parts.append((scores, rows, ds, cam, lambda r, seg=seg: (seg.ids()[0][r], int(seg.ids()[1][r]))))
         return _pool(parts, k)
 
     def search(

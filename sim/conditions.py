@@ -7,10 +7,11 @@ from typing import Sequence
 
 import numpy as np
 
-from sim.scene import OBJECT_SPECS, OBJECTS, VIEWS, Conditions
+from sim.scene import OBJECT_SPECS, OBJECTS, TABLE_Z, VIEWS, Conditions
 
 PLACEMENTS = ("uniform", "demo_spots")
 SPOT_OFFSET_M = 0.02  # demo_spots: each axis off the demo's spot by up to this (the paper's hand re-set)
+DEMO_END_M = 0.015  # an episode ending this close to a demo's grasp point ended where that demo did
 
 
 def trial_conditions(seed: int, view: str, obj: str, trial: int, placement: str = "uniform") -> Conditions:
@@ -34,6 +35,18 @@ def nearest_demo_replay(cond: Conditions) -> bool:
     single demo ended; beating it takes composing demos into a path none of them took."""
     demos = np.asarray([c.xy for c in Conditions.demo_grid(cond.obj)])
     return bool(np.linalg.norm(demos - np.asarray(cond.xy), axis=1).min() <= OBJECT_SPECS[cond.obj].radius)
+
+
+def demo_goals(obj: str) -> np.ndarray:
+    """The grasp points where the demos of `obj` end ([9, 3])."""
+    height = TABLE_Z + OBJECT_SPECS[obj].grasp_height
+    return np.asarray([[c.xy[0], c.xy[1], height] for c in Conditions.demo_grid(obj)])
+
+
+def ends_at_a_demo_goal(obj: str, final: Sequence[float]) -> bool:
+    """Did an episode end where some demo of `obj` ended? A controller that replays one demo to its
+    end always does (and is held to the one-demo ceiling); one that composes demos ends elsewhere."""
+    return bool(np.linalg.norm(demo_goals(obj) - np.asarray(final, np.float64)[:3], axis=1).min() <= DEMO_END_M)
 
 
 def few_shot_conditions(objects: Sequence[str] = OBJECTS) -> list[Conditions]:

@@ -45,6 +45,7 @@ class AnnParams:
     connectivity: int = 32  # HNSW M
     expansion_add: int = 128  # efConstruction
     expansion_search: int = 64  # ef at query time
+    probe_expansion: int = 16  # ef of the one-neighbour probe that decides whether a segment is searched
     min_rows: int = 2048  # segments this large get an HNSW graph; smaller ones are scanned
 
     def key(self) -> str:
@@ -273,6 +274,21 @@ class Segment:
             return self.exact(q, k)
         m = index.search(np.asarray(q, np.float16), min(k, len(self)), threads=1)
         return 1.0 - np.asarray(m.distances, np.float32), np.asarray(m.keys, np.int64)
+
+    def best_score(self, q: np.ndarray) -> float:
+        """The segment's best score for q by a cheap probe (one neighbour at ef `probe_expansion`:
+        ef, not k, sets a search's cost): an approximate search's best is a lower bound of the true
+        best, and close to it. +inf without a graph (a small segment is scanned exactly, which
+        costs less than deciding)."""
+        index = self.index
+        if index is None:
+            return float("inf")
+        index.expansion_search = self.params.probe_expansion
+        try:
+            m = index.search(np.asarray(q, np.float16), 1, threads=1)
+        finally:
+            index.expansion_search = self.params.expansion_search
+        return float(1.0 - np.asarray(m.distances, np.float32).reshape(-1)[0]) if len(m.keys) else float("-inf")
 
     def _rescore(self, q: np.ndarray, keys) -> tuple[np.ndarray, np.ndarray]:
         """Scores of the found rows in float32 (the stored float16 vectors, renormalised, against the

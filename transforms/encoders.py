@@ -52,15 +52,30 @@ ENCODER_PARTS: dict[str, tuple[PartSpec, ...]] = {
 OTHER_CLIP = "clip."  # `clip.<name>`: the CLIP vision model in <model dir>/<name> (or any org's in the HF cache)
 
 
+PIXELS = "pixels"  # `pixels.<side>`: the same model-free key at side x side (PIXELS_SIDE by default)
+
+
+def pixels_side(name: str) -> Optional[int]:
+    """The side of a pixels key (`pixels` -> PIXELS_SIDE, `pixels.32` -> 32), None for a model's name."""
+    if name == PIXELS:
+        return PIXELS_SIDE
+    side = name[len(PIXELS) + 1 :] if name.startswith(PIXELS + ".") else ""
+    if side.isdigit() and 4 <= int(side) <= 128:
+        return int(side)
+    return None
+
+
 def encoder_parts(name: str) -> tuple[PartSpec, ...]:
     """The models of an encoder. Encoder names are names (schemas/names.py): they name lake folders."""
-    if name == "pixels":
+    if pixels_side(name):
         return ()
     check_name("encoder", name)
     if name.startswith(OTHER_CLIP) and len(name) > len(OTHER_CLIP):
         return (PartSpec(name[len(OTHER_CLIP) :], CLIP_DEFAULT.model_class, CLIP_DEFAULT.pooled, CLIP_DEFAULT.dim_from),)
     if name not in ENCODER_PARTS:
-        raise RTCacheError(f"unknown encoder {name!r} (known: {', '.join(ENCODER_PARTS)}, pixels, {OTHER_CLIP}<model name>)")
+        raise RTCacheError(
+            f"unknown encoder {name!r} (known: {', '.join(ENCODER_PARTS)}, pixels, pixels.<side>, {OTHER_CLIP}<model name>)"
+        )
     return ENCODER_PARTS[name]
 
 
@@ -136,8 +151,9 @@ class EncoderInfo:
 
 def resolve_encoder(name: str, model_dir: Optional[str] = None) -> EncoderInfo:
     """Find every part's weights locally, hash them and read the output width from the configs."""
-    if name == "pixels":
-        return EncoderInfo("pixels", PIXELS_SIDE * PIXELS_SIDE * 3, "pixels-v1", (), False)
+    side = pixels_side(name)
+    if side:
+        return EncoderInfo(name, side * side * 3, "pixels-v1" if side == PIXELS_SIDE else f"pixels-v1-{side}", (), False)
     parts = encoder_parts(name)
     dirs = [locate_part(p, model_dir or default_model_dir()) for p in parts]
     dim = sum(_config_dim(d, p.dim_from) for d, p in zip(dirs, parts))
@@ -195,7 +211,8 @@ class Encoder:
         self.dim = info.dim
         self.weights_hash = info.weights_hash
         self.device = pick_device(device)
-        parts = () if info.name == "pixels" else encoder_parts(info.name)
+        self.pixels_side = pixels_side(info.name)
+        parts = () if self.pixels_side else encoder_parts(info.name)
         self._parts = [_Part(spec, path, self.device) for spec, path in zip(parts, info.part_dirs)]
 
     def forward_preprocessed(self, pixel_batches):
@@ -208,8 +225,8 @@ class Encoder:
     def embed(self, images: Sequence[np.ndarray]) -> np.ndarray:
         if len(images) == 0:
             return np.zeros((0, self.dim), np.float32)
-        if self.name == "pixels":
-            return pixel_embed(images)
+        if self.pixels_side:
+            return pixel_embed(images, self.pixels_side)
         # one stacked uint8 batch shared by every part (each part's preprocessing reads it)
         shapes = {img.shape for img in images}
         batch = np.stack(images) if len(shapes) == 1 and not isinstance(images, np.ndarray) else images

@@ -21,7 +21,7 @@ from flows.evaluation.memory import eval_model_dir, load_runtime, prepare_memory
 from flows.evaluation.report import write_report
 from flows.evaluation.stats import overlap, rate_with_interval
 from runtime.factory import make_controller
-from sim.conditions import nearest_demo_replay, trial_conditions
+from sim.conditions import ends_at_a_demo_goal, nearest_demo_replay, trial_conditions
 from sim.rollout import Episode, expert_path, run_episode
 from sim.scene import OBJECTS, VIEWS, PandaScene
 
@@ -82,6 +82,8 @@ def _row(eps: list[Episode], controller: str, horizon: int, view: str, obj: str)
         "mean_path_length_m": round(float(np.mean([e.path_length_m for e in eps])), 4) if eps else None,
         "mean_deviation_m": round(float(np.mean([e.deviation_m for e in eps])), 4) if eps else None,
         "mean_decisions": round(float(np.mean([e.decisions for e in eps])), 2) if eps else None,
+        # the share that ended where some demo ended: replaying one demo to its end rather than composing
+        "ended_at_a_demo_goal": round(float(np.mean([ends_at_a_demo_goal(e.obj, e.path[-1]) for e in eps])), 4) if eps else None,
         "mean_compute_ms": round(float(np.mean([e.compute_ms for e in eps])), 2) if eps else None,
     }
 

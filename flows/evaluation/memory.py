@@ -21,12 +21,13 @@ from schemas.errors import RTCacheError
 from sim.conditions import few_shot_conditions
 from sim.demos import DEMO_DATASET, write_demos
 from sim.push import PUSH_DATASET
+from transforms.encoders import pixels_side
 from transforms.fixtures import DEFAULT_DATASETS, write_fixtures
 
 
 def eval_model_dir(root: str, encoder: str, model_dir: Optional[str]) -> Optional[str]:
     """Real weights from --model-dir / $RTCACHE_MODEL_DIR; else tiny random models written under ROOT."""
-    if encoder == "pixels":
+    if pixels_side(encoder):
         return None
     given = model_dir_or_env(model_dir)
     if given:

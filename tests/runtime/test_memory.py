@@ -463,6 +463,42 @@ def test_filtered_hnsw_on_a_large_block_keeps_recall():
     assert scanned == exact  # without the graph, filtered over both datasets is the exact scan
 
 
+def test_filtered_skips_a_routed_segment_only_when_its_probe_is_below_the_kth_score(monkeypatch):
+    """Two datasets of the same scene both hold neighbours: both are searched in full and the
+    result keeps the exact top k's recall; a routed dataset of another scene is probed and skipped."""
+    from runtime.memory import Block, Memory
+    from transforms.ann import Segment
+
+    rng = np.random.default_rng(2)
+    dim, rows = 64, 3000
+
+    def unit(v):
+        return (v / np.linalg.norm(v, axis=-1, keepdims=True)).astype(np.float32)
+
+    centers = rng.normal(0, 1, (20, dim))
+    scene = [unit(centers[rng.integers(0, 20, rows)] + 0.3 * rng.normal(0, 1, (rows, dim))) for _ in range(2)]
+    other = unit(rng.normal(0, 1, (rows, dim)) + 6 * unit(rng.normal(0, 1, dim)))
+    blocks = [
+        Block(name, "front", [f"{name}{i // 30}" for i in range(rows)], np.arange(rows) % 30, vectors)
+        for name, vectors in (("a", scene[0]), ("b", scene[1]), ("other", other))
+    ]
+    mem = Memory.from_blocks("synthetic", blocks, blocks)
+    owner = {id(seg): ds for (ds, _), segs in mem._segments.items() for seg in segs}
+    searched = []
+    full_search = Segment.search
+    monkeypatch.setattr(Segment, "search", lambda self, q, k: searched.append(owner[id(self)]) or full_search(self, q, k))
+    queries = unit(centers[rng.integers(0, 20, 20)] + 0.3 * rng.normal(0, 1, (20, dim)))
+    recalls = []
+    for q in queries:
+        searched.clear()
+        got = {(n.dataset, n.episode_id, n.step_id) for n in mem.search(q, k=20, m=3, mode="filtered", camera="front")[0]}
+        assert sorted(searched) == ["a", "b"]  # "other" was routed (m=3 of 3) but probed and skipped
+        want = {(n.dataset, n.episode_id, n.step_id) for n in mem.search(q, k=20, mode="exact", camera="front")[0]}
+        assert {ds for ds, _, _ in want} == {"a", "b"}
+        recalls.append(len(got & want) / 20)
+    assert np.mean(recalls) >= 0.95
+
+
 def test_subcentroid_router_keeps_a_tight_dataset_that_the_calibrated_router_drops():
     """The issue's 1M case: a tight dataset (one lab scene) that a query matches well has z about 0
     against its own spread; diffuse datasets (random frames) reach a higher z by noise. Its best

@@ -44,6 +44,21 @@ def test_nearest_demo_replay_ceiling_on_crafted_placements():
     assert np.hypot(mid[0] - x0, mid[1] - y0) > r and not nearest_demo_replay(Conditions("mug", mid))
 
 
+def test_an_episode_ends_at_a_demo_goal_only_where_a_demo_ended(scene):
+    """The expert run on a demo's placement ends at that demo's grasp point; run on the centre of
+    four placements it ends there, 1.5 cm or more from every demo's: what the report's
+    `ended_at_a_demo_goal` tells apart (replaying one demo to its end vs composing demos)."""
+    from sim.conditions import DEMO_END_M, demo_goals, ends_at_a_demo_goal
+    from sim.rollout import expert_path
+
+    grid = Conditions.demo_grid("bowl")
+    assert demo_goals("bowl").shape == (9, 3)
+    assert ends_at_a_demo_goal("bowl", expert_path(scene, grid[3])[-1])
+    mid = ((grid[0].xy[0] + grid[4].xy[0]) / 2, (grid[0].xy[1] + grid[4].xy[1]) / 2)
+    final = expert_path(scene, Conditions("bowl", mid))[-1]
+    assert np.linalg.norm(final[:2] - np.asarray(mid)) < DEMO_END_M and not ends_at_a_demo_goal("bowl", final)
+
+
 def test_a_trial_is_reproducible_by_seed(scene):
     from sim.conditions import trial_conditions
 
@@ -201,6 +216,8 @@ def test_tiny_protocol_runs_and_its_json_has_every_key(sim_root, tmp_path, capsy
     for r in doc["rows"]:
         assert keys <= set(r) and set(r["outcomes"]) == {"success", "near_miss", "wrong_turn", "out_of_workspace"}
         assert sum(r["outcomes"].values()) == r["trials"]
+        ended = r["ended_at_a_demo_goal"] * r["trials"]  # a share of whole episodes
+        assert 0.0 <= r["ended_at_a_demo_goal"] <= 1.0 and abs(ended - round(ended)) < 1e-3 * r["trials"]
     assert {(r["controller"], r["horizon"]) for r in doc["rows"]} == {("rtcache", 3), ("vinn", 1)}
     assert {(r["view"], r["object"]) for r in doc["rows"]} >= {("front", "mug"), ("all", "all")}
     for f in ("outcome_matrix.png", "completion_times.png", "paths_3d.png", "retrieved_front.png", "report.md"):
@@ -208,7 +225,9 @@ def test_tiny_protocol_runs_and_its_json_has_every_key(sim_root, tmp_path, capsy
     ceiling = {(r["view"], r["object"]): r for r in doc["nearest_demo_replay"]}
     assert set(ceiling) == {("front", "mug"), ("front", "all"), ("all", "mug"), ("all", "all")}
     assert ceiling["all", "all"]["trials"] == 2 and 0 <= ceiling["all", "all"]["success_rate"] <= 1
-    assert "nearest-demo replay" in (out / "report.md").read_text()
+    assert (
+        "nearest-demo replay" in (out / "report.md").read_text() and "ended at a demo's goal" in (out / "report.md").read_text()
+    )
     assert rtcache(argv[:-3]) == 0  # the human-readable table ends with the ceiling
     assert f"nearest-demo replay ceiling: front {ceiling['front', 'all']['success_rate']:.2f}" in capsys.readouterr().out
     # zero-shot hides the demos: RT-Cache must act from background data alone

@@ -105,6 +105,24 @@ def test_read_ahead_and_stacked_batches_change_nothing(embedded, models):
     np.testing.assert_allclose(enc.embed(imgs), cat / np.linalg.norm(cat, axis=1, keepdims=True), rtol=0, atol=1e-6)
 
 
+def test_pixels_key_at_another_side_is_its_own_encoder():
+    """`pixels.<side>`: the model-free key at side x side; `pixels` stays 16 (its hash unchanged, so
+    existing lakes keep their encoder); a side outside 4-128 is an unknown encoder, in one line."""
+    from transforms.encoders import Encoder, resolve_encoder
+
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 255, (64, 64, 3), np.uint8) for _ in range(3)]
+    default, wide = resolve_encoder("pixels"), resolve_encoder("pixels.32")
+    assert (default.dim, default.weights_hash) == (16 * 16 * 3, "pixels-v1")
+    assert wide.dim == 32 * 32 * 3 and wide.weights_hash != default.weights_hash
+    vectors = Encoder(wide, "cpu").embed(images)
+    assert vectors.shape == (3, 32 * 32 * 3) and np.allclose(np.linalg.norm(vectors, axis=1), 1.0, atol=1e-5)
+    assert not np.allclose(Encoder(default, "cpu").embed(images)[0], vectors[0, : 16 * 16 * 3])
+    for bad in ("pixels.2", "pixels.999", "pixels.x"):
+        with pytest.raises(RTCacheError, match="unknown encoder"):
+            resolve_encoder(bad)
+
+
 def test_missing_weights_fail_before_any_work(tmp_path):
     from transforms.encoders import resolve_encoder
 
