@@ -348,7 +348,7 @@ class Memory:
         parts, found = [], np.zeros(0, np.float32)
         for i in np.argsort(-np.asarray(bounds), kind="stable"):
             ds, cam, seg = todo[i]
-            if len(found) >= k and bounds[i] < np.partition(found, len(found) - k)[len(found) - k]:
+            if bounds[i] < _kth_best(found, k):
                 continue
             scores, rows = seg.search(q, k) if ann else seg.exact(q, k)
             found = np.concatenate([found, np.asarray(scores, np.float32)])
@@ -392,17 +392,20 @@ class Memory:
         return result, timing
 
 
+def _kth_best(scores: np.ndarray, k: int) -> float:
+    """The k-th best of `scores`; -inf while there are fewer than k (nothing is below the floor yet)."""
+    if len(scores) < k or k <= 0:
+        return float("-inf")
+    return float(np.partition(scores, len(scores) - k)[len(scores) - k])
+
+
 def _pool(parts: list, k: int) -> list[Neighbour]:
     """The k best of every part's (scores, rows, dataset, camera, ids_of_row) candidates, ties broken
     by (dataset, camera, episode, step): deterministic. Only candidates at or above the k-th best
     score become Python objects (a pool of m x k is mostly discarded)."""
     if not parts:
         return []
-    allscores = np.concatenate([p[0] for p in parts])
-    if len(allscores) > k:
-        floor = np.partition(allscores, len(allscores) - k)[len(allscores) - k]
-    else:
-        floor = -np.inf
+    floor = _kth_best(np.concatenate([p[0] for p in parts]), k)
     cands = []
     for scores, rows, ds, cam, ids_of in parts:
         for i in np.flatnonzero(scores >= floor):
