@@ -75,7 +75,7 @@ def main(argv=None) -> int:
     from runtime.factory import make_controller
     from sim.conditions import trial_conditions
     from sim.rollout import run_episode
-    from sim.scene import OBJECTS, VIEWS, PandaScene
+    from sim.scene import CAMERAS, OBJECTS, PandaScene
 
     root = a.root or tempfile.mkdtemp(prefix="rtcache-bench-control-")
     cfg = EvalConfig(encoder=a.encoder, model_dir=a.model_dir)
@@ -91,7 +91,7 @@ def main(argv=None) -> int:
         "vinn": {"render": 0.0, "embed": 0.0, "retrieve": 0.0, "fetch_snippet": 0.0, "decisions": 0, "episodes": 0},
     }
     try:
-        for view in VIEWS:
+        for view in CAMERAS:  # the physical cameras (the README figures; the hand views are bench/sim_key's)
             ctrls = [
                 make_controller(cfg.controller_spec("rtcache", view, a.horizon), memory, records, encoder),
                 make_controller(cfg.controller_spec("vinn", view), memory, records, encoder),

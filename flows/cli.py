@@ -886,7 +886,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="few-shot (demos in the memory, uniform test placements), paper (test objects at the demos' spots, a few cm off, "
         "any yaw) or zero-shot (no in-domain frames)",
     )
-    eval_cmd.add_argument("--views", default="wrist,side,front")
+    eval_cmd.add_argument(
+        "--views",
+        default="wrist,side,front",
+        help="any of wrist, side, front, side_hand, front_hand (the fixed cameras re-aimed at the hand)",
+    )
     eval_cmd.add_argument("--objects", default="bottle,mug,bowl")
     eval_cmd.add_argument("--trials", type=int, default=3)
     eval_cmd.add_argument("--controllers", default="rtcache,vinn")

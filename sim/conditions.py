@@ -7,7 +7,7 @@ from typing import Sequence
 
 import numpy as np
 
-from sim.scene import OBJECT_SPECS, OBJECTS, TABLE_Z, VIEWS, Conditions
+from sim.scene import CAMERAS, OBJECT_SPECS, OBJECTS, TABLE_Z, Conditions, camera_of
 
 PLACEMENTS = ("uniform", "demo_spots")
 SPOT_OFFSET_M = 0.02  # demo_spots: each axis off the demo's spot by up to this (the paper's hand re-set)
@@ -17,14 +17,16 @@ DEMO_END_M = 0.015  # an episode ending this close to a demo's grasp point ended
 def trial_conditions(seed: int, view: str, obj: str, trial: int, placement: str = "uniform") -> Conditions:
     """Reproducible by seed; the same conditions for every controller (a paired comparison).
     `uniform`: anywhere on the placement area; `demo_spots`: the demos' spots in a seeded order
-    (each spot once before any twice), a few cm off, any yaw, cameras jittered."""
-    rng = np.random.default_rng([seed, VIEWS.index(view), OBJECTS.index(obj), trial])
+    (each spot once before any twice), a few cm off, any yaw, cameras jittered. A hand view gets its
+    fixed camera's conditions, so the two are compared on the same placements."""
+    camera = CAMERAS.index(camera_of(view))
+    rng = np.random.default_rng([seed, camera, OBJECTS.index(obj), trial])
     if placement == "uniform":
         return Conditions.test_draw(obj, rng)
     if placement != "demo_spots":
         raise ValueError(f"unknown placement {placement!r} ({', '.join(PLACEMENTS)})")
     spots = Conditions.demo_grid(obj)
-    order = np.random.default_rng([seed, VIEWS.index(view), OBJECTS.index(obj)]).permutation(len(spots))
+    order = np.random.default_rng([seed, camera, OBJECTS.index(obj)]).permutation(len(spots))
     return Conditions.near(spots[order[trial % len(spots)]], rng, SPOT_OFFSET_M)
 
 

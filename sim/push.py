@@ -14,7 +14,7 @@ from typing import Optional
 import numpy as np
 
 from sim.rollout import path_metrics, rollout
-from sim.scene import HZ, MAX_ACTIONS, TABLE_Z, VIEWS, PandaScene
+from sim.scene import CAMERAS, HZ, MAX_ACTIONS, TABLE_Z, VIEWS, PandaScene
 
 PUSH_DATASET = "sim_panda_push"
 BLOCK_HALF = 0.025
@@ -37,7 +37,7 @@ class PushConditions:
     def test_draw(rng: np.random.Generator, jitter_m: float = 0.015) -> "PushConditions":
         """The demo's task with the block shifted up to 1 cm and the cameras jittered."""
         dx, dy = rng.uniform(-0.01, 0.01, 2)
-        jitter = {v: tuple(float(x) for x in rng.uniform(-jitter_m, jitter_m, 6)) for v in VIEWS}
+        jitter = {v: tuple(float(x) for x in rng.uniform(-jitter_m, jitter_m, 6)) for v in CAMERAS}
         return PushConditions((BLOCK_START[0] + float(dx), BLOCK_START[1] + float(dy)), TARGET, jitter)
 
 

@@ -3,8 +3,13 @@
 The scene: the Panda from `pybullet_data` with a low-poly visual (its collision meshes, ~4x cheaper
 to render than the stock visual meshes), a table, one object (bottle: primitives; mug:
 `objects/mug.urdf`; bowl: a mesh of revolution written on first use), three cameras (`wrist` on the
-hand, `side` and `front` third-person), 128 px by default. Control is 10 Hz: an action is a 3-D
-end-effector translation applied through inverse kinematics (orientation held, pointing down).
+hand, `side` and `front` third-person), 128 px by default. Two more views re-aim the fixed
+third-person cameras at the hand (`side_hand`, `front_hand`: the same eye, a narrower field of view
+centred below the end effector), which is what cropping a calibrated fixed camera's frame around the
+arm's projected position gives (a rotation about the eye is a homography of the image): the arm
+stays at the centre, so what changes between frames is where the object is relative to the hand.
+Control is 10 Hz: an action is a 3-D end-effector translation applied through inverse kinematics
+(orientation held, pointing down).
 Kinematic control (joints set to the IK solution) keeps runs fast and bit-reproducible by seed."""
 
 from __future__ import annotations
@@ -21,7 +26,11 @@ import numpy as np
 
 from schemas.errors import check_choice
 
-VIEWS = ("wrist", "side", "front")
+CAMERAS = ("wrist", "side", "front")  # the physical cameras (each trial jitters their poses)
+HAND_VIEWS = {"side_hand": "side", "front_hand": "front"}  # a fixed camera re-aimed at the hand
+VIEWS = CAMERAS + tuple(HAND_VIEWS)
+HAND_FOV_DEG = 40.0  # the hand views' field of view (the fixed cameras': 60)
+HAND_AIM_BELOW_M = 0.10  # the hand views look this far below the end effector (where the object is)
 OBJECTS = ("bottle", "mug", "bowl")
 HZ = 10.0
 MAX_ACTIONS = 30
@@ -32,6 +41,11 @@ PLACE_LOW, PLACE_HIGH = np.array([0.48, -0.14]), np.array([0.66, 0.14])
 # the allowed end-effector box: leaving it stops the controller (the command is not executed)
 WORK_LOW, WORK_HIGH = np.array([0.25, -0.35, TABLE_Z + 0.02]), np.array([0.85, 0.35, TABLE_Z + 0.50])
 MAX_STEP_M = 0.04  # the expert's (and any replayed) per-step translation is clipped to this
+
+
+def camera_of(view: str) -> str:
+    """The physical camera a view is rendered from (a hand view's fixed camera, else the view)."""
+    return HAND_VIEWS.get(view, view)
 
 
 @dataclass(frozen=True)
@@ -56,7 +70,7 @@ class Conditions:
     obj: str
     xy: tuple[float, float]
     yaw: float = 0.0
-    jitter: dict[str, tuple[float, ...]] = field(default_factory=dict)
+    jitter: dict[str, tuple[float, ...]] = field(default_factory=dict)  # per camera (CAMERAS)
 
     @staticmethod
     def demo_grid(obj: str) -> list["Conditions"]:
@@ -71,7 +85,7 @@ class Conditions:
         placement area), random yaw, small random camera pose jitter."""
         xy = np.clip(np.asarray(spot.xy) + rng.uniform(-offset_m, offset_m, 2), PLACE_LOW, PLACE_HIGH)
         yaw = float(rng.uniform(-math.pi, math.pi))
-        jitter = {v: tuple(float(x) for x in rng.uniform(-jitter_m, jitter_m, 6)) for v in VIEWS}
+        jitter = {v: tuple(float(x) for x in rng.uniform(-jitter_m, jitter_m, 6)) for v in CAMERAS}
         return Conditions(spot.obj, (float(xy[0]), float(xy[1])), yaw, jitter)
 
     @staticmethod
@@ -79,7 +93,7 @@ class Conditions:
         """Test conditions: uniform placement, random yaw, small random camera pose jitter."""
         xy = rng.uniform(PLACE_LOW, PLACE_HIGH)
         yaw = float(rng.uniform(-math.pi, math.pi))
-        jitter = {v: tuple(float(x) for x in rng.uniform(-jitter_m, jitter_m, 6)) for v in VIEWS}
+        jitter = {v: tuple(float(x) for x in rng.uniform(-jitter_m, jitter_m, 6)) for v in CAMERAS}
         return Conditions(obj, (float(xy[0]), float(xy[1])), yaw, jitter)
 
 
@@ -159,7 +173,7 @@ def bowl_mesh() -> str:
 
 
 class PandaScene:
-    """One PyBullet world: Panda, table, one object, three cameras."""
+    """One PyBullet world: Panda, table, one object, three cameras (and the two hand views of two of them)."""
 
     EE_LINK = 11  # panda_grasptarget
     ARM_JOINTS = 7
@@ -184,6 +198,7 @@ class PandaScene:
         self.obj_id: Optional[int] = None
         self.cond: Optional[Conditions] = None
         self.proj = p.computeProjectionMatrixFOV(60, 1.0, 0.02, 3.0)
+        self.proj_hand = p.computeProjectionMatrixFOV(HAND_FOV_DEG, 1.0, 0.02, 3.0)
         self.rest = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.79]
         self.ee = START_EE.copy()
 
@@ -270,7 +285,12 @@ class PandaScene:
     # --- cameras ----------------------------------------------------------------------------
     def camera_pose(self, view: str) -> tuple[list, list, list]:
         check_choice("view", view, VIEWS)
-        j = np.asarray(self.cond.jitter.get(view, (0,) * 6) if self.cond else (0,) * 6)
+        camera = camera_of(view)
+        j = np.asarray(self.cond.jitter.get(camera, (0,) * 6) if self.cond else (0,) * 6)
+        if view in HAND_VIEWS:
+            eye, _, up = self.camera_pose(camera)
+            target = self.ee + np.array([0.0, 0.0, -HAND_AIM_BELOW_M]) + j[3:]
+            return eye, target.tolist(), up
         if view == "wrist":
             # on the hand, in front of the fingers, looking down: the object stays in view to the end
             eye = self.ee + np.array([0.065, 0.0, 0.09]) + j[:3] * 0.3
@@ -290,8 +310,9 @@ class PandaScene:
         p = self.p
         eye, target, up = self.camera_pose(view)
         view_matrix = p.computeViewMatrix(eye, target, up)
+        proj = self.proj_hand if view in HAND_VIEWS else self.proj
         _, _, rgba, _, _ = p.getCameraImage(
-            self.size, self.size, view_matrix, self.proj, renderer=p.ER_TINY_RENDERER, physicsClientId=self.cid
+            self.size, self.size, view_matrix, proj, renderer=p.ER_TINY_RENDERER, physicsClientId=self.cid
         )
         return np.asarray(rgba, np.uint8).reshape(self.size, self.size, 4)[..., :3].copy()
 

@@ -33,7 +33,7 @@ from schemas.errors import EpisodeError
 from schemas.spec import DatasetSpec
 from transforms.adapters import record_ref, unify_episode
 from transforms.identity import EpisodeKey, assign_identities
-from transforms.lakeio import TableRows, WriteLakePartitionsFn, default_pipeline_options, run_to_staging
+from transforms.lakeio import TableRows, WriteLakePartitionsFn, default_pipeline_options, run_to_staging, running
 from transforms.rlds import (
     ShardCorruptionError,
     decode_episode,
@@ -126,7 +126,7 @@ def read_episode_keys(
     """The first pass as its own pipeline (distributed like the second): every record's key."""
     out = Path(lake) / staging_subdir / KEYS_FILE
     out.parent.mkdir(parents=True, exist_ok=True)
-    with beam.Pipeline(options=default_pipeline_options(pipeline_args)) as pipeline:
+    with running(beam.Pipeline(options=default_pipeline_options(pipeline_args))) as pipeline:
         (
             pipeline
             | "ListShards" >> beam.Create(list(tasks))

@@ -3,6 +3,7 @@ the staged-files manifest and the pipeline options."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -110,6 +111,21 @@ def default_pipeline_options(args: Sequence[str] = ()) -> PipelineOptions:
     return PipelineOptions(args)
 
 
+@contextlib.contextmanager
+def running(pipeline: beam.Pipeline):
+    """`with pipeline:` (build, run, wait), then close the dask.distributed client Beam's DaskRunner
+    opened for the run: it never closes it, and an open client keeps reconnecting to a scheduler
+    that may be gone (at interpreter exit it logged a trace through closed streams). Closing a
+    client leaves the cluster it talked to running."""
+    try:
+        with pipeline:
+            yield pipeline
+    finally:
+        client = getattr(getattr(pipeline, "result", None), "client", None)
+        if client is not None and callable(getattr(client, "close", None)):
+            client.close()
+
+
 def run_to_staging(
     lake: str,
     staging_subdir: str,
@@ -124,7 +140,7 @@ def run_to_staging(
     manifest = str(Path(lake) / staging_subdir / STAGED_MANIFEST)
     (Path(lake) / staging_subdir).mkdir(parents=True, exist_ok=True)
     pipe = pipeline if pipeline is not None else beam.Pipeline(options=default_pipeline_options(pipeline_args))
-    with pipe:
+    with running(pipe):
         (
             pipe
             | f"List{label}" >> beam.Create(list(items))

@@ -11,7 +11,7 @@ from runtime.search import SearchParams
 from schemas import defaults
 from schemas.errors import RTCacheError, check_choice
 from sim.demos import DEMO_DATASET
-from sim.scene import OBJECTS, VIEWS
+from sim.scene import HAND_VIEWS, OBJECTS, VIEWS
 
 # few-shot: the demos in the memory, test placements uniform over the table (harder than the paper);
 # paper: the paper's own test, objects re-set by hand at the demos' spots (a few cm off, any yaw);
@@ -68,6 +68,10 @@ class EvalConfig:
         check_choice("protocol", self.protocol, PROTOCOLS)
         for view in self.views:
             check_choice("view", view, VIEWS)
+        if self.protocol == "zero-shot" and any(view in HAND_VIEWS for view in self.views):
+            raise RTCacheError(
+                f"--protocol zero-shot: no memory frames of the hand views ({', '.join(HAND_VIEWS)}) but the sim's demos"
+            )
         for obj in self.objects:
             check_choice("object", obj, OBJECTS)
         for controller in self.controllers:

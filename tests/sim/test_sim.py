@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from schemas.errors import RTCacheError
-from sim.scene import OBJECT_SPECS, OBJECTS, START_EE, VIEWS, Conditions, PandaScene, classify, expert_action
+from sim.scene import HAND_VIEWS, OBJECT_SPECS, OBJECTS, START_EE, VIEWS, Conditions, PandaScene, classify, expert_action
 
 
 @pytest.fixture(scope="module")
@@ -72,6 +72,40 @@ def test_a_trial_is_reproducible_by_seed(scene):
     # test conditions differ from the demo grid
     grid = {c.xy for c in Conditions.demo_grid("mug")}
     assert a.xy not in grid and a.yaw != 0.0
+
+
+def test_a_hand_view_is_compared_on_its_fixed_cameras_placements():
+    from sim.conditions import trial_conditions
+
+    for placement in ("uniform", "demo_spots"):
+        for hand, camera in HAND_VIEWS.items():
+            assert trial_conditions(5, hand, "bowl", 2, placement) == trial_conditions(5, camera, "bowl", 2, placement)
+    assert trial_conditions(5, "side", "bowl", 2) != trial_conditions(5, "front", "bowl", 2)
+
+
+def test_hand_views_see_the_object_relative_to_the_hand(scene):
+    """Hand and object moved by one offset: a hand view barely changes, its fixed camera changes more
+    than when the hand alone moves (so a fixed view's nearest frame is the one with the arm where it is)."""
+    from transforms.encoders import pixel_embed
+
+    def frames(xy, hand):
+        scene.reset(Conditions("mug", xy))
+        for _ in range(20):
+            scene.step(expert_action(scene.ee, START_EE + np.asarray(hand)))
+        return {v: scene.render(v) for v in VIEWS}
+
+    start = frames((0.55, -0.04), (0.10, -0.04, -0.12))
+    both_moved = frames((0.61, 0.04), (0.16, 0.04, -0.12))
+    hand_moved = frames((0.55, -0.04), (0.16, 0.04, -0.12))
+
+    def distance(view, other):
+        a, b = pixel_embed([start[view], other[view]])
+        return 1.0 - float(a @ b)
+
+    for hand, camera in HAND_VIEWS.items():
+        assert distance(hand, both_moved) < 0.6 * distance(hand, hand_moved)
+        assert distance(camera, both_moved) > distance(camera, hand_moved)
+        assert distance(hand, both_moved) < 0.6 * distance(camera, both_moved)
 
 
 def test_outcome_classification_on_crafted_end_states():
@@ -152,6 +186,9 @@ def test_bad_choices_are_clear_errors(tmp_path):
     for kw, word in (({"views": ["top"]}, "view"), ({"objects": ["cup"]}, "object"), ({"controllers": ["bc"]}, "controller")):
         with pytest.raises(RTCacheError, match=f"unknown {word}"):
             EvalConfig(**kw).check()
+    with pytest.raises(RTCacheError, match="zero-shot: no memory frames of the hand views"):
+        EvalConfig(protocol="zero-shot", views=["wrist", "front_hand"]).check()
+    EvalConfig(protocol="few-shot", views=list(VIEWS)).check()
 
 
 @pytest.fixture(scope="module")
@@ -260,7 +297,7 @@ def test_paper_protocol_and_the_image_state_key_run_end_to_end(sim_root, tmp_pat
         "--encoder",
         "pixels",
         "--views",
-        "side",
+        "side,side_hand",
         "--objects",
         "bowl",
         "--trials",
@@ -281,8 +318,9 @@ def test_paper_protocol_and_the_image_state_key_run_end_to_end(sim_root, tmp_pat
     doc = json.loads(capsys.readouterr().out)
     assert doc["protocol"] == "paper" and doc["config"]["key"] == "image+state"
     ceiling = {(r["view"], r["object"]): r["success_rate"] for r in doc["nearest_demo_replay"]}
-    assert ceiling["all", "all"] == 1.0
-    assert (out / "retrieved_side.png").stat().st_size > 0
+    assert ceiling["all", "all"] == ceiling["side_hand", "all"] == 1.0  # a hand view: its camera's placements
+    assert {r["view"] for r in doc["rows"]} == {"side", "side_hand", "all"}
+    assert (out / "retrieved_side.png").stat().st_size > 0 and (out / "retrieved_side_hand.png").stat().st_size > 0
 
 
 def test_paper_placements_are_the_demo_spots_a_few_cm_off_each_spot_before_any_twice():

@@ -88,10 +88,20 @@ def dask_cluster():
     cluster.close()
 
 
+def _connected_clients(probe) -> list[str]:
+    """The clients connected to the scheduler but those workers open for themselves."""
+    names = probe.run_on_scheduler(lambda dask_scheduler: list(dask_scheduler.clients))
+    return sorted(n for n in names if not n.startswith("Client-worker-"))
+
+
 def test_same_pipeline_on_dask_runner_gives_the_same_rows(fixtures_dir, tmp_path, dask_cluster):
     plans, tasks = _tasks(fixtures_dir)
     specs = {p.name: p.spec for p in plans}
     direct = run_ingest_pipeline(tasks, specs, str(tmp_path / "direct"), "staging/d")
+    from distributed import Client
+
+    probe = Client(dask_cluster)
+    before = _connected_clients(probe)
     dask = run_ingest_pipeline(
         tasks,
         specs,
@@ -99,6 +109,8 @@ def test_same_pipeline_on_dask_runner_gives_the_same_rows(fixtures_dir, tmp_path
         "staging/k",
         pipeline_args=["--runner=DaskRunner", f"--dask_client_address={dask_cluster}"],
     )
+    assert _connected_clients(probe) == before  # each of its two runs closed the client Beam's DaskRunner opened
+    probe.close()
 
     def summary(files):
         return sorted((f.table, f.dataset, f.rows) for f in files)
