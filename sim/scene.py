@@ -27,10 +27,20 @@ import numpy as np
 from schemas.errors import check_choice
 
 CAMERAS = ("wrist", "side", "front")  # the physical cameras (each trial jitters their poses)
-HAND_VIEWS = {"side_hand": "side", "front_hand": "front"}  # a fixed camera re-aimed at the hand
+
+
+@dataclass(frozen=True)
+class HandView:
+    """A fixed camera re-aimed at the hand: its eye, this field of view (the fixed cameras': 60
+    degrees), looking this far below the end effector (where the object is)."""
+
+    camera: str
+    fov_deg: float
+    aim_below_m: float
+
+
+HAND_VIEWS = {"side_hand": HandView("side", 40.0, 0.10), "front_hand": HandView("front", 30.0, 0.10)}
 VIEWS = CAMERAS + tuple(HAND_VIEWS)
-HAND_FOV_DEG = 40.0  # the hand views' field of view (the fixed cameras': 60)
-HAND_AIM_BELOW_M = 0.10  # the hand views look this far below the end effector (where the object is)
 OBJECTS = ("bottle", "mug", "bowl")
 HZ = 10.0
 MAX_ACTIONS = 30
@@ -45,7 +55,7 @@ MAX_STEP_M = 0.04  # the expert's (and any replayed) per-step translation is cli
 
 def camera_of(view: str) -> str:
     """The physical camera a view is rendered from (a hand view's fixed camera, else the view)."""
-    return HAND_VIEWS.get(view, view)
+    return HAND_VIEWS[view].camera if view in HAND_VIEWS else view
 
 
 @dataclass(frozen=True)
@@ -198,7 +208,7 @@ class PandaScene:
         self.obj_id: Optional[int] = None
         self.cond: Optional[Conditions] = None
         self.proj = p.computeProjectionMatrixFOV(60, 1.0, 0.02, 3.0)
-        self.proj_hand = p.computeProjectionMatrixFOV(HAND_FOV_DEG, 1.0, 0.02, 3.0)
+        self.proj_hand = {v: p.computeProjectionMatrixFOV(h.fov_deg, 1.0, 0.02, 3.0) for v, h in HAND_VIEWS.items()}
         self.rest = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.79]
         self.ee = START_EE.copy()
 
@@ -289,7 +299,7 @@ class PandaScene:
         j = np.asarray(self.cond.jitter.get(camera, (0,) * 6) if self.cond else (0,) * 6)
         if view in HAND_VIEWS:
             eye, _, up = self.camera_pose(camera)
-            target = self.ee + np.array([0.0, 0.0, -HAND_AIM_BELOW_M]) + j[3:]
+            target = self.ee + np.array([0.0, 0.0, -HAND_VIEWS[view].aim_below_m]) + j[3:]
             return eye, target.tolist(), up
         if view == "wrist":
             # on the hand, in front of the fingers, looking down: the object stays in view to the end
@@ -310,7 +320,7 @@ class PandaScene:
         p = self.p
         eye, target, up = self.camera_pose(view)
         view_matrix = p.computeViewMatrix(eye, target, up)
-        proj = self.proj_hand if view in HAND_VIEWS else self.proj
+        proj = self.proj_hand.get(view, self.proj)
         _, _, rgba, _, _ = p.getCameraImage(
             self.size, self.size, view_matrix, proj, renderer=p.ER_TINY_RENDERER, physicsClientId=self.cid
         )

@@ -78,8 +78,8 @@ def test_a_hand_view_is_compared_on_its_fixed_cameras_placements():
     from sim.conditions import trial_conditions
 
     for placement in ("uniform", "demo_spots"):
-        for hand, camera in HAND_VIEWS.items():
-            assert trial_conditions(5, hand, "bowl", 2, placement) == trial_conditions(5, camera, "bowl", 2, placement)
+        for hand, view in HAND_VIEWS.items():
+            assert trial_conditions(5, hand, "bowl", 2, placement) == trial_conditions(5, view.camera, "bowl", 2, placement)
     assert trial_conditions(5, "side", "bowl", 2) != trial_conditions(5, "front", "bowl", 2)
 
 
@@ -102,7 +102,8 @@ def test_hand_views_see_the_object_relative_to_the_hand(scene):
         a, b = pixel_embed([start[view], other[view]])
         return 1.0 - float(a @ b)
 
-    for hand, camera in HAND_VIEWS.items():
+    for hand, view in HAND_VIEWS.items():
+        camera = view.camera
         assert distance(hand, both_moved) < 0.6 * distance(hand, hand_moved)
         assert distance(camera, both_moved) > distance(camera, hand_moved)
         assert distance(hand, both_moved) < 0.6 * distance(camera, both_moved)
