@@ -7,7 +7,7 @@ from typing import Sequence
 
 import numpy as np
 
-from sim.scene import CAMERAS, OBJECT_SPECS, OBJECTS, TABLE_Z, Conditions, camera_of
+from sim.scene import OBJECT_SPECS, OBJECTS, TABLE_Z, Conditions, camera_index
 
 PLACEMENTS = ("uniform", "demo_spots")
 SPOT_OFFSET_M = 0.02  # demo_spots: each axis off the demo's spot by up to this (the paper's hand re-set)
@@ -19,7 +19,7 @@ def trial_conditions(seed: int, view: str, obj: str, trial: int, placement: str 
     `uniform`: anywhere on the placement area; `demo_spots`: the demos' spots in a seeded order
     (each spot once before any twice), a few cm off, any yaw, cameras jittered. A hand view gets its
     fixed camera's conditions, so the two are compared on the same placements."""
-    camera = CAMERAS.index(camera_of(view))
+    camera = camera_index(view)
     rng = np.random.default_rng([seed, camera, OBJECTS.index(obj), trial])
     if placement == "uniform":
         return Conditions.test_draw(obj, rng)

@@ -31,14 +31,15 @@ CAMERAS = ("wrist", "side", "front")  # the physical cameras (each trial jitters
 
 @dataclass(frozen=True)
 class HandView:
-    """A fixed camera re-aimed at the hand: its eye, this field of view (the fixed cameras': 60
-    degrees), looking this far below the end effector (where the object is)."""
+    """A fixed camera re-aimed at the hand: its eye, this field of view (the fixed cameras':
+    CAMERA_FOV_DEG), looking this far below the end effector (where the object is)."""
 
     camera: str
     fov_deg: float
     aim_below_m: float
 
 
+CAMERA_FOV_DEG = 60.0
 HAND_VIEWS = {"side_hand": HandView("side", 40.0, 0.10), "front_hand": HandView("front", 30.0, 0.10)}
 VIEWS = CAMERAS + tuple(HAND_VIEWS)
 OBJECTS = ("bottle", "mug", "bowl")
@@ -56,6 +57,12 @@ MAX_STEP_M = 0.04  # the expert's (and any replayed) per-step translation is cli
 def camera_of(view: str) -> str:
     """The physical camera a view is rendered from (a hand view's fixed camera, else the view)."""
     return HAND_VIEWS[view].camera if view in HAND_VIEWS else view
+
+
+def camera_index(view: str) -> int:
+    """The physical camera's index, which seeds a trial's conditions: a hand view and its fixed
+    camera get the same ones (a paired comparison)."""
+    return CAMERAS.index(camera_of(view))
 
 
 @dataclass(frozen=True)
@@ -207,8 +214,8 @@ class PandaScene:
         self.down = p.getQuaternionFromEuler([math.pi, 0, 0])
         self.obj_id: Optional[int] = None
         self.cond: Optional[Conditions] = None
-        self.proj = p.computeProjectionMatrixFOV(60, 1.0, 0.02, 3.0)
-        self.proj_hand = {v: p.computeProjectionMatrixFOV(h.fov_deg, 1.0, 0.02, 3.0) for v, h in HAND_VIEWS.items()}
+        fov = {v: HAND_VIEWS[v].fov_deg if v in HAND_VIEWS else CAMERA_FOV_DEG for v in VIEWS}
+        self.projections = {v: p.computeProjectionMatrixFOV(fov[v], 1.0, 0.02, 3.0) for v in VIEWS}
         self.rest = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.79]
         self.ee = START_EE.copy()
 
@@ -320,9 +327,8 @@ class PandaScene:
         p = self.p
         eye, target, up = self.camera_pose(view)
         view_matrix = p.computeViewMatrix(eye, target, up)
-        proj = self.proj_hand.get(view, self.proj)
         _, _, rgba, _, _ = p.getCameraImage(
-            self.size, self.size, view_matrix, proj, renderer=p.ER_TINY_RENDERER, physicsClientId=self.cid
+            self.size, self.size, view_matrix, self.projections[view], renderer=p.ER_TINY_RENDERER, physicsClientId=self.cid
         )
         return np.asarray(rgba, np.uint8).reshape(self.size, self.size, 4)[..., :3].copy()
 

@@ -14,7 +14,7 @@ from flows.evaluation.memory import load_runtime, prepare_memory
 from runtime.factory import make_controller
 from sim.demos import write_push_demo
 from sim.push import BLOCK_START, PUSH_DATASET, TARGET, PushConditions, expert_push_actions, in_fresh_push_scene, run_push
-from sim.scene import CAMERAS, camera_of
+from sim.scene import camera_index
 
 
 def anchoring(root: str, cfg, views: Sequence[str], trials: int = 3) -> dict:
@@ -32,7 +32,7 @@ def anchoring(root: str, cfg, views: Sequence[str], trials: int = 3) -> dict:
         for view in views:
             ctrl = make_controller(cfg.controller_spec("rtcache", view, cfg.horizons[0]), memory, records, encoder)
             for trial in range(trials):
-                cond = PushConditions.test_draw(np.random.default_rng([cfg.seed, CAMERAS.index(camera_of(view)), trial, 7]))
+                cond = PushConditions.test_draw(np.random.default_rng([cfg.seed, camera_index(view), trial, 7]))
                 outcome = in_fresh_push_scene(
                     cfg.image_size, lambda scene, ctrl=ctrl, cond=cond, view=view: run_push(scene, ctrl, cond, view, ref)
                 )
