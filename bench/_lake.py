@@ -73,12 +73,11 @@ def episodes_table(ds: str, frames: int, length: int = EPISODE_LEN) -> pa.Table:
 def commit_synthetic_lake(root: str, blocks: Iterable[tuple[str, np.ndarray]], seed: int = 0, camera: str = "front") -> int:
     """Write each (dataset, unit vectors [n, 2176]) as that dataset's embeddings, steps and episodes
     files and commit them as a version with an embeddings artifact; returns the frame count."""
-    import pyarrow.parquet as pq
 
     from catalog.artifacts import Artifacts, DatasetRecord, EmbeddingsArtifact
     from catalog.drafts import config_hash
     from catalog.versions import VersionDraft, commit_version
-    from lake.files import FileEntry, lake_dir
+    from lake.files import FileEntry, lake_dir, write_parquet
     from schemas.lake import EMBEDDINGS
 
     lake = lake_dir(root)
@@ -90,8 +89,8 @@ def commit_synthetic_lake(root: str, blocks: Iterable[tuple[str, np.ndarray]], s
     def write(table, ds, name, arrow):
         rel = f"data/{table}/dataset={ds}/part-{name}.parquet"
         (lake / rel).parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(arrow, lake / rel, compression="none" if table == "embeddings" else "zstd")
-        files.append(FileEntry(table, ds, rel, arrow.num_rows, (lake / rel).stat().st_size))
+        size, digest = write_parquet(lake / rel, arrow, compression="none" if table == "embeddings" else "zstd")
+        files.append(FileEntry(table, ds, rel, arrow.num_rows, size, digest))
 
     total = 0
     for ds, vectors in blocks:

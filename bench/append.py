@@ -48,11 +48,10 @@ def _vectors(rng, n, dim) -> np.ndarray:
 
 def add_synthetic_background(root: str, frames: int, datasets: int, seed: int = 0) -> int:
     """Commit a version holding `frames` synthetic embedded frames over `datasets` datasets."""
-    import pyarrow.parquet as pq
 
     from catalog.artifacts import DatasetRecord
     from catalog.versions import VersionDraft, commit_version
-    from lake.files import FileEntry, lake_dir
+    from lake.files import FileEntry, lake_dir, write_parquet
     from schemas.lake import CENTROIDS, EMBEDDINGS, LOCAL_INDEX
     from transforms.ann import AnnParams, write_dataset_segments
     from transforms.sampling import priority, write_mmap_sidecars
@@ -67,8 +66,8 @@ def add_synthetic_background(root: str, frames: int, datasets: int, seed: int = 
     def write(table, ds, name, arrow):
         rel = f"data/{table}/dataset={ds}/part-{name}.parquet"
         (lake / rel).parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(arrow, lake / rel, compression="none" if table != "centroids" else "zstd")
-        e = FileEntry(table, ds, rel, arrow.num_rows, (lake / rel).stat().st_size)
+        size, digest = write_parquet(lake / rel, arrow, compression="none" if table != "centroids" else "zstd")
+        e = FileEntry(table, ds, rel, arrow.num_rows, size, digest)
         files.append(e)
         return e
 

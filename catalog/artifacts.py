@@ -246,6 +246,20 @@ class Artifacts:
     def with_ann(self, encoder: str, art: AnnArtifact) -> "Artifacts":
         return replace(self, ann={**self.ann, encoder: art})
 
+    def file_paths(self) -> dict[str, tuple[str, str]]:
+        """Every file the artifacts name (ANN segments, local-index sidecars), lake-relative:
+        path -> (kind, dataset). Their sizes and checksums are the manifest's `artifact_files`."""
+        out: dict[str, tuple[str, str]] = {}
+        for ann in self.ann.values():
+            for ds in ann.datasets:
+                for seg in ann.segments(ds):
+                    out.update({seg[k]: ("ann", ds) for k in ("vectors", "ids", "index") if k in seg})
+        for idx in self.index.values():
+            for ds, cams in idx.datasets.items():
+                for rec in cams.values():
+                    out.update({rec[k]: ("index", ds) for k in ("vectors", "ids", "centres") if k in rec})
+        return out
+
     def without_datasets(self, datasets: set[str]) -> "Artifacts":
         """Every trace of `datasets` removed (their frames were replaced: re-derive them)."""
         return Artifacts(

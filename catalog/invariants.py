@@ -1,7 +1,8 @@
 """What every lake version guarantees, checked before a commit makes it current and by `rtcache
 verify --lake` on an existing one:
 
-- files: every file the version lists exists, with the size the manifest recorded;
+- files: every file the version lists (its tables' and its artifacts': ANN segments, sample
+  sidecars) exists, with the size and the SHA-256 the manifest recorded (lake/checksums.py);
 - keys: `(dataset, episode_id)` unique in episodes, `(dataset, episode_id, step_id)` in steps,
   `(dataset, episode_id, step_id, camera)` in frames and, per encoder, in embeddings;
 - references: every step has its episode, every frame and every embedding its step;
@@ -18,6 +19,9 @@ from pathlib import Path
 from typing import Iterable, Optional
 
 from catalog.sql import sql_string_list
+from schemas.lake import LAKE_TABLES
+
+TABLE_FILES = set(LAKE_TABLES)  # Parquet files whose footer row count the manifest records
 
 KEYS = {
     "episodes": ("dataset", "episode_id"),
@@ -55,21 +59,45 @@ class FileDamage:
         return f"{self.path}: {self.problem} ({self.table} of dataset {self.dataset!r})"
 
 
-def file_damage(lake: Path, tables: dict, datasets: Optional[set[str]] = None) -> list[FileDamage]:
-    """Listed files that are missing or whose size is not the recorded one."""
+def file_damage(lake: Path, entries: Iterable, datasets: Optional[set[str]] = None) -> list[FileDamage]:
+    """Listed files (FileEntry rows: tables' and artifacts') missing or of another size than recorded."""
     out = []
-    for table, entries in sorted(tables.items()):
-        for entry in entries:
-            if datasets is not None and entry.dataset not in datasets:
-                continue
-            file_path = Path(lake) / entry.path
-            try:
-                size = file_path.stat().st_size
-            except FileNotFoundError:
-                out.append(FileDamage(str(file_path), entry.dataset, table, "missing"))
-                continue
-            if size != entry.bytes:
-                out.append(FileDamage(str(file_path), entry.dataset, table, f"{size} bytes, the manifest recorded {entry.bytes}"))
+    for entry in entries:
+        if datasets is not None and entry.dataset not in datasets:
+            continue
+        file_path = Path(lake) / entry.path
+        try:
+            size = file_path.stat().st_size
+        except FileNotFoundError:
+            out.append(FileDamage(str(file_path), entry.dataset, entry.table, "missing"))
+            continue
+        if size != entry.bytes:
+            out.append(
+                FileDamage(str(file_path), entry.dataset, entry.table, f"{size} bytes, the manifest recorded {entry.bytes}")
+            )
+    return out
+
+
+def checksum_damage(lake: Path, entries: Iterable) -> list[FileDamage]:
+    """Files whose content no longer has the checksum the manifest recorded (read in full; entries
+    without a recorded checksum, from manifests older than checksums, are skipped)."""
+    from lake.checksums import file_sha256
+
+    out = []
+    for entry in entries:
+        file_path = Path(lake) / entry.path
+        if not entry.sha256 or not file_path.is_file():
+            continue
+        got = file_sha256(file_path)
+        if got != entry.sha256:
+            out.append(
+                FileDamage(
+                    str(file_path),
+                    entry.dataset,
+                    entry.table,
+                    f"content changed: sha256 {got[:12]}…, the manifest recorded {entry.sha256[:12]}…",
+                )
+            )
     return out
 
 
@@ -126,25 +154,24 @@ def touched_datasets(parent_tables: dict, draft_tables: dict) -> set[str]:
     return out
 
 
-def footer_damage(lake: Path, tables: dict) -> list[FileDamage]:
-    """Files whose Parquet footer cannot be read or holds another row count than the manifest's."""
+def footer_damage(lake: Path, entries: Iterable) -> list[FileDamage]:
+    """Parquet files whose footer cannot be read or holds another row count than the manifest's."""
     import pyarrow.parquet as pq
 
     out = []
-    for table, entries in sorted(tables.items()):
-        for entry in entries:
-            file_path = Path(lake) / entry.path
-            if not file_path.is_file():
-                continue
-            try:
-                rows = pq.ParquetFile(file_path).metadata.num_rows
-            except Exception as exc:  # any reader error is the file's damage
-                out.append(
-                    FileDamage(str(file_path), entry.dataset, table, f"unreadable Parquet: {str(exc).splitlines()[0][:120]}")
-                )
-                continue
-            if rows != entry.rows:
-                out.append(FileDamage(str(file_path), entry.dataset, table, f"{rows} rows, the manifest recorded {entry.rows}"))
+    for entry in entries:
+        file_path = Path(lake) / entry.path
+        if not file_path.is_file() or not entry.path.endswith(".parquet") or entry.table not in TABLE_FILES:
+            continue
+        try:
+            rows = pq.ParquetFile(file_path).metadata.num_rows
+        except Exception as exc:  # any reader error is the file's damage
+            out.append(
+                FileDamage(str(file_path), entry.dataset, entry.table, f"unreadable Parquet: {str(exc).splitlines()[0][:120]}")
+            )
+            continue
+        if rows != entry.rows:
+            out.append(FileDamage(str(file_path), entry.dataset, entry.table, f"{rows} rows, the manifest recorded {entry.rows}"))
     return out
 
 
@@ -171,20 +198,36 @@ def ann_problems(lake: Path, tables: dict, artifacts, datasets: Iterable[str]) -
     return violations, damage
 
 
-def verify_lake(lake: Path, version) -> dict:
-    """Every check on every dataset of a version: damage by file, then key violations."""
-    damage = file_damage(lake, version.tables)
+def verify_lake(lake: Path, version, quick: bool = False) -> dict:
+    """Every check on every dataset of a version: damage by file (size, Parquet footer and, unless
+    `quick`, every recorded checksum recomputed), then key violations of the intact datasets."""
+    import time
+
+    entries = version.all_files()
+    damage = file_damage(lake, entries)
     damaged = {d.path for d in damage}
-    damage += [d for d in footer_damage(lake, version.tables) if d.path not in damaged]
-    intact = {ds for ds in {e.dataset for es in version.tables.values() for e in es} if not any(d.dataset == ds for d in damage)}
+    damage += [d for d in footer_damage(lake, entries) if d.path not in damaged]
+    hashed = [e for e in entries if e.sha256 and str(Path(lake) / e.path) not in {d.path for d in damage}]
+    t0 = time.perf_counter()
+    if not quick:
+        damage += checksum_damage(lake, hashed)
+    hash_s = time.perf_counter() - t0
+    intact = {ds for ds in {e.dataset for e in entries} if not any(d.dataset == ds for d in damage)}
     violations = key_violations(lake, version.tables, intact)
     ann_violations, ann_damage = ann_problems(lake, version.tables, version.artifacts, intact)
     violations += ann_violations
     damage += ann_damage
+    hashed_bytes = 0 if quick else sum(e.bytes for e in hashed)
     return {
         "version": version.id,
         "ok": not damage and not violations,
         "damaged_files": [{"path": d.path, "table": d.table, "dataset": d.dataset, "problem": d.problem} for d in damage],
         "violations": [{"table": v.table, "dataset": v.dataset, "rule": v.rule, "count": v.count} for v in violations],
         "datasets_checked": sorted(intact),
+        "files": len(entries),
+        "checksums": "sizes only (--quick)" if quick else "verified",
+        "files_hashed": 0 if quick else len(hashed),
+        "files_without_checksum": sum(1 for e in entries if not e.sha256),
+        "bytes_hashed": hashed_bytes,
+        "hash_mb_per_s": round(hashed_bytes / 1e6 / hash_s, 1) if hashed_bytes and hash_s > 0 else None,
     }

@@ -17,7 +17,7 @@ import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable, Iterator, Optional
+from typing import Any, Callable, Iterator, Optional, Sequence
 
 from catalog.artifacts import Artifacts, DatasetRecord
 from lake.faults import kill_point
@@ -44,9 +44,15 @@ class Version:
     tables: dict[str, list[FileEntry]]
     schema_version: str = LAKE_SCHEMA_VERSION
     artifacts: Artifacts = field(default_factory=Artifacts)
+    # the files the artifacts name (ANN segments, sample sidecars): size and checksum, table = "ann" | "index"
+    artifact_files: list[FileEntry] = field(default_factory=list)
 
     def files(self, table: str) -> list[FileEntry]:
         return list(self.tables.get(table, []))
+
+    def all_files(self) -> list[FileEntry]:
+        """Every file the version lists: its tables' and its artifacts'."""
+        return [e for t in sorted(self.tables) for e in self.tables[t]] + list(self.artifact_files)
 
     def counts(self) -> dict[str, int]:
         return {t: sum(e.rows for e in self.tables.get(t, [])) for t in self.tables}
@@ -66,12 +72,14 @@ class Version:
             "counts": self.counts(),
             "tables": {t: [e.to_dict() for e in entries] for t, entries in self.tables.items()},
             "artifacts": self.artifacts.to_dict(),
+            "artifact_files": [e.to_dict() for e in self.artifact_files],
         }
 
     def summary(self) -> dict[str, Any]:
         """What `rtcache versions` shows: lineage, hashes, inputs and counts (no file lists)."""
         doc = self.to_dict()
         doc.pop("tables")
+        doc.pop("artifact_files")
         return doc
 
     @staticmethod
@@ -89,6 +97,7 @@ class Version:
             tables={t: [FileEntry.from_dict(e) for e in entries] for t, entries in doc.get("tables", {}).items()},
             schema_version=doc.get("schema_version", "?"),
             artifacts=Artifacts.from_dict(doc.get("artifacts")),
+            artifact_files=[FileEntry.from_dict(e) for e in doc.get("artifact_files", [])],
         )
 
 
@@ -207,6 +216,27 @@ class VersionDraft:
     inputs: list[dict[str, Any]]
     config_hash: str
     artifacts: Artifacts = field(default_factory=Artifacts)
+    artifact_files: list[FileEntry] = field(default_factory=list)  # entries of artifact files the writer hashed
+
+
+def artifact_entries(lake: Path, parent: Optional[Version], draft: VersionDraft) -> list[FileEntry]:
+    """The size and checksum of every file the draft's artifacts name: the parent's record for a
+    file it carries over, the writer's for one hashed as it was written, else read once now (a
+    small sidecar, an append's segment, or a manifest from before checksums)."""
+    from lake.checksums import file_sha256
+
+    known = {e.path: e for e in (parent.artifact_files if parent else [])}
+    known.update({e.path: e for e in draft.artifact_files})
+    out = []
+    for path, (kind, dataset) in sorted(draft.artifacts.file_paths().items()):
+        entry = known.get(path)
+        if entry is None:
+            full = lake / path
+            if not full.is_file():
+                raise RTCacheError(f"refusing the commit: {full}: missing ({kind} file of dataset {dataset!r})")
+            entry = FileEntry(kind, dataset, path, 0, full.stat().st_size, file_sha256(full))
+        out.append(FileEntry(kind, dataset, path, entry.rows, entry.bytes, entry.sha256))
+    return out
 
 
 def commit_version(root: str | Path, build: Callable[[Optional[Version]], Optional[VersionDraft]]) -> tuple[Version, bool]:
@@ -231,7 +261,8 @@ def commit_version(root: str | Path, build: Callable[[Optional[Version]], Option
             carried = {e.path for es in parent.tables.values() for e in es} & {e.path for es in tables.values() for e in es}
             if carried:
                 require_readable(parent)  # never a version mixing two schemas' files
-        check_draft(root, parent, draft, tables)
+        artifact_files = artifact_entries(lake_dir(root), parent, draft)
+        check_draft(root, parent, draft, tables, artifact_files)
         version = Version(
             id=f"v{seq}",
             seq=seq,
@@ -244,6 +275,7 @@ def commit_version(root: str | Path, build: Callable[[Optional[Version]], Option
             datasets=dict(sorted(draft.datasets.items())),
             tables=tables,
             artifacts=draft.artifacts,
+            artifact_files=artifact_files,
         )
         versions_dir = _versions_dir(root)
         versions_dir.mkdir(parents=True, exist_ok=True)
@@ -252,18 +284,45 @@ def commit_version(root: str | Path, build: Callable[[Optional[Version]], Option
         return version, True
 
 
-def check_draft(root: str | Path, parent: Optional[Version], draft: VersionDraft, tables: dict[str, list[FileEntry]]) -> None:
+COMMIT_HASH_BUDGET_ENV = "RTCACHE_COMMIT_HASH_MB"  # carried-over bytes a commit re-hashes in full (default 1024)
+
+
+def check_draft(
+    root: str | Path,
+    parent: Optional[Version],
+    draft: VersionDraft,
+    tables: dict[str, list[FileEntry]],
+    artifact_files: Sequence[FileEntry] = (),
+) -> None:
     """Refuse a draft that lists a missing or changed file, or breaks a key invariant of a dataset
-    it touched (catalog/invariants.py); the current version stays as it was."""
-    from catalog.invariants import ann_problems, file_damage, key_violations, touched_datasets
+    it touched (catalog/invariants.py); the current version stays as it was.
+
+    Every listed file is checked for its size; the files carried over from the parent are also
+    re-hashed in full when they total at most $RTCACHE_COMMIT_HASH_MB (1024) MB, else their
+    Parquet footers are read (row counts): a larger lake's full check is `rtcache verify --lake`.
+    New files were hashed as they were written."""
+    from catalog.invariants import ann_problems, checksum_damage, file_damage, footer_damage, key_violations, touched_datasets
 
     lake = lake_dir(root)
-    damage = file_damage(lake, tables)
+    entries = [e for t in sorted(tables) for e in tables[t]] + list(artifact_files)
+    damage = file_damage(lake, entries)
+    if not damage and parent is not None:
+        before = {(e.path, e.sha256) for e in parent.all_files()}
+        carried = [e for e in entries if (e.path, e.sha256) in before]
+        budget = float(os.environ.get(COMMIT_HASH_BUDGET_ENV, "1024")) * 1e6
+        if sum(e.bytes for e in carried) <= budget:
+            damage = checksum_damage(lake, carried)
+        else:
+            damage = footer_damage(lake, [e for e in carried if e.path.endswith(".parquet")])
     if damage:
         first = damage[0]
         record = draft.datasets.get(first.dataset)
         source = record.source if record else None
-        hint = f"; re-ingest it to repair the dataset (rtcache ingest --source {source})" if source else ""
+        hint = (
+            f"; re-ingest it to repair the dataset (rtcache ingest --source {source}, or rtcache ingest --repair)"
+            if source
+            else ""
+        )
         more = f" (and {len(damage) - 1} more damaged files)" if len(damage) > 1 else ""
         raise RTCacheError(f"refusing the commit: {first.message()}{more}{hint}")
     touched = touched_datasets(parent.tables if parent else {}, tables)

@@ -227,8 +227,9 @@ def fold_encoder(
     )
     ann = artifacts.ann.get(info.name)
     if ann is not None and new_emb:
-        segs = write_dataset_segments(lake, info.name, dataset, new_emb, "append", AnnParams(**ann.params), staging)
-        publish_staged(lake, staged_entries(lake, staging, dataset, segs), staging)
+        sums: dict = {}
+        segs = write_dataset_segments(lake, info.name, dataset, new_emb, "append", AnnParams(**ann.params), staging, sums)
+        publish_staged(lake, staged_entries(staging, dataset, segs, sums), staging)  # hashed again at the commit: small
         artifacts = artifacts.with_ann(info.name, ann.with_segments(dataset, segs, new_emb))
     return artifacts, fold_pub, old_files
 

@@ -137,15 +137,22 @@ def cmd_fixtures(args) -> int:
 
 def cmd_ingest(args) -> int:
     from flows.ingest import ingest_flow
+    from schemas.errors import RTCacheError
 
+    if not args.source and not args.repair:
+        raise RTCacheError("ingest: --source DIR is required (or --repair, to re-ingest the damaged datasets)")
     report = ingest_flow(
-        sources=list(args.source),
+        sources=list(args.source or []),
         specs=list(args.spec or []),
         root=args.root,
         pipeline_args=_pipeline_args(args),
         progress=not args.json,
         splits=_names(args.split),
+        repair=args.repair,
     )
+    if report.get("nothing_damaged"):
+        _emit(args, report, f"version {report['version']}: every file intact (sizes and checksums); nothing to repair")
+        return 0
     rows = [{"dataset": n, **d} for n, d in report["datasets"].items()]
     head = f"version {report['version']} (parent {report['parent']}), content hash {report['content_hash'][:16]}" + (
         "" if report["created"] else " [unchanged: nothing new to commit]"
@@ -162,7 +169,13 @@ def cmd_ingest(args) -> int:
         "frames",
         "frames_dummy",
     ]
-    _emit(args, report, head + "\n" + _table_text(rows, cols))
+    notes = [f"repaired: {p}" for p in report.get("repaired", [])]
+    notes += [
+        f"{ds}: a damaged embeddings/index file cannot come from the source: its derived data was dropped; "
+        f"rebuild it with `rtcache embed` and `rtcache index` (or `rtcache build`)"
+        for ds in report.get("derived_dropped", [])
+    ]
+    _emit(args, report, "\n".join([head, _table_text(rows, cols), *notes]))
     return 0
 
 
@@ -464,11 +477,19 @@ def _verify_lake(args) -> int:
     from catalog.versions import get_version
     from lake.files import lake_dir
 
-    result = verify_lake(lake_dir(args.root), get_version(args.root, args.version))
+    result = verify_lake(lake_dir(args.root), get_version(args.root, args.version), quick=args.quick)
     lines = [f"damaged: {d['path']}: {d['problem']} ({d['table']} of {d['dataset']})" for d in result["damaged_files"]]
     lines += [f"violation: {v['table']} of {v['dataset']}: {v['count']} {v['rule']}" for v in result["violations"]]
     lines.append(
-        f"{'OK' if result['ok'] else 'DAMAGED'}: version {result['version']}, {len(result['datasets_checked'])} datasets' keys checked"
+        f"{'OK' if result['ok'] else 'DAMAGED'}: version {result['version']}, {result['files']} files "
+        f"({result['checksums']}: {result['files_hashed']} checksums, {result['bytes_hashed'] / 1e6:.1f} MB"
+        + (f" at {result['hash_mb_per_s']} MB/s" if result["hash_mb_per_s"] else "")
+        + (
+            f"; {result['files_without_checksum']} files from before checksums: sizes only"
+            if result["files_without_checksum"]
+            else ""
+        )
+        + f"), {len(result['datasets_checked'])} datasets' keys checked"
     )
     _emit(args, result, "\n".join(lines))
     return 0 if result["ok"] else EXIT_MISMATCH
@@ -757,7 +778,13 @@ def build_parser() -> argparse.ArgumentParser:
     fixtures_cmd.set_defaults(func=cmd_fixtures)
 
     ingest_cmd = sub.add_parser("ingest", parents=[common, beam_opts], help="ingest RLDS builder dirs into a new lake version")
-    ingest_cmd.add_argument("--source", action="append", required=True, help="tfds builder directory (repeatable)")
+    ingest_cmd.add_argument("--source", action="append", help="tfds builder directory (repeatable)")
+    ingest_cmd.add_argument(
+        "--repair",
+        action="store_true",
+        help="check every dataset of the current version (sizes and checksums) and re-ingest the damaged ones "
+        "from their recorded sources (or the --source given); reports what it repaired",
+    )
     ingest_cmd.add_argument("--spec", action="append", help="dataset spec file, JSON or YAML (repeatable)")
     ingest_cmd.add_argument("--split", default=None, help="comma-separated tfds splits to read (default: every split)")
     ingest_cmd.set_defaults(func=cmd_ingest, orchestrated=True)
@@ -842,8 +869,10 @@ def build_parser() -> argparse.ArgumentParser:
     verify_cmd.add_argument(
         "--lake",
         action="store_true",
-        help="check the lake version itself: every listed file present and intact, keys unique, references whole",
+        help="check the lake version itself: every listed file present and intact (its SHA-256 recomputed), keys unique, "
+        "references whole",
     )
+    verify_cmd.add_argument("--quick", action="store_true", help="with --lake: sizes and Parquet footers only, no checksum")
     verify_cmd.set_defaults(func=cmd_verify)
 
     server_cmd = sub.add_parser("server", parents=[common], help="the local Prefect server rtcache starts on first use")

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from typing import Any, Optional
 
 import pyarrow.parquet as pq
@@ -107,7 +107,8 @@ def commit_index_task(
         if parent is None or sorted(_embeddings_outputs(parent, params.encoder)) != source_outputs:
             raise RTCacheError(f"the embeddings of {params.encoder!r} changed since {built_from.id}; run `rtcache index` again")
         published = publish_staged(lake, files, staging)  # under the commit lock (see gc)
-        segments = segments_from_entries(e for e in published if e.table in ANN_TABLES)
+        ann_files = [e for e in published if e.table in ANN_TABLES]  # hashed as they were written
+        segments = segments_from_entries(ann_files)
         published = [e for e in published if e.table not in ANN_TABLES]
         sidecars = write_mmap_sidecars(lake, published, params)
         stats.update(index_stats(lake, published, sidecars, params))
@@ -124,7 +125,8 @@ def commit_index_task(
         )
         ann = AnnArtifact.from_dict({"params": asdict(AnnParams()), "built_from": source_outputs, "datasets": segments})
         artifacts = parent.artifacts.with_index(params.encoder, index).with_ann(params.encoder, ann)
-        return add_files(parent, "index", published, artifacts, drop=lambda e: e.path in old)
+        draft = add_files(parent, "index", published, artifacts, drop=lambda e: e.path in old)
+        return replace(draft, artifact_files=ann_files)
 
     version, created = commit_version(root, build)
     remove_staging(lake, staging)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import time
 from dataclasses import replace
-from pathlib import Path
 from typing import Any, Optional, Sequence
 
 from prefect import flow, task
@@ -71,7 +70,9 @@ def _dataset_records(plans: list[DatasetPlan], files: list[FileEntry], lake) -> 
 
 
 @task(name="commit-ingest", cache_policy=NO_CACHE)
-def commit_task(root: str, plans: list[DatasetPlan], files: list[FileEntry], staging: str) -> tuple[Version, bool]:
+def commit_task(
+    root: str, plans: list[DatasetPlan], files: list[FileEntry], staging: str, repairing: bool = False
+) -> tuple[Version, bool]:
     kill_point("ingest:staged")
     records = _dataset_records(plans, files, lake_dir(root))
     inputs = [p.input_record() for p in plans]
@@ -81,6 +82,8 @@ def commit_task(root: str, plans: list[DatasetPlan], files: list[FileEntry], sta
         # a file that is published but not yet listed
         published = publish_staged(lake_dir(root), files, staging)
         kill_point("ingest:published")
+        if repairing and _rewrites_in_place(parent, set(records), published):
+            return None  # the damaged files are rewritten as they were: the version (and its embeddings) stands
         return replace_datasets(parent, "ingest", records, published, inputs)
 
     version, created = commit_version(root, build)
@@ -94,11 +97,35 @@ def _same_inputs(plans: list[DatasetPlan], current: Optional[Version]) -> bool:
     )
 
 
-def _damaged(root: str, plans: list[DatasetPlan], current: Optional[Version]) -> list[str]:
-    """Files of these datasets the current version lists but the lake lacks (or holds changed)."""
-    from catalog.invariants import file_damage
+def damaged_files(root: str, datasets: set[str], current: Optional[Version]) -> list:
+    """Files of these datasets (tables and artifacts) the current version lists but the lake lacks or
+    holds changed: size, then the full checksum (the cost of reading the dataset's lake files once,
+    which an ingest of its source matches: it hashes every source shard)."""
+    from catalog.invariants import checksum_damage, file_damage
 
-    return [d.path for d in file_damage(lake_dir(root), current.tables, {p.name for p in plans})] if current else []
+    if current is None:
+        return []
+    lake = lake_dir(root)
+    entries = [e for e in current.all_files() if e.dataset in datasets]
+    damage = file_damage(lake, entries)
+    bad = {d.path for d in damage}
+    return damage + checksum_damage(lake, [e for e in entries if str(lake / e.path) not in bad])
+
+
+SOURCE_TABLES = ("episodes", "steps", "frames", "quarantine", "duplicates")  # what an ingest writes from the source
+
+
+def _has_embeddings(version: Optional[Version], dataset: str) -> bool:
+    return version is not None and any(e.dataset == dataset for e in version.files("embeddings"))
+
+
+def _rewrites_in_place(parent: Optional[Version], names: set[str], files: list[FileEntry]) -> bool:
+    """The re-ingest wrote exactly the lake-table files the parent lists for these datasets, byte for
+    byte (same paths, same checksums): the version is whole again with no new commit."""
+    if parent is None:
+        return False
+    before = {(e.path, e.sha256) for t in SOURCE_TABLES for e in parent.files(t) if e.dataset in names}
+    return bool(before) and all(e.sha256 for e in files) and before == {(e.path, e.sha256) for e in files}
 
 
 def ingest_report(
@@ -137,23 +164,41 @@ def ingest_flow(
     pipeline_args: Optional[list[str]] = None,
     progress: bool = False,
     splits: Optional[list[str]] = None,
+    repair: bool = False,
 ) -> dict[str, Any]:
     """Ingest RLDS builder dirs into a new lake version under `root` (a no-op if nothing changed);
-    every split of each source, or only `splits`."""
+    every split of each source, or only `splits`. `repair` with no sources: the datasets of the
+    current version whose files are damaged, from the sources their records name."""
     t0 = time.perf_counter()
-    plans = plan_task(sources, specs or [], splits)
     current = current_version(root)
-    damaged = _damaged(root, plans, current)
-    if _same_inputs(plans, current) and not damaged:
-        return ingest_report(current, [p.name for p in plans], False, time.perf_counter() - t0)
+    if repair and not sources:
+        if current is None:
+            raise RTCacheError(f"{lake_dir(root)}: no lake version to repair")
+        damage = damaged_files(root, set(current.datasets), current)
+        sources = sorted({current.datasets[d.dataset].source for d in damage if d.dataset in current.datasets})
+        if not sources:
+            return {"version": current.id, "nothing_damaged": True, "repaired": [], "derived_dropped": []}
+    plans = plan_task(sources, specs or [], splits)
+    names = {p.name for p in plans}
+    damage = damaged_files(root, names, current)
+    same = _same_inputs(plans, current)
+    if same and not damage:
+        return {**ingest_report(current, [p.name for p in plans], False, time.perf_counter() - t0), "repaired": []}
     staging = f"staging/{time.time_ns()}-{os.getpid()}"
     try:
         files = pipeline_task(plans, root, staging, pipeline_args or [], progress)
-        version, created = commit_task(root, plans, files, staging)
+        in_place = same and all(d.table in SOURCE_TABLES for d in damage)  # derived damage: drop and rebuild
+        version, created = commit_task(root, plans, files, staging, repairing=in_place)
     finally:
         remove_staging(lake_dir(root), staging)
     report = ingest_report(version, [p.name for p in plans], created, time.perf_counter() - t0, current)
-    # a damaged dataset re-ingested from the same inputs: its files are rewritten (their names derive
-    # from their content), so the very version is whole again
-    report["repaired"] = [p for p in damaged if Path(p).is_file()]
+    # a damaged dataset re-ingested from the same inputs: its lake files are rewritten (their names
+    # derive from their content) and, byte for byte the same, the very version is whole again; a
+    # damaged embeddings, index or ANN file cannot come from the source: that dataset's derived data
+    # is dropped in a new version, which `rtcache embed` and `rtcache index` (or `rtcache build`) rebuild
+    still = {d.path for d in damaged_files(root, names, version)}
+    report["repaired"] = sorted(d.path for d in damage if d.table in SOURCE_TABLES and d.path not in still)
+    report["derived_dropped"] = (
+        sorted(ds for ds in names if _has_embeddings(current, ds) and not _has_embeddings(version, ds)) if created else []
+    )
     return report

@@ -8,13 +8,14 @@ from __future__ import annotations
 import hashlib
 import os
 import shutil
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Iterable
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from lake.checksums import HashingFile, file_sha256
 from schemas.lake import LAKE_TABLES
 from schemas.names import check_name, inside
 
@@ -28,13 +29,26 @@ class FileEntry:
     path: str
     rows: int
     bytes: int
+    sha256: str = ""  # computed while the file was written (lake/checksums.py); "" in older manifests
 
     def to_dict(self) -> dict:
         return asdict(self)
 
     @staticmethod
     def from_dict(doc: dict) -> "FileEntry":
-        return FileEntry(doc["table"], doc["dataset"], doc["path"], int(doc["rows"]), int(doc["bytes"]))
+        return FileEntry(
+            doc["table"], doc["dataset"], doc["path"], int(doc["rows"]), int(doc["bytes"]), str(doc.get("sha256") or "")
+        )
+
+    def moved(self, path: str) -> "FileEntry":
+        return replace(self, path=path)
+
+
+def entry_of(lake: str | Path, table: str, dataset: str, rel: str, rows: int) -> FileEntry:
+    """The entry of a file already written under the lake by a writer that could not hash it as it
+    wrote (it is read once, from the page cache)."""
+    path = Path(lake) / rel
+    return FileEntry(table, dataset, rel, int(rows), path.stat().st_size, file_sha256(path))
 
 
 INCOMPRESSIBLE = {"jpeg", "vector"}
@@ -67,16 +81,23 @@ def write_partition_file(
     # spend no CPU on compression, dictionaries or statistics for them; zstd for everything else
     compression = {f.name: ("none" if f.name in INCOMPRESSIBLE else "zstd") for f in schema}
     plain = [f.name for f in schema if f.name not in INCOMPRESSIBLE]
-    pq.write_table(
-        arrow,
+    size, digest = write_parquet(
         tmp,
+        arrow,
         compression=compression,
         use_dictionary=plain,
         write_statistics=plain,
         row_group_size=4096 if table == "frames" else 65536,
     )
     os.replace(tmp, path)
-    return FileEntry(table, dataset, rel, arrow.num_rows, path.stat().st_size)
+    return FileEntry(table, dataset, rel, arrow.num_rows, size, digest)
+
+
+def write_parquet(path: str | Path, arrow: pa.Table, **options) -> tuple[int, str]:
+    """Write a Parquet file, hashing the bytes as they go out (no second read): (bytes, sha256)."""
+    with HashingFile(path) as out:
+        pq.write_table(arrow, out, **options)
+    return out.size, out.digest
 
 
 def publish_staged(lake: str | Path, staged: Iterable[FileEntry], staging_subdir: str) -> list[FileEntry]:
@@ -94,7 +115,7 @@ def publish_staged(lake: str | Path, staged: Iterable[FileEntry], staging_subdir
             os.replace(src, dst)
         elif not dst.exists():
             raise FileNotFoundError(f"staged file vanished: {src}")
-        out.append(FileEntry(entry.table, entry.dataset, rel, entry.rows, entry.bytes))
+        out.append(entry.moved(rel))
     return out
 
 

@@ -97,24 +97,39 @@ def segment_base(encoder: str, dataset: str, camera: str, key: str) -> str:
 
 
 def write_segment(
-    out_dir: str | Path, base: str, vectors: np.ndarray, episode_ids: list[str], step_ids: np.ndarray, params: AnnParams
+    out_dir: str | Path,
+    base: str,
+    vectors: np.ndarray,
+    episode_ids: list[str],
+    step_ids: np.ndarray,
+    params: AnnParams,
+    checksums: Optional[dict[str, tuple[int, str]]] = None,
 ) -> dict[str, Any]:
     """Write one segment's files at out_dir/base.* (out_dir: the lake, or a staging folder in it);
-    returns its artifact record, paths relative to out_dir (the lake-relative paths once published)."""
+    returns its artifact record, paths relative to out_dir (the lake-relative paths once published).
+    `checksums` (when given) receives each file's (bytes, sha256), taken as it is written (the
+    usearch file, which usearch writes itself, is hashed right after, from the page cache)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
+
+    from lake.checksums import HashingFile, file_sha256
 
     out_dir = Path(out_dir)
     inside(out_dir, base).parent.mkdir(parents=True, exist_ok=True)
     v16 = np.ascontiguousarray(vectors, np.float16)
-    np.save(out_dir / f"{base}.f16.npy", v16)
-    pq.write_table(
-        pa.table({"episode_id": pa.array(episode_ids, pa.string()), "step_id": pa.array(np.asarray(step_ids), pa.int32())}),
-        out_dir / f"{base}.ids.parquet",
-    )
+    sums = checksums if checksums is not None else {}
+    with HashingFile(out_dir / f"{base}.f16.npy") as out:
+        np.save(out, v16)
+    sums[f"{base}.f16.npy"] = (out.size, out.digest)
+    ids = pa.table({"episode_id": pa.array(episode_ids, pa.string()), "step_id": pa.array(np.asarray(step_ids), pa.int32())})
+    with HashingFile(out_dir / f"{base}.ids.parquet") as out:
+        pq.write_table(ids, out)
+    sums[f"{base}.ids.parquet"] = (out.size, out.digest)
     info: dict[str, Any] = {"vectors": f"{base}.f16.npy", "ids": f"{base}.ids.parquet", "rows": int(len(v16))}
     if len(v16) >= params.min_rows:
-        build_hnsw(v16, params).save(str(out_dir / f"{base}.usearch"))
+        path = out_dir / f"{base}.usearch"
+        build_hnsw(v16, params).save(str(path))
+        sums[f"{base}.usearch"] = (path.stat().st_size, file_sha256(path))
         info["index"] = f"{base}.usearch"
     return info
 
@@ -135,7 +150,14 @@ def block_rows(table) -> dict[str, tuple[np.ndarray, list[str], np.ndarray]]:
 
 
 def write_dataset_segments(
-    lake: str | Path, encoder: str, dataset: str, paths: list[str], key: str, params: AnnParams, out_prefix: str = ""
+    lake: str | Path,
+    encoder: str,
+    dataset: str,
+    paths: list[str],
+    key: str,
+    params: AnnParams,
+    out_prefix: str = "",
+    checksums: Optional[dict[str, tuple[int, str]]] = None,
 ) -> dict[str, list[dict[str, Any]]]:
     """One segment per camera of `dataset` from its embeddings files (lake-relative `paths`), written
     under lake/out_prefix (a staging folder; `staged_entries` lists them for publish_staged)."""
@@ -154,20 +176,23 @@ def write_dataset_segments(
                 eps,
                 steps,
                 params,
+                checksums,
             )
         ]
         for cam, (vec, eps, steps) in block_rows(table).items()
     }
 
 
-def staged_entries(lake: str | Path, staging: str, dataset: str, segments: dict[str, list[dict[str, Any]]]) -> list:
-    """FileEntry rows (tables ANN_TABLES) of one dataset's segment files staged under lake/staging:
-    what publish_staged moves into place and `segments_from_entries` reads back."""
+def staged_entries(
+    staging: str, dataset: str, segments: dict[str, list[dict[str, Any]]], checksums: dict[str, tuple[int, str]]
+) -> list:
+    """FileEntry rows (tables ANN_TABLES) of one dataset's segment files staged under lake/staging,
+    with the (bytes, sha256) `write_segment` took: what publish_staged moves into place and
+    `segments_from_entries` reads back."""
     from lake.files import FileEntry
 
-    lake = Path(lake)
     return [
-        FileEntry(table, dataset, f"{staging}/{seg[key]}", seg["rows"], (lake / staging / seg[key]).stat().st_size)
+        FileEntry(table, dataset, f"{staging}/{seg[key]}", seg["rows"], *checksums[seg[key]])
         for segs in segments.values()
         for seg in segs
         for table, (_, key) in SUFFIXES.items()

@@ -147,8 +147,9 @@ class WriteAnnSegmentsFn(beam.DoFn):
         dataset, paths = kv
         lake = Path(self._lake)
         rel = [str(Path(p).resolve().relative_to(lake.resolve())) for p in sorted(paths)]
-        segments = write_dataset_segments(lake, self._encoder, dataset, rel, "index", self._params, self._subdir)
-        yield from staged_entries(lake, self._subdir, dataset, segments)
+        sums: dict = {}
+        segments = write_dataset_segments(lake, self._encoder, dataset, rel, "index", self._params, self._subdir, sums)
+        yield from staged_entries(self._subdir, dataset, segments, sums)
 
 
 class BuildIndex(beam.PTransform):
