@@ -38,7 +38,7 @@ import time
 from pathlib import Path
 from typing import Optional
 
-from lake.processes import pid_alive
+from lake.processes import die_with_parent, pid_alive, write_private
 
 SOCKET = "rtcache-runner.sock"
 STATE = "rtcache-runner.json"
@@ -91,10 +91,17 @@ def fingerprint() -> str:
 
 
 def read_runner_state(home: Optional[Path] = None) -> Optional[dict]:
+    """The runner's state file; one left by a runner that died (kill -9) is removed, with its socket."""
+    home = home or _home()
     try:
-        return json.loads(((home or _home()) / STATE).read_text())
+        state = json.loads((home / STATE).read_text())
     except (OSError, ValueError):
         return None
+    if not isinstance(state, dict) or not isinstance(state.get("pid"), int) or not pid_alive(state["pid"]):
+        (home / STATE).unlink(missing_ok=True)
+        (home / SOCKET).unlink(missing_ok=True)
+        return None
+    return state
 
 
 def enabled() -> bool:
@@ -121,8 +128,10 @@ def _spawn() -> None:
         return
     if state and pid_alive(state["pid"]):  # a stale runner (the code changed): replace it
         os.kill(state["pid"], signal.SIGTERM)
-    home.mkdir(parents=True, exist_ok=True)
-    log = open(home / LOG, "ab")
+    from flows.server import private_file, private_home
+
+    private_home(home)
+    log = private_file(home / LOG)
     env = {k: v for k, v in os.environ.items() if k not in (CHILD, "PREFECT_API_URL")}
     proc = subprocess.Popen(
         [sys.executable, "-m", "flows.runner_process"],
@@ -132,8 +141,9 @@ def _spawn() -> None:
         start_new_session=True,
         cwd=str(REPO),
         env={**env, "PREFECT_HOME": str(home)},
+        umask=0o077,
     )
-    (home / STARTING).write_text(str(proc.pid))
+    write_private(home / STARTING, str(proc.pid))
 
 
 def _start_later() -> None:
@@ -186,7 +196,11 @@ def _wait(sock: socket.socket) -> int:
             except InterruptedError:
                 continue
             if not chunk:
-                print("rtcache: the warm runner went away while running the command", file=sys.stderr)
+                print(
+                    "rtcache: the warm runner went away while running the command, and the command died with it "
+                    "(a commit it had not finished never lands; `rtcache versions` shows the current version)",
+                    file=sys.stderr,
+                )
                 return 3
             buf += chunk
     finally:
@@ -255,18 +269,24 @@ class Runner:
             conn.close()
             return
         self.last_active = time.time()
+        runner_pid = os.getpid()
         pid = os.fork()
         if pid == 0:
-            self._child(request, fds, conn)  # never returns
+            self._child(request, fds, conn, runner_pid)  # never returns
         for fd in fds:
             os.close(fd)
-        print(f"rtcache runner: pid {pid} runs {' '.join(request['argv'])}", file=sys.stderr, flush=True)
+        from warehouse.secrets import redact_argv
+
+        print(f"rtcache runner: pid {pid} runs {' '.join(redact_argv(request['argv']))}", file=sys.stderr, flush=True)
         self.children[pid] = conn
         self.by_sock[conn] = pid
         self.sel.register(conn, selectors.EVENT_READ, "caller")
 
-    def _child(self, request: dict, fds: list[int], conn: socket.socket) -> None:
+    def _child(self, request: dict, fds: list[int], conn: socket.socket, runner_pid: int) -> None:
         code = 3
+        die_with_parent(signal.SIGKILL)  # a command never outlives its runner (its caller was told it died)
+        if os.getppid() != runner_pid:  # the runner died before the line above
+            os._exit(3)
         try:
             self.listener.close()
             for other in list(self.by_sock):
@@ -403,7 +423,10 @@ def status(home: Optional[Path] = None) -> dict:
 def main(command) -> int:
     """Preload, listen, serve commands with `command(argv) -> exit code` until idle or stopped."""
     home = _home()
-    home.mkdir(parents=True, exist_ok=True)
+    os.umask(0o077)  # everything the runner and its children write under PREFECT_HOME: 0600
+    from flows.server import private_home
+
+    private_home(home)
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     mode = os.environ.get("RTCACHE_RUNNER_PRELOAD", "all")
@@ -424,9 +447,7 @@ def main(command) -> int:
         os.umask(old)
     listener.listen(16)
     state = {"pid": os.getpid(), "fingerprint": fingerprint(), "python": sys.executable, "started": time.time(), "preload": mode}
-    tmp = home / f".{STATE}.tmp{os.getpid()}"
-    tmp.write_text(json.dumps(state))
-    os.replace(tmp, home / STATE)
+    write_private(home / STATE, json.dumps(state))
     (home / STARTING).unlink(missing_ok=True)
     try:
         Runner(home, command).serve(listener)

@@ -34,7 +34,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Optional
 
-from lake.processes import pid_alive
+from lake.processes import die_with_parent, pid_alive, write_private
 from schemas.errors import RTCacheError
 
 STATE = "rtcache-server.json"
@@ -80,6 +80,26 @@ def prefect_home() -> Path:
     return Path(os.environ.get("PREFECT_HOME") or Path.home() / ".prefect").expanduser()
 
 
+def private_home(home: Optional[Path] = None) -> Path:
+    """PREFECT_HOME as rtcache leaves it: the folder 0700 and every file rtcache or its server wrote
+    there (state, logs, locks, Prefect's database) 0600: logs name commands and the database holds
+    flow runs, neither is anyone else's to read."""
+    home = home or prefect_home()
+    home.mkdir(parents=True, exist_ok=True, mode=0o700)
+    os.chmod(home, 0o700)
+    for path in home.iterdir():
+        if path.is_file() and (path.name.startswith(("rtcache-", ".rtcache-", "prefect.db"))):
+            os.chmod(path, 0o600)
+    return home
+
+
+def private_file(path: Path, mode: str = "ab"):
+    """A file under PREFECT_HOME opened for appending, created 0600 (and made 0600 if it was older)."""
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o600)
+    os.fchmod(fd, 0o600)
+    return os.fdopen(fd, mode)
+
+
 def healthy(url: str, timeout_s: float = 2.0) -> bool:
     try:
         with urllib.request.urlopen(url + "/health", timeout=timeout_s) as response:
@@ -120,9 +140,8 @@ def _tail(path: Path, max_bytes: int = 400) -> str:
 
 def start(say: Callable[[str], None] = lambda _: None, timeout_s: float = START_TIMEOUT_S) -> ServerInfo:
     """Start (or find) the server of this PREFECT_HOME; one start at a time."""
-    home = prefect_home()
-    home.mkdir(parents=True, exist_ok=True)
-    with open(home / LOCK, "a+") as lock:
+    home = private_home()
+    with open(os.open(home / LOCK, os.O_RDWR | os.O_CREAT, 0o600), "a+") as lock:
         fcntl.flock(lock.fileno(), fcntl.LOCK_EX)
         info = running(home)
         if info:
@@ -134,7 +153,7 @@ def start(say: Callable[[str], None] = lambda _: None, timeout_s: float = START_
             + (" (its first start migrates a new database: about 30 s)" if first else "")
         )
         port = _free_port()
-        log = open(home / LOG, "ab")
+        log = private_file(home / LOG)
         proc = subprocess.Popen(
             [sys.executable, "-m", "flows.server", "--supervise", str(port)],
             stdin=subprocess.DEVNULL,
@@ -143,6 +162,7 @@ def start(say: Callable[[str], None] = lambda _: None, timeout_s: float = START_
             start_new_session=True,
             cwd=str(Path(__file__).resolve().parents[1]),
             env={**os.environ, "PREFECT_HOME": str(home)},
+            umask=0o077,  # the supervisor, the server and its database: 0600
         )
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
@@ -183,9 +203,9 @@ def ensure_api(say: Callable[[str], None] = lambda _: None) -> str:
         from prefect.context import refresh_global_settings_context
 
         refresh_global_settings_context()
-    home = prefect_home()
+    home = private_home()
     if _in_use_fd is None:
-        _in_use_fd = os.open(home / IN_USE, os.O_RDWR | os.O_CREAT, 0o644)
+        _in_use_fd = os.open(home / IN_USE, os.O_RDWR | os.O_CREAT, 0o600)
         fcntl.flock(_in_use_fd, fcntl.LOCK_SH)
     os.utime(home / IN_USE)
     return info.url
@@ -205,12 +225,28 @@ def stop(home: Optional[Path] = None, timeout_s: float = 20.0) -> Optional[Serve
     return info
 
 
+def _start_in_progress(home: Path) -> bool:
+    """A start holds the start lock until its server answers (or it gives up)."""
+    if not (home / LOCK).exists():
+        return False
+    fd = os.open(home / LOCK, os.O_RDWR)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return False
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)
+
+
 def status(home: Optional[Path] = None) -> dict:
     home = home or prefect_home()
     info = read_info(home)
     running = bool(info and pid_alive(info.supervisor_pid) and healthy(info.url))
     out = {
         "running": running,
+        "starting": not running and _start_in_progress(home),
         "prefect_home": str(home),
         "log": str(home / LOG),
         "idle_stop_s": IDLE_S,
@@ -227,12 +263,7 @@ def status(home: Optional[Path] = None) -> dict:
 
 def _die_with_parent() -> None:
     """In the server's process: receive SIGTERM when the supervisor dies (Linux PR_SET_PDEATHSIG)."""
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)
-    except OSError:
-        pass
+    die_with_parent(signal.SIGTERM)
 
 
 def _idle(home: Path, info: ServerInfo) -> bool:
@@ -241,7 +272,7 @@ def _idle(home: Path, info: ServerInfo) -> bool:
     used = path.stat().st_mtime if path.exists() else info.started
     if time.time() - max(used, info.started) < IDLE_S:
         return False
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         return True
@@ -295,9 +326,7 @@ def _supervise(port: int) -> int:
 
     signal.signal(signal.SIGTERM, on_term)
     signal.signal(signal.SIGINT, on_term)
-    tmp = home / f".{STATE}.tmp{os.getpid()}"
-    tmp.write_text(json.dumps(asdict(info)))
-    os.replace(tmp, home / STATE)
+    write_private(home / STATE, json.dumps(asdict(info)))
     try:
         while not stopping and server.poll() is None and not _idle(home, info):
             time.sleep(POLL_S)

@@ -12,7 +12,8 @@ its database), logs, manifests, publish.json or artifacts.
 from __future__ import annotations
 
 import os
-from typing import Optional, Union
+import re
+from typing import Optional, Sequence, Union
 from urllib.parse import urlsplit
 
 from schemas.errors import RTCacheError
@@ -60,3 +61,43 @@ def endpoint(uri: SecretLike) -> str:
     parts = urlsplit(plain)
     hosts = parts.netloc.rsplit("@", 1)[-1]
     return f"{parts.scheme}://{hosts}{parts.path}" if parts.scheme else hosts
+
+
+# what a log line may not show: a URL's userinfo, and the value of any option or KEY=VALUE whose name
+# says it holds a secret
+_USERINFO = re.compile(r"([A-Za-z][A-Za-z0-9+.-]*://)[^/?#\s@]+@")
+_SECRET_NAME = re.compile(r"(pass(word|wd)?|secret|token|api[_-]?key|credential|auth)", re.IGNORECASE)
+REDACTED = "***"
+
+
+def redact(text: str) -> str:
+    """`text` with every URL's user and password replaced by ***, and KEY=VALUE pairs whose KEY names
+    a secret (password, token, api key, ...) shown as KEY=***."""
+    text = _USERINFO.sub(lambda m: m.group(1) + REDACTED + "@", text)
+    return re.sub(r"\S*=\S*", lambda m: _redact_pairs(m.group(0)), text)
+
+
+def _redact_pairs(word: str) -> str:
+    parts = word.split("=")
+    for i, key in enumerate(parts[:-1]):
+        if _SECRET_NAME.search(key):
+            return "=".join(parts[: i + 1]) + "=" + REDACTED
+    return word
+
+
+def redact_argv(argv: Sequence[str]) -> list[str]:
+    """A command line as it may be logged: `redact` on every word, and the word after an option whose
+    name says it holds a secret (`--mongo-uri`, `--token`, `--api-key`, ...) replaced by ***."""
+    out: list[str] = []
+    hide_next = False
+    for word in argv:
+        if hide_next:
+            out.append(REDACTED)
+            hide_next = False
+            continue
+        if word.startswith("--") and "=" not in word and (_SECRET_NAME.search(word) or word == "--mongo-uri"):
+            hide_next = True
+        if word.startswith("--mongo-uri="):
+            word = "--mongo-uri=" + REDACTED
+        out.append(redact(word))
+    return out

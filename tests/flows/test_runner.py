@@ -171,3 +171,44 @@ def test_the_runner_fingerprints_every_room_the_layer_contracts_name():
     config = tomllib.loads((REPO / "pyproject.toml").read_text())
     assert tuple(config["tool"]["importlinter"]["root_packages"]) == PACKAGES
     assert set(config["tool"]["setuptools"]["packages"]) >= set(PACKAGES)
+
+
+def test_a_killed_runner_takes_its_command_with_it_and_the_caller_says_so(env, tmp_path):
+    proc, child = _long_ingest(env, tmp_path)
+    runner_pid = json.loads(rtcache(env, "server", "status", "--json").stdout)["runner"]["pid"]
+    os.kill(runner_pid, signal.SIGKILL)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 3 and "died with it" in err, err
+    deadline = time.monotonic() + 30
+    while alive(child) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not alive(child)  # it commits nothing behind the caller's back
+    time.sleep(2.0)
+    assert rtcache(env, "versions", "--root", str(tmp_path / "root"), "--json").stdout.strip() in ("[]", "")
+    status = json.loads(rtcache(env, "server", "status", "--json").stdout)["runner"]
+    assert not status["running"] and not (Path(env["PREFECT_HOME"]) / "rtcache-runner.json").exists()
+
+
+def test_no_secret_reaches_a_file_under_prefect_home_and_every_file_there_is_private(env, tmp_path):
+    secret = "hunter2-Zq9"
+    root = str(tmp_path / "root")
+    env = {**env, "RTCACHE_RETRY_ATTEMPTS": "1", "RTCACHE_MONGO_TIMEOUT_MS": "200"}
+    rtcache(env, "server", "start")
+    wait_for_runner(env)
+    commands = [  # a secret passed every way a user can: option, option=value, URL, pipeline option, environment
+        ("publish", "--root", root, "--mongo-uri", f"mongodb://u:{secret}@127.0.0.1:9/"),
+        ("publish", "--root", root, f"--mongo-uri=mongodb://u:{secret}@127.0.0.1:9/"),
+        ("publish", "--root", root, "--qdrant-url", f"http://u:{secret}@127.0.0.1:9"),
+        ("ingest", "--root", root, "--source", str(tmp_path / "none"), "--pipeline-option", f"api_key={secret}"),
+    ]
+    for argv in commands:
+        assert rtcache(env, *argv).returncode != 0
+    assert rtcache({**env, "RTCACHE_MONGO_URI": f"mongodb://u:{secret}@127.0.0.1:9/"}, "publish", "--root", root).returncode
+    home = Path(env["PREFECT_HOME"])
+    assert len(served(env)) == len(commands) + 1 and "***" in (home / "rtcache-runner.log").read_text()
+    assert (home.stat().st_mode & 0o777) == 0o700
+    for path in home.rglob("*"):
+        if path.is_file() and not path.is_socket():
+            assert secret.encode() not in path.read_bytes(), path
+            if path.parent == home:
+                assert (path.stat().st_mode & 0o077) == 0, f"{path} is {oct(path.stat().st_mode)}"
