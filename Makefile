@@ -6,6 +6,8 @@ PYTHON ?= python3.11
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+MONGO_VENV := .venv-mongo
+MONGO_STAMP := $(MONGO_VENV)/.installed
 DEMO_DIR ?= demo-data
 
 .PHONY: venv demo test lint bench clean
@@ -23,8 +25,14 @@ $(STAMP): requirements.txt requirements-lock.txt pyproject.toml
 demo: $(STAMP)
 	$(PY) -m flows.demo --out $(DEMO_DIR)
 
-test: lint $(STAMP)
-	$(PY) -m pytest $(PYTEST_ARGS)
+# the test-only MongoDB server (SecantusDB, a separate process; requirements-test-mongo.txt)
+$(MONGO_STAMP): requirements-test-mongo.txt
+	test -x $(MONGO_VENV)/bin/python || $(PYTHON) -m venv $(MONGO_VENV)
+	$(MONGO_VENV)/bin/python -m pip install -q --pre -r requirements-test-mongo.txt 2>&1 | sed '/^WARNING: Location/d'
+	touch $(MONGO_STAMP)
+
+test: lint $(STAMP) $(MONGO_STAMP)
+	RTCACHE_TEST_SECANTUSD=$(abspath $(MONGO_VENV))/bin/secantusd-py $(PY) -m pytest $(PYTEST_ARGS)
 
 # the layer rules (import-linter contracts in pyproject.toml), then ruff's lint and format checks
 lint: $(STAMP)
@@ -36,4 +44,4 @@ bench: $(STAMP)
 	$(PY) bench/ingest.py
 
 clean:
-	rm -rf $(VENV) $(DEMO_DIR) .rtcache
+	rm -rf $(VENV) $(MONGO_VENV) $(DEMO_DIR) .rtcache

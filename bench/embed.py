@@ -52,7 +52,7 @@ def main(argv=None) -> int:
 
     from flows.cli import _quiet_environment
 
-    _quiet_environment(False)
+    _quiet_environment(False, orchestrated=True)
     import pyarrow.parquet as pq
 
     from catalog.versions import current_version

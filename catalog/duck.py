@@ -7,12 +7,15 @@ Two kinds of connection:
 - `query` (what `rtcache query` runs): a user's SQL, read-only and sandboxed. Exactly one SELECT
   statement; the tables are Arrow datasets over the version's files, registered by the project, so
   the SQL names no path; DuckDB's file system access is off (no read or write of any file, no
-  ATTACH, COPY, EXPORT, no extension installed or loaded) and its configuration locked."""
+  ATTACH, COPY, EXPORT, no extension installed or loaded, no temp folder) and its configuration
+  locked; it is bounded in memory, time and rows fetched."""
 
 from __future__ import annotations
 
 import base64
 import math
+import os
+import threading
 from pathlib import Path
 from typing import Any, Optional
 
@@ -139,6 +142,7 @@ def connect(root: str | Path, version: Optional[str] = None) -> tuple[duckdb.Duc
 
 SANDBOX = {
     "enable_external_access": False,  # no file, no network: the tables are registered Arrow datasets
+    "temp_directory": "",  # nothing spills to disk (DuckDB's default, $CWD/.tmp, would be a folder a query sees)
     "autoinstall_known_extensions": False,
     "autoload_known_extensions": False,
     "allow_community_extensions": False,
@@ -182,7 +186,7 @@ def sandboxed(root: str | Path, version: Optional[str] = None) -> tuple[duckdb.D
     missing = [str(lake / e.path) for t in LAKE_TABLES for e in readable.files(t) if not (lake / e.path).is_file()]
     if missing:
         raise RTCacheError(f"{missing[0]}: file of version {readable.id} is missing from the lake (rtcache verify --lake)")
-    con = duckdb.connect(":memory:", config=dict(SANDBOX))
+    con = duckdb.connect(":memory:", config={**SANDBOX, "memory_limit": query_memory_limit()})
     for table, schema in LAKE_TABLES.items():
         con.register(table, _arrow_table(lake, readable.files(table), schema))
     con.register("datasets", datasets_table(readable))
@@ -191,17 +195,51 @@ def sandboxed(root: str | Path, version: Optional[str] = None) -> tuple[duckdb.D
     return con, readable
 
 
-def query(root: str | Path, sql: str, version: Optional[str] = None) -> pa.Table:
-    """Run one read-only SELECT on a version's tables, sandboxed; refusals and SQL errors come back
-    as one-line RTCacheErrors."""
+QUERY_MEMORY_ENV = "RTCACHE_QUERY_MEMORY"  # DuckDB's memory_limit for a user's query (default 2GB)
+DEFAULT_QUERY_TIMEOUT_S = 60.0
+DEFAULT_QUERY_LIMIT = 10_000
+
+
+def query_memory_limit() -> str:
+    return os.environ.get(QUERY_MEMORY_ENV, "2GB")
+
+
+def query(
+    root: str | Path,
+    sql: str,
+    version: Optional[str] = None,
+    limit: int = 0,
+    timeout_s: float = DEFAULT_QUERY_TIMEOUT_S,
+) -> pa.Table:
+    """Run one read-only SELECT on a version's tables, sandboxed and bounded: DuckDB's memory limit
+    ($RTCACHE_QUERY_MEMORY, nothing spilled to disk), interrupted after `timeout_s` (0: never), and
+    with `limit` > 0 at most limit + 1 rows fetched (one more than asked tells the caller it was cut).
+    Refusals, SQL errors and the bounds come back as one-line RTCacheErrors."""
     check_read_only(sql)
     con, _ = sandboxed(root, version)
+    timer = threading.Timer(timeout_s, con.interrupt) if timeout_s > 0 else None
+    if timer:
+        timer.daemon = True
+        timer.start()
     try:
         rel = con.sql(sql)
-        return rel.to_arrow_table() if rel is not None else pa.table({})
+        if rel is None:
+            return pa.table({})
+        return (rel.limit(limit + 1) if limit > 0 else rel).to_arrow_table()
+    except duckdb.InterruptException:
+        raise RTCacheError(f"query stopped after {timeout_s:g} s (--timeout; 0 for none)") from None
+    except duckdb.OutOfMemoryException:
+        raise RTCacheError(
+            f"query needs more memory than its limit of {query_memory_limit()} (${QUERY_MEMORY_ENV}); "
+            "aggregate, filter or LIMIT it"
+        ) from None
     except duckdb.Error as exc:
         raise RTCacheError(f"query failed: {_one_line(exc)}") from None
+    except MemoryError:
+        raise RTCacheError("query result does not fit in memory: aggregate, filter or lower --limit") from None
     finally:
+        if timer:
+            timer.cancel()
         con.close()
 
 

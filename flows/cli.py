@@ -6,6 +6,7 @@ stdout). Errors are one line on stderr and a non-zero exit; set RTCACHE_DEBUG=1 
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import logging
 import os
@@ -41,10 +42,45 @@ def _quiet_environment(verbose: bool, orchestrated: bool) -> None:
 
 # Exit codes: 0 done; 1 a check found a mismatch (verify); 2 bad input (a one-line error naming the
 # file or option and the cause); 3 an internal error (a bug: RTCACHE_DEBUG=1 shows the trace).
-EXIT_MISMATCH, EXIT_BAD_INPUT, EXIT_INTERNAL = 1, 2, 3
+# 4 the environment stopped it (disk full, quota, read-only file system, permission: the line names
+# the path); 130 interrupted (Ctrl-C, the shell's convention).
+EXIT_MISMATCH, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_ENVIRONMENT, EXIT_INTERRUPTED = 1, 2, 3, 4, 130
+ENVIRONMENT_ERRNOS = {
+    errno.ENOSPC: "no space left on device",
+    errno.EDQUOT: "disk quota exceeded",
+    errno.EROFS: "read-only file system",
+    errno.EACCES: "permission denied",
+}
 MAX_ERROR_CHARS = 500
 ENCODER_HELP = f"{defaults.DEFAULT_ENCODER} (default), clip, clip.<model name> (a CLIP model in --model-dir), pixels, pixels.<side> (16 by default)"
 MODEL_DIR_HELP = f"local model directory (default ${defaults.MODEL_DIR_ENV}, else the Hugging Face cache)"
+
+
+def _environment_cause(exc: BaseException):
+    """What in an error's chain (its causes and contexts, and the text libraries that re-raise keep)
+    is the environment's doing, not a bug: "interrupted", or a line naming the path and the cause."""
+    import re
+
+    seen: set[int] = set()
+    stack: list[Optional[BaseException]] = [exc]
+    while stack:
+        e = stack.pop()
+        if e is None or id(e) in seen:
+            continue
+        seen.add(id(e))
+        if isinstance(e, KeyboardInterrupt):
+            return "interrupted"
+        if isinstance(e, OSError) and e.errno in ENVIRONMENT_ERRNOS:
+            return f"{e.filename or 'a file'}: {ENVIRONMENT_ERRNOS[e.errno]} (errno {errno.errorcode[e.errno]})"
+        stack += [e.__cause__, e.__context__]
+    text = str(exc)
+    if "KeyboardInterrupt" in text:
+        return "interrupted"
+    for code, cause in ENVIRONMENT_ERRNOS.items():
+        found = re.search(rf"\[Errno {code}\][^:]*(?::\s*'([^']+)')?", text)
+        if found:
+            return f"{found.group(1) or 'a file'}: {cause} (errno {errno.errorcode[code]})"
+    return None
 
 
 def one_line(exc: BaseException) -> str:
@@ -182,7 +218,11 @@ def cmd_ingest(args) -> int:
 def cmd_query(args) -> int:
     from catalog.duck import query, rows_as_json
 
-    table = query(args.root, args.sql, args.version)
+    limit = max(0, args.limit)
+    table = query(args.root, args.sql, args.version, limit=limit, timeout_s=max(0.0, args.timeout))
+    if limit and table.num_rows > limit:
+        table = table.slice(0, limit)
+        print(f"rtcache: output truncated at {limit} rows (--limit N; --limit 0 prints every row)", file=sys.stderr)
     if args.json:
         _emit(args, rows_as_json(table), "")
     else:
@@ -792,6 +832,10 @@ def build_parser() -> argparse.ArgumentParser:
     query_cmd = sub.add_parser("query", parents=[common], help="run SQL on the catalog views")
     query_cmd.add_argument("sql")
     query_cmd.add_argument("--version", default=None, help="pin a version (id, number or content-hash prefix)")
+    query_cmd.add_argument("--limit", type=int, default=10_000, help="rows printed at most (default 10000; 0: every row)")
+    query_cmd.add_argument(
+        "--timeout", type=float, default=60.0, help="seconds before the query is interrupted (default 60; 0: none)"
+    )
     query_cmd.set_defaults(func=cmd_query)
 
     versions_cmd = sub.add_parser("versions", parents=[common], help="list lake versions (lineage), oldest first")
@@ -970,10 +1014,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("rtcache: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     except Exception as exc:  # the interface is one line, never a trace
         if os.environ.get("RTCACHE_DEBUG"):
             raise
+        cause = _environment_cause(exc)
+        if cause == "interrupted":  # a Ctrl-C that a library (Beam, Prefect) wrapped in its own error
+            print("rtcache: interrupted", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        if cause:
+            print(f"rtcache: error: {one_line(cause)}", file=sys.stderr)
+            return EXIT_ENVIRONMENT
         print(
             f"rtcache: internal error: {type(exc).__name__}: {one_line(exc)} (set RTCACHE_DEBUG=1 for the trace)", file=sys.stderr
         )

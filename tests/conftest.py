@@ -104,6 +104,51 @@ def shared_dir() -> Path:
     return DATA
 
 
+@pytest.fixture(scope="session")
+def mongo_uri(tmp_path_factory):
+    """A MongoDB server for the integration tests: $RTCACHE_TEST_MONGO_URI (a real mongod) when set,
+    else SecantusDB (`make test` installs it in .venv-mongo and names its server in
+    $RTCACHE_TEST_SECANTUSD) started here as a separate process on a free port, stopped at the end."""
+    import socket
+    import subprocess
+    import time
+
+    if os.environ.get("RTCACHE_TEST_MONGO_URI"):
+        yield os.environ["RTCACHE_TEST_MONGO_URI"]
+        return
+    server = os.environ.get("RTCACHE_TEST_SECANTUSD") or str(Path(__file__).resolve().parents[1] / ".venv-mongo/bin/secantusd-py")
+    if not Path(server).is_file():
+        pytest.fail(f"no MongoDB server for the integration tests: {server} is missing (run `make test`, which installs it)")
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    store = tmp_path_factory.mktemp("mongo")
+    log = open(store.parent / "secantusd.log", "wb")
+    proc = subprocess.Popen(
+        [server, "--host", "127.0.0.1", "--port", str(port), "--storage-path", str(store)], stdout=log, stderr=log
+    )
+    import pymongo
+
+    uri = f"mongodb://127.0.0.1:{port}/"
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            pymongo.MongoClient(uri, serverSelectionTimeoutMS=500).admin.command("ping")
+            break
+        except pymongo.errors.PyMongoError:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                proc.kill()
+                pytest.fail(f"SecantusDB did not start: {(store.parent / 'secantusd.log').read_text()[-500:]}")
+            time.sleep(0.2)
+    yield uri
+    proc.terminate()
+    try:
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+    log.close()
+
+
 def run_cli(args: list[str]) -> tuple[int, str, str]:
     """`rtcache ARGS` in this process: (exit code, stdout, stderr). Output goes to in-memory buffers
     that stay open, so a library handler that grabbed the stream (absl's does) can still write."""

@@ -70,8 +70,9 @@ def encoder_parts(name: str) -> tuple[PartSpec, ...]:
     if pixels_side(name):
         return ()
     check_name("encoder", name)
-    if name.startswith(OTHER_CLIP) and len(name) > len(OTHER_CLIP):
-        return (PartSpec(name[len(OTHER_CLIP) :], CLIP_DEFAULT.model_class, CLIP_DEFAULT.pooled, CLIP_DEFAULT.dim_from),)
+    if name.startswith(OTHER_CLIP):  # the model's name is a name too: `clip..` must not reach the parent folder
+        model = check_name("CLIP model (clip.<name>)", name[len(OTHER_CLIP) :])
+        return (PartSpec(model, CLIP_DEFAULT.model_class, CLIP_DEFAULT.pooled, CLIP_DEFAULT.dim_from),)
     if name not in ENCODER_PARTS:
         raise RTCacheError(
             f"unknown encoder {name!r} (known: {', '.join(ENCODER_PARTS)}, pixels, pixels.<side>, {OTHER_CLIP}<model name>)"

@@ -8,6 +8,7 @@ from typing import Iterable, Optional, Sequence
 
 import numpy as np
 
+from lake.faults import kill_point
 from warehouse.retry import with_retries
 from warehouse.secrets import endpoint, reveal
 
@@ -51,12 +52,14 @@ class MongoStore:
             "create_index",
         )
 
-    def upsert_steps(self, docs: Sequence[dict], batch: int = 1000) -> None:
+    def upsert_steps(self, docs: Sequence[dict], batch: Optional[int] = None) -> None:
         from pymongo import UpdateOne
 
+        batch = batch or int(os.environ.get("RTCACHE_MONGO_BATCH", "1000"))
         for i in range(0, len(docs), batch):
             ops = [UpdateOne({"_id": d["_id"]}, {"$set": d}, upsert=True) for d in docs[i : i + batch]]
             self._call(lambda ops=ops: self.coll.bulk_write(ops, ordered=False), "bulk_write")
+            kill_point("publish:mongo-batch")
 
     def count(self, dataset: Optional[str] = None) -> int:
         return self._call(lambda: self.coll.count_documents({"dataset": dataset} if dataset else {}), "count")

@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import os
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
-from conftest import builder
+from conftest import builder, run_cli
 
 from catalog.duck import query
 from schemas.errors import RTCacheError
@@ -391,14 +393,7 @@ def test_search_command_end_to_end(memory_root, tmp_path, capsys):
     del base64
 
 
-MONGO = os.environ.get("RTCACHE_TEST_MONGO_URI")
-
-
-@pytest.mark.skipif(
-    not MONGO,
-    reason="MongoDB integration: set RTCACHE_TEST_MONGO_URI to a reachable server (none can be installed on our machines)",
-)
-def test_mongo_publish_is_idempotent_and_serves_snippets(memory_root, tmp_path, prefect_harness):
+def test_mongo_publish_is_idempotent_and_serves_snippets(memory_root, tmp_path, prefect_harness, mongo_uri):
     import uuid
 
     from catalog.versions import current_version
@@ -409,20 +404,86 @@ def test_mongo_publish_is_idempotent_and_serves_snippets(memory_root, tmp_path, 
 
     db = f"rtcache_test_{uuid.uuid4().hex[:8]}"
     try:
-        publish_flow(root=str(memory_root), mongo_uri=MONGO, mongo_db=db)
-        publish_flow(root=str(memory_root), mongo_uri=MONGO, mongo_db=db)
+        publish_flow(root=str(memory_root), mongo_uri=mongo_uri, mongo_db=db)
+        publish_flow(root=str(memory_root), mongo_uri=mongo_uri, mongo_db=db)
         steps = query(memory_root, "SELECT count(*) AS n FROM steps").to_pylist()[0]["n"]
-        store = MongoStore(MONGO, db)
+        store = MongoStore(mongo_uri, db)
         assert store.count() == steps
         ep = query(memory_root, "SELECT episode_id FROM episodes WHERE dataset = 'bridge' LIMIT 1").to_pylist()[0]["episode_id"]
         np.testing.assert_allclose(
             MongoRecordStore(store).actions("bridge", ep, 1, 3), LakeRecordStore(str(memory_root)).actions("bridge", ep, 1, 3)
         )
-        assert verify(str(memory_root), current_version(memory_root), None, (MONGO, db, "steps"))["ok"]
+        assert verify(str(memory_root), current_version(memory_root), None, (mongo_uri, db, "steps"))["ok"]
     finally:
         import pymongo
 
-        pymongo.MongoClient(MONGO).drop_database(db)
+        pymongo.MongoClient(mongo_uri).drop_database(db)
+
+
+def test_mongo_publish_killed_mid_way_completes_on_rerun_and_an_append_reaches_it(
+    memory_root, fixtures_dir, tmp_path, prefect_harness, mongo_uri
+):
+    import uuid
+
+    import pymongo
+
+    from catalog.versions import current_version
+    from warehouse.mongo import MongoStore
+    from warehouse.publish import verify
+
+    root = tmp_path / "root"
+    shutil.copytree(memory_root, root)
+    db = f"rtcache_test_{uuid.uuid4().hex[:8]}"
+    env = {
+        **os.environ,
+        "PREFECT_API_URL": prefect_harness,
+        "RTCACHE_KILL_AT": "publish:mongo-batch",
+        "RTCACHE_MONGO_BATCH": "40",
+    }
+    cmd = [
+        sys.executable,
+        "-m",
+        "flows.cli",
+        "publish",
+        "--root",
+        str(root),
+        "--mongo-uri",
+        mongo_uri,
+        "--mongo-db",
+        db,
+        "--json",
+    ]
+    try:
+        assert subprocess.run(cmd, env=env, capture_output=True, timeout=300).returncode == -9
+        steps = query(root, "SELECT count(*) AS n FROM steps").to_pylist()[0]["n"]
+        store = MongoStore(mongo_uri, db)
+        assert 0 < store.count() < steps
+        env.pop("RTCACHE_KILL_AT")
+        done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+        assert store.count() == steps  # no duplicates: the unique index and ids derived from keys
+        assert verify(str(root), current_version(root), None, (mongo_uri, db, "steps"))["ok"]
+        code, out, err = run_cli(
+            [
+                "append",
+                "--source",
+                str(builder(fixtures_dir, "fractal20220817_data")),
+                "--root",
+                str(root),
+                "--mongo-uri",
+                mongo_uri,
+                "--mongo-db",
+                db,
+                "--json",
+            ]
+        )
+        assert code == 0, err
+        after = query(root, "SELECT count(*) AS n FROM steps").to_pylist()[0]["n"]
+        assert after > steps and store.count() == after
+        assert verify(str(root), current_version(root), None, (mongo_uri, db, "steps"))["ok"]
+        store.close()
+    finally:
+        pymongo.MongoClient(mongo_uri).drop_database(db)
 
 
 def test_filtered_hnsw_on_a_large_block_keeps_recall():
