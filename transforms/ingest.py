@@ -28,6 +28,7 @@ from typing import Any, Iterable, Optional, Sequence
 
 import apache_beam as beam
 
+from lake.faults import kill_point
 from lake.files import FileEntry
 from schemas.errors import EpisodeError
 from schemas.spec import DatasetSpec
@@ -195,6 +196,7 @@ class UnifyEpisodesFn(beam.DoFn):
             yield item
             return
         task, index, raw = item
+        kill_point("ingest:unify")
         ref = record_ref(task.dataset, task.source, task.shard.split, task.shard.name, index, raw)
         identity = (task.identities or {}).get(index)
         if identity is None:  # read now but not by the first pass: the shard changed under us

@@ -64,6 +64,13 @@ class MongoStore:
     def count(self, dataset: Optional[str] = None) -> int:
         return self._call(lambda: self.coll.count_documents({"dataset": dataset} if dataset else {}), "count")
 
+    def written_at(self, dataset: str, version: str) -> set[str]:
+        """Ids of the dataset's documents already written for lake `version`."""
+        return {
+            d["_id"]
+            for d in self._call(lambda: list(self.coll.find({"dataset": dataset, "lake_version": version}, {"_id": 1})), "find")
+        }
+
     def existing(self, ids: Iterable[str]) -> set[str]:
         ids = list(ids)
         return {d["_id"] for d in self._call(lambda: list(self.coll.find({"_id": {"$in": ids}}, {"_id": 1})), "find")}

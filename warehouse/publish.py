@@ -57,12 +57,17 @@ def publish_qdrant(
         out = {}
         for encoder, art in version.artifacts.embeddings.items():
             name = store.ensure_collection(encoder, art.dim)
-            n = 0
+            n = already = 0
             for rows, vectors in _embedding_batches(root, version, encoder, only=only):
-                store.upsert(name, rows, vectors, version.id)
-                n += len(rows)
+                ids = [point_id(r["dataset"], r["episode_id"], int(r["step_id"]), r["camera"]) for r in rows]
+                held = store.written_at(name, ids, version.id)
+                keep = [i for i, pid in enumerate(ids) if pid not in held]
+                if keep:
+                    store.upsert(name, [rows[i] for i in keep], vectors[keep], version.id)
+                n += len(keep)
+                already += len(rows) - len(keep)
                 kill_point("publish:qdrant-batch")
-            out[encoder] = {"collection": name, "points": n}
+            out[encoder] = {"collection": name, "points": n, "points_already_written": already}
         return {
             "endpoint": target_endpoint(root, target),
             "version": version.id,
@@ -149,14 +154,24 @@ def publish_mongo(root: str, version: Version, uri: str, database: str, collecti
     con, _ = connect(root, version.id)
     try:
         store.ensure_indexes()
-        n = 0
+        n = already = 0
         for dataset, record in version.datasets.items():
             if record.status != "ingested":
                 continue
             docs = step_documents(con, version, dataset)
-            store.upsert_steps(docs)
-            n += len(docs)
-        return {"endpoint": store.endpoint, "database": database, "collection": collection, "version": version.id, "documents": n}
+            held = store.written_at(dataset, version.id)  # a publish killed half-way resumes from them
+            todo = [d for d in docs if d["_id"] not in held]
+            store.upsert_steps(todo)
+            n += len(todo)
+            already += len(docs) - len(todo)
+        return {
+            "endpoint": store.endpoint,
+            "database": database,
+            "collection": collection,
+            "version": version.id,
+            "documents": n,
+            "documents_already_written": already,
+        }
     finally:
         con.close()
         store.close()

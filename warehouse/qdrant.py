@@ -149,6 +149,15 @@ class QdrantStore:
         flt = models.Filter(must=must) if must else None
         return self._call(lambda: self.client.count(name, count_filter=flt, exact=True).count, "count")
 
+    def written_at(self, name: str, ids: Iterable[str], version: str) -> set[str]:
+        """Of these point ids, those the store already holds as written for lake `version` (a
+        publish killed half-way resumes from them: no vector travels twice)."""
+        ids = list(ids)
+        got = self._call(
+            lambda: self.client.retrieve(name, ids=ids, with_payload=["lake_version"], with_vectors=False), "retrieve"
+        )
+        return {str(p.id) for p in got if (p.payload or {}).get("lake_version") == version}
+
     def existing(self, name: str, ids: Iterable[str]) -> set[str]:
         ids = list(ids)
         got = self._call(lambda: self.client.retrieve(name, ids=ids, with_payload=False, with_vectors=False), "retrieve")

@@ -97,3 +97,99 @@ def test_a_commit_rehashes_the_files_it_carries_over_within_its_budget(built, fi
     code, _, err = run_cli(["ingest", "--source", str(builder(fixtures_dir, B)), "--root", str(built)])
     assert code == 0, err
     assert _verify(built)[0] == 1  # verify --lake still names it
+
+
+# --- queries are bounded -------------------------------------------------------------------------
+
+
+def _error_line(code, err, expect=2) -> str:
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert code == expect and len(lines) == 1, (code, err[-600:])
+    return lines[0]
+
+
+def test_a_query_is_bounded_in_rows_time_and_memory(built, monkeypatch):
+    code, out, err = run_cli(["query", "SELECT * FROM range(100000000)", "--root", str(built), "--json"])
+    assert code == 0 and len(json.loads(out)) == 10_000 and "truncated at 10000 rows" in err
+    code, out, err = run_cli(["query", "SELECT * FROM range(30)", "--root", str(built), "--limit", "7"])
+    assert code == 0 and len(out.strip().splitlines()) == 2 + 7 and "truncated at 7" in err
+    code, out, err = run_cli(["query", "SELECT * FROM range(30)", "--root", str(built), "--limit", "0", "--json"])
+    assert code == 0 and len(json.loads(out)) == 30 and not err
+    code, _, err = run_cli(
+        ["query", "SELECT count(*) FROM range(100000000) a, range(1000) b", "--root", str(built), "--timeout", "1"]
+    )
+    assert "stopped after 1 s" in _error_line(code, err)
+    monkeypatch.setenv("RTCACHE_QUERY_MEMORY", "100MB")
+    code, _, err = run_cli(["query", "SELECT list(range) FROM range(100000000)", "--root", str(built)])
+    assert "more memory than its limit of 100MB" in _error_line(code, err)
+
+
+def test_a_query_sees_no_folder_not_even_a_temp_one(built, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / ".tmp").mkdir()
+    (tmp_path / ".tmp" / "x.csv").write_text("a\n1\n")
+    for sql in (
+        "SELECT * FROM glob('.tmp/*')",
+        "SELECT * FROM read_csv('.tmp/x.csv')",
+        "SELECT current_setting('temp_directory') t",
+    ):
+        code, out, err = run_cli(["query", sql, "--root", str(built), "--json"])
+        assert (code == 2 and "disabled" in err) or (code == 0 and json.loads(out) == [{"t": ""}]), (sql, out, err)
+
+
+# --- small ones ----------------------------------------------------------------------------------
+
+
+def test_encoder_names_cannot_reach_outside_the_model_dir(built, tmp_path):
+    for name in ("clip..", "clip...", "clip./x", "clip.", "pixels..1"):
+        code, _, err = run_cli(
+            ["search", "--image", str(tmp_path / "x.png"), "--encoder", name, "--model-dir", str(tmp_path), "--root", str(built)]
+        )
+        line = _error_line(code, err)
+        assert "name" in line or "unknown encoder" in line, line
+
+
+def test_a_full_disk_is_the_environment_not_a_bug(tmp_path):
+    import errno
+
+    from flows.cli import EXIT_ENVIRONMENT, _environment_cause
+
+    full = OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "lake" / "x.parquet"))
+    assert _environment_cause(full) == f"{tmp_path / 'lake' / 'x.parquet'}: no space left on device (errno ENOSPC)"
+    wrapped = RuntimeError(f"OSError: [Errno 28] No space left on device: '{tmp_path}/f' [while running 'Ingest/Write']")
+    assert _environment_cause(wrapped) == f"{tmp_path}/f: no space left on device (errno ENOSPC)"
+    assert _environment_cause(RuntimeError("KeyboardInterrupt [while running 'Ingest/Read']")) == "interrupted"
+    assert _environment_cause(ValueError("a bug")) is None
+    assert EXIT_ENVIRONMENT == 4
+
+
+def test_a_full_disk_during_an_ingest_exits_4_naming_the_file(fixtures_dir, tmp_path, prefect_harness, monkeypatch):
+    import errno
+    import os
+
+    from lake.checksums import HashingFile
+
+    def full(self, data):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), self._out.name)
+
+    monkeypatch.setattr(HashingFile, "write", full)  # every lake file is written through it
+    root = tmp_path / "root"
+    code, _, err = run_cli(["ingest", "--source", str(builder(fixtures_dir, A)), "--root", str(root)])
+    line = _error_line(code, err, 4)
+    assert "no space left on device" in line and str(root / "lake") in line, line
+    assert not list_versions(root)
+
+
+@pytest.mark.parametrize("point", ["ingest:unify", "ingest:staged"])
+def test_ctrl_c_exits_130_saying_interrupted_wherever_it_lands(fixtures_dir, tmp_path, prefect_harness, point):
+    import os
+    import subprocess
+    import sys
+
+    root = tmp_path / "root"
+    env = {**os.environ, "PREFECT_API_URL": prefect_harness, "RTCACHE_KILL_AT": point, "RTCACHE_KILL_SIGNAL": "INT"}
+    cmd = [sys.executable, "-m", "flows.cli", "ingest", "--source", str(builder(fixtures_dir, A)), "--root", str(root)]
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    lines = [line for line in done.stderr.splitlines() if line.startswith("rtcache")]
+    assert done.returncode == 130 and lines == ["rtcache: interrupted"], (done.returncode, done.stderr[-800:])
+    assert not list_versions(root)

@@ -3,6 +3,7 @@ reimplementation, camera filtering, snippets, verify, unreachable stores; MongoD
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -271,7 +272,10 @@ def test_publish_killed_half_way_completes_on_rerun(memory_root, tmp_path, prefe
     frames = query(root, "SELECT count(*) AS n FROM embeddings").to_pylist()[0]["n"]
     assert 0 < partial < frames
     env.pop("RTCACHE_KILL_AT")
-    assert subprocess.run(cmd, env=env, capture_output=True, timeout=300).returncode == 0
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    pixels = json.loads(done.stdout)["qdrant"]["collections"]["pixels"]  # resumed: only the rest travels
+    assert pixels["points"] == frames - partial and pixels["points_already_written"] == partial
     assert verify(str(root), current_version(root), target, None, sample=10_000)["ok"]
 
 
@@ -457,10 +461,12 @@ def test_mongo_publish_killed_mid_way_completes_on_rerun_and_an_append_reaches_i
         assert subprocess.run(cmd, env=env, capture_output=True, timeout=300).returncode == -9
         steps = query(root, "SELECT count(*) AS n FROM steps").to_pylist()[0]["n"]
         store = MongoStore(mongo_uri, db)
-        assert 0 < store.count() < steps
+        partial = store.count()
+        assert 0 < partial < steps
         env.pop("RTCACHE_KILL_AT")
         done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
         assert done.returncode == 0, done.stderr
+        assert json.loads(done.stdout)["mongodb"]["documents"] == steps - partial  # resumed from what the store has
         assert store.count() == steps  # no duplicates: the unique index and ids derived from keys
         assert verify(str(root), current_version(root), None, (mongo_uri, db, "steps"))["ok"]
         code, out, err = run_cli(
