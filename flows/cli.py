@@ -563,6 +563,8 @@ def cmd_server(args) -> int:
             f"running: {state['ui']} (pid {state['server_pid']}, up {state['uptime_s']:.0f} s, idle {state['idle_s']:.0f} s; "
             f"stops after {state['idle_stop_s']:.0f} s idle); log {state['log']}"
         )
+    elif state["starting"]:
+        text = f"starting (a command is starting it and waits for it to answer); log {state['log']}"
     else:
         text = f"not running (the next pipeline command starts it; PREFECT_HOME {state['prefect_home']})"
     warm = state["runner"]

@@ -193,3 +193,27 @@ def test_ctrl_c_exits_130_saying_interrupted_wherever_it_lands(fixtures_dir, tmp
     lines = [line for line in done.stderr.splitlines() if line.startswith("rtcache")]
     assert done.returncode == 130 and lines == ["rtcache: interrupted"], (done.returncode, done.stderr[-800:])
     assert not list_versions(root)
+
+
+def test_server_status_says_starting_while_a_start_holds_its_lock(tmp_path, monkeypatch):
+    import fcntl
+
+    from flows import server
+
+    home = tmp_path / "prefect"
+    home.mkdir()
+    monkeypatch.setenv("PREFECT_HOME", str(home))
+    assert server.status()["starting"] is False
+    with open(home / server.LOCK, "a+") as lock:
+        fcntl.flock(lock.fileno(), fcntl.LOCK_EX)  # what a start holds until its server answers
+        status = server.status()
+        assert status["running"] is False and status["starting"] is True
+    assert server.status()["starting"] is False
+
+
+def test_the_project_names_its_license():
+    import tomllib
+
+    repo = Path(__file__).resolve().parents[2]
+    assert "Apache License" in (repo / "LICENSE").read_text()[:200]
+    assert tomllib.loads((repo / "pyproject.toml").read_text())["project"]["license"] == {"text": "Apache-2.0"}
