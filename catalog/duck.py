@@ -151,9 +151,15 @@ SANDBOX = {
 ALLOWED_STATEMENTS = ("SELECT",)
 
 
-def _one_line(exc: Exception) -> str:
-    text = " ".join(str(exc).split())
-    return text if len(text) <= 300 else text[:299] + "…"
+def _one_line(exc: Exception, limit: int = 300) -> str:
+    """DuckDB's message on one line, without the query excerpt it appends ("LINE 1: ..."), cut at a
+    word boundary (a URL or an identifier is shown whole or not at all)."""
+    text = str(exc).split("\n\nLINE ")[0].split("\nLINE ")[0]
+    text = " ".join(text.split())
+    if len(text) <= limit:
+        return text
+    cut = text.rfind(" ", 0, limit - 2)
+    return text[: cut if cut > limit // 2 else limit - 2] + " …"
 
 
 def check_read_only(sql: str) -> None:

@@ -154,12 +154,27 @@ def current_version(root: str | Path) -> Optional[Version]:
     return _read_manifest(paths[-1]) if paths else None
 
 
+def no_lake_message(root: str | Path) -> str:
+    """Why ROOT holds no lake, with the lake a user probably meant: ROOT missing, a lake one level
+    up or down (`--root lake2/lake` for `lake2`, the folder above a root)."""
+    root = Path(root)
+    if not root.exists():
+        return f"{root}: no such folder (no lake here)"
+    found = [c for c in (root.parent, *sorted(p for p in root.iterdir() if p.is_dir())) if _versions_dir(c).is_dir()]
+    if root.name == "lake" and (root / VERSIONS_DIR).is_dir():
+        found.insert(0, root.parent)
+    hint = f"; did you mean --root {found[0]}?" if found else ""
+    return f"{root}: no lake here (no {lake_dir(root).name}/{VERSIONS_DIR} folder){hint}"
+
+
 def get_version(root: str | Path, ref: Optional[str] = None) -> Version:
     """A version by id (`v3`), sequence number, or content-hash prefix; the current one by default."""
     if ref is None:
         version = current_version(root)
         if version is None:
-            raise RTCacheError(f"{lake_dir(root)}: no lake version yet (run `rtcache ingest` first)")
+            if _versions_dir(root).is_dir():
+                raise RTCacheError(f"{lake_dir(root)}: no lake version yet (run `rtcache ingest` first)")
+            raise RTCacheError(no_lake_message(root) + " (run `rtcache ingest` to make one)")
         return version
     versions = list_versions(root)
     for version in versions:

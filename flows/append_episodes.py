@@ -26,11 +26,11 @@ from pydantic import SecretStr
 
 from catalog.artifacts import Artifacts, DatasetRecord, IndexArtifact
 from catalog.drafts import dataset_record, dummy_frames, extend_dataset
+from catalog.settings import model_dir_for
 from catalog.versions import Version, VersionDraft, commit_version, current_version, get_version
 from flows.index import index_stats
 from lake.faults import kill_point
 from lake.files import FileEntry, lake_dir, publish_staged, remove_staging, write_partition_file
-from schemas.defaults import model_dir_or_env
 from schemas.errors import RTCacheError, SourceError
 from schemas.spec import load_spec_file
 from transforms.ann import AnnParams, staged_entries, write_dataset_segments
@@ -263,8 +263,8 @@ def fold_all(
 
 @task(name="plan-append", cache_policy=NO_CACHE)
 def plan_append_task(source: str, spec_files: list[str], splits: Optional[list[str]] = None) -> DatasetPlan:
-    specs = resolve_specs(load_spec_file(f) for f in spec_files)
-    (plan,) = plan_ingest([source], specs, splits)
+    user_specs = [load_spec_file(f) for f in spec_files]
+    (plan,) = plan_ingest([source], resolve_specs(user_specs), splits, given=[s.name for s in user_specs])
     if plan.filter_reason:
         raise SourceError(plan.source.path, f"dataset {plan.name!r} is filtered out of the memory ({plan.filter_reason})")
     return plan
@@ -498,7 +498,7 @@ def append_episodes_flow(
 
         read_state(root)  # a malformed publish.json is refused before anything is committed
     plan = plan_append_task(source, specs or [], splits)
-    infos = resolve_encoders_task(root, model_dir_or_env(model_dir))
+    infos = resolve_encoders_task(root, model_dir_for(root, model_dir))
     parent = current_version(root)
     lap_start = lap("plan", t0)
     stamp = f"staging/{time.time_ns()}-{os.getpid()}"

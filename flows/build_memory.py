@@ -19,11 +19,12 @@ from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.cache_policies import NO_CACHE
 from pydantic import SecretStr
 
+from catalog.settings import model_dir_for
 from catalog.versions import get_version
 from flows.embed import embed_flow
 from flows.index import index_flow
 from flows.ingest import ingest_flow
-from schemas.defaults import DEFAULT_ENCODER, model_dir_or_env
+from schemas.defaults import DEFAULT_ENCODER
 from warehouse.mongo import DEFAULT_COLLECTION, DEFAULT_DB
 
 
@@ -131,7 +132,7 @@ def build_memory_flow(
     """Rebuild the memory from `sources` (every split, or `splits`); a no-op returning the same
     version when nothing changed."""
     args = pipeline_args or []
-    model_dir = model_dir_or_env(model_dir)
+    model_dir = model_dir_for(root, model_dir)
     stages: dict[str, float] = {}
     out: dict[str, Any] = {}
 

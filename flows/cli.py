@@ -53,7 +53,10 @@ ENVIRONMENT_ERRNOS = {
 }
 MAX_ERROR_CHARS = 500
 ENCODER_HELP = f"{defaults.DEFAULT_ENCODER} (default), clip, clip.<model name> (a CLIP model in --model-dir), pixels, pixels.<side> (16 by default)"
-MODEL_DIR_HELP = f"local model directory (default ${defaults.MODEL_DIR_ENV}, else the Hugging Face cache)"
+MODEL_DIR_HELP = (
+    f"local model directory (default ${defaults.MODEL_DIR_ENV}, else the one this root remembers from its last embed, "
+    "else ROOT/sim/models, else the Hugging Face cache)"
+)
 
 
 def _environment_cause(exc: BaseException):
@@ -84,9 +87,13 @@ def _environment_cause(exc: BaseException):
 
 
 def one_line(exc: BaseException) -> str:
-    """An error as one line of bounded length, whatever the input held."""
+    """An error as one line of bounded length, whatever the input held, cut at a word boundary (a
+    path or URL is shown whole or not at all)."""
     text = " ".join(str(exc).split())
-    return text if len(text) <= MAX_ERROR_CHARS else text[: MAX_ERROR_CHARS - 1] + "…"
+    if len(text) <= MAX_ERROR_CHARS:
+        return text
+    cut = text.rfind(" ", 0, MAX_ERROR_CHARS - 2)
+    return text[: cut if cut > MAX_ERROR_CHARS // 2 else MAX_ERROR_CHARS - 2] + " …"
 
 
 def default_root() -> str:
@@ -131,20 +138,96 @@ def _emit(args, payload: Any, text: str) -> None:
         sys.stdout.write(text.rstrip("\n") + "\n")
 
 
-def _table_text(rows: list[dict], columns: Optional[Sequence[str]] = None, max_width: int = 48) -> str:
+def _cell(value) -> str:
+    """A value as a table shows it: whole (an id must be copyable into a WHERE clause), binary as its size."""
+    if value is None:
+        return ""
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        return f"<{len(value)} bytes>"
+    return str(value)
+
+
+def _table_text(rows: list[dict], columns: Optional[Sequence[str]] = None) -> str:
     if not rows:
         return "(no rows)"
     cols = list(columns or rows[0].keys())
-
-    def cell(value):
-        text = "" if value is None else (f"<{len(value)} bytes>" if isinstance(value, (bytes, bytearray)) else str(value))
-        return text if len(text) <= max_width else text[: max_width - 1] + "…"
-
-    cells = [[cell(r.get(c)) for c in cols] for r in rows]
+    cells = [[_cell(r.get(c)) for c in cols] for r in rows]
     widths = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(cols)]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(cols, widths)), "  ".join("-" * w for w in widths)]
-    lines += ["  ".join(v.ljust(w) for v, w in zip(row, widths)) for row in cells]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(cols, widths)).rstrip(), "  ".join("-" * w for w in widths)]
+    lines += ["  ".join(v.ljust(w) for v, w in zip(row, widths)).rstrip() for row in cells]
     return "\n".join(lines)
+
+
+FORMATS = ("table", "csv", "tsv", "markdown", "json")
+
+
+def _formatted(rows: list[dict], fmt: str) -> str:
+    """Rows as csv, tsv (both with a header), a markdown table or the aligned table; every value whole."""
+    import csv
+    import io
+
+    if fmt == "table":
+        return _table_text(rows)
+    cols = list(rows[0].keys()) if rows else []
+    if fmt == "markdown":
+
+        def esc(value) -> str:
+            return _cell(value).replace("|", "\\|").replace("\n", " ")
+
+        lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+        return "\n".join(lines + ["| " + " | ".join(esc(r.get(c)) for c in cols) + " |" for r in rows])
+    out = io.StringIO()
+    writer = csv.writer(out, delimiter="," if fmt == "csv" else "\t", lineterminator="\n")
+    writer.writerow(cols)
+    writer.writerows([[_cell(r.get(c)) for c in cols] for r in rows])
+    return out.getvalue()
+
+
+# --- checks before anything starts -----------------------------------------------------------------
+
+
+def _builders(source: str) -> list[str]:
+    from transforms.rlds import builder_dirs, check_source
+
+    dirs = builder_dirs(source)
+    for d in dirs:
+        check_source(d)
+    return [source] if len(dirs) == 1 else [str(d) for d in dirs]
+
+
+def _check_specs(args) -> None:
+    from schemas.spec import load_spec_file
+
+    for path in args.spec or []:
+        load_spec_file(path)
+
+
+def preflight_sources(args) -> None:
+    """ingest, build: every --source a builder directory (a folder of dataset folders stands for each
+    of them), every --spec file a valid spec; no shard is read and nothing is started."""
+    if args.source:
+        args.source = [d for src in args.source for d in _builders(src)]
+    _check_specs(args)
+
+
+def preflight_append(args) -> None:
+    """append: one builder directory, valid specs, and a ROOT that holds a lake to append to."""
+    from catalog.versions import current_version, no_lake_message
+    from schemas.errors import RTCacheError
+
+    dirs = _builders(args.source)
+    if len(dirs) > 1:
+        raise RTCacheError(
+            f"{args.source}: a folder of {len(dirs)} datasets; append takes one dataset's builder: "
+            + ", ".join(f"--source {d}" for d in dirs[:3])
+            + (" ..." if len(dirs) > 3 else "")
+        )
+    _check_specs(args)
+    if current_version(args.root) is None:
+        raise RTCacheError(
+            no_lake_message(args.root)
+            + f"; append adds to a built memory: build one first (rtcache build --source DIR --root {args.root})"
+        )
 
 
 # --- commands ---------------------------------------------------------------------------------------
@@ -173,10 +256,12 @@ def cmd_fixtures(args) -> int:
 
 def cmd_ingest(args) -> int:
     from flows.ingest import ingest_flow
+    from lake.files import lake_dir
     from schemas.errors import RTCacheError
 
     if not args.source and not args.repair:
         raise RTCacheError("ingest: --source DIR is required (or --repair, to re-ingest the damaged datasets)")
+
     report = ingest_flow(
         sources=list(args.source or []),
         specs=list(args.spec or []),
@@ -193,6 +278,8 @@ def cmd_ingest(args) -> int:
     head = f"version {report['version']} (parent {report['parent']}), content hash {report['content_hash'][:16]}" + (
         "" if report["created"] else " [unchanged: nothing new to commit]"
     )
+    if report["created"] and report["parent"] is None:
+        head += f"\ncreated a new lake at {lake_dir(args.root)}"
     cols = [
         "dataset",
         "status",
@@ -205,6 +292,7 @@ def cmd_ingest(args) -> int:
         "frames",
         "frames_dummy",
     ]
+    _warn_all_quarantined(report)
     notes = [f"repaired: {p}" for p in report.get("repaired", [])]
     notes += [
         f"{ds}: a damaged embeddings/index file cannot come from the source: its derived data was dropped; "
@@ -215,18 +303,35 @@ def cmd_ingest(args) -> int:
     return 0
 
 
+def _warn_all_quarantined(report: dict) -> None:
+    """A dataset none of whose episodes landed gets a line on stderr with its reasons: the version
+    it is in is committed, but it is not what the user wanted."""
+    for name, d in report.get("datasets", {}).items():
+        if d.get("status") == "ingested" and d.get("episodes_quarantined") and not d.get("episodes_ingested"):
+            reasons = report.get("quarantine_reasons", {}).get(name, {})
+            why = "; ".join(f"{n} x {r}" for r, n in reasons.items())
+            print(
+                f"rtcache: warning: every episode of {name} was quarantined ({d['episodes_quarantined']}): {why}"[
+                    :MAX_ERROR_CHARS
+                ],
+                file=sys.stderr,
+            )
+
+
 def cmd_query(args) -> int:
     from catalog.duck import query, rows_as_json
+    from schemas.errors import check_choice
 
     limit = max(0, args.limit)
     table = query(args.root, args.sql, args.version, limit=limit, timeout_s=max(0.0, args.timeout))
     if limit and table.num_rows > limit:
         table = table.slice(0, limit)
         print(f"rtcache: output truncated at {limit} rows (--limit N; --limit 0 prints every row)", file=sys.stderr)
-    if args.json:
-        _emit(args, rows_as_json(table), "")
+    fmt = "json" if args.json else check_choice("--format", args.format, FORMATS)
+    if fmt == "json":
+        sys.stdout.write(json.dumps(rows_as_json(table), default=str) + "\n")
     else:
-        _emit(args, None, _table_text(table.to_pylist()))
+        sys.stdout.write(_formatted(table.to_pylist(), fmt).rstrip("\n") + "\n")
     return 0
 
 
@@ -256,6 +361,12 @@ def cmd_versions(args) -> int:
         lines += [f"  artifact {k} changed" for k in diff["artifacts"]]
         _emit(args, diff, "\n".join(lines))
         return 0
+    from catalog.versions import no_lake_message
+    from lake.files import lake_dir
+    from schemas.errors import RTCacheError
+
+    if not (lake_dir(args.root) / "versions").is_dir():
+        raise RTCacheError(no_lake_message(args.root))
     versions = [v.summary() for v in list_versions(args.root)]
     text = (
         "\n".join(
@@ -296,6 +407,7 @@ def cmd_build(args) -> int:
         splits=_names(args.split),
     )
     result.pop("report_markdown", None)
+    _warn_all_quarantined(result.get("ingest", {}))
     head = f"version {result['version']} (parent {result['parent']}), content hash {result['content_hash'][:16]}" + (
         "" if result["created"] else " [unchanged: nothing to rebuild]"
     )
@@ -439,6 +551,7 @@ def cmd_search(args) -> int:
 
     import numpy as np
 
+    from catalog.settings import model_dir_for
     from runtime.factory import make_record_store
     from runtime.memory import Memory
     from runtime.search import SearchParams, StateQuery, load_query_image, search_vector
@@ -462,7 +575,9 @@ def cmd_search(args) -> int:
     camera = None if args.any_camera else args.camera
     memory.check_camera(camera)  # an unknown camera fails before the model loads
     started = time.perf_counter()
-    encoder = Encoder(resolve_encoder(args.encoder, args.model_dir), args.device)
+    info = resolve_encoder(args.encoder, model_dir_for(args.root, args.model_dir))
+    memory.check_weights(info.weights_hash, info.part_dirs)
+    encoder = Encoder(info, args.device)
     load_ms = (time.perf_counter() - started) * 1e3
     started = time.perf_counter()
     vector = encoder.embed([image])[0]
@@ -578,6 +693,132 @@ def cmd_server(args) -> int:
     return 0
 
 
+def _one_builder(source: str):
+    from schemas.errors import RTCacheError
+    from transforms.rlds import builder_dirs, check_source
+
+    dirs = builder_dirs(source)
+    if len(dirs) > 1:
+        raise RTCacheError(f"{source}: a folder of {len(dirs)} datasets; name one: " + ", ".join(str(d) for d in dirs[:3]))
+    return dirs[0], check_source(dirs[0])
+
+
+def cmd_spec_init(args) -> int:
+    """Draft a spec from the builder's features.json: YAML with the guesses to confirm as comments."""
+    import yaml
+
+    from schemas.errors import RTCacheError
+    from transforms.features import draft_spec, read_features
+
+    builder, name = _one_builder(args.source)
+    spec, confirm = draft_spec(name, read_features(builder), args.hz)
+    text = "\n".join(
+        [f"# A spec drafted by `rtcache spec init` from {builder / 'features.json'}.", "# Confirm before use:"]
+        + [f"#   - {line}" for line in confirm]
+        + [f"# Then: rtcache spec check --source {args.source} --spec THIS_FILE", ""]
+    ) + yaml.safe_dump(spec, sort_keys=False)
+    if args.out:
+        out = os.path.abspath(args.out)
+        if os.path.exists(out) and not args.force:
+            raise RTCacheError(f"{out}: exists (--force to overwrite)")
+        with open(out, "w") as handle:
+            handle.write(text)
+    _emit(
+        args,
+        {"spec": spec, "confirm": confirm, "out": args.out and os.path.abspath(args.out)},
+        text if not args.out else f"wrote {os.path.abspath(args.out)}\n" + "\n".join(f"confirm: {c}" for c in confirm),
+    )
+    return 0
+
+
+def cmd_spec_check(args) -> int:
+    """A spec against a builder: its name, and every key it names (exists, kind, size)."""
+    from schemas.errors import RTCacheError
+    from schemas.spec import load_spec_file
+    from transforms.features import check_spec, read_features
+
+    builder, name = _one_builder(args.source)
+    spec = load_spec_file(args.spec)
+    if spec.name != name:
+        raise RTCacheError(
+            f"{args.spec}: the spec's name is {spec.name!r} but the builder's dataset_info.json says {name!r}: they must match"
+        )
+    check_spec(spec, read_features(builder), args.spec)
+    payload = {
+        "ok": True,
+        "spec": os.path.abspath(args.spec),
+        "source": str(builder),
+        "dataset": name,
+        "cameras": spec.cameras,
+        "action": spec.action.kind,
+        "filtered": spec.filter_reason,
+    }
+    text = f"OK: {args.spec} fits {builder} ({name}: cameras {', '.join(spec.cameras) or 'none'}, action {spec.action.kind})"
+    if spec.filter_reason:
+        text += f"; the dataset will be filtered: {spec.filter_reason}"
+    _emit(args, payload, text)
+    return 0
+
+
+def cmd_frames_export(args) -> int:
+    """One stored frame out of the lake as an image file (a query image for `rtcache search`)."""
+    from pathlib import Path
+
+    from catalog.duck import connect
+    from lake.files import lake_dir
+    from schemas.errors import RTCacheError
+
+    out = Path(args.out).resolve()
+    lake = lake_dir(args.root).resolve()
+    if out == lake or lake in out.parents:
+        raise RTCacheError(f"{out}: inside the lake; the lake changes only through a commit")
+    con, version = connect(args.root, args.version)
+    try:
+        where, params = ["NOT dummy"], []
+        for column, value in (
+            ("dataset", args.dataset),
+            ("episode_id", args.episode),
+            ("step_id", args.step),
+            ("camera", args.camera),
+        ):
+            if value is not None:
+                where.append(f"{column} = ?")
+                params.append(value)
+        row = con.execute(
+            f"SELECT dataset, episode_id, step_id, camera, jpeg FROM frames WHERE {' AND '.join(where)} "
+            "ORDER BY dataset, episode_id, step_id, camera LIMIT 1",
+            params,
+        ).fetchone()
+    finally:
+        con.close()
+    if row is None:
+        asked = ", ".join(
+            f"{k} {v!r}"
+            for k, v in (("dataset", args.dataset), ("episode", args.episode), ("step", args.step), ("camera", args.camera))
+            if v is not None
+        )
+        raise RTCacheError(f"{args.root}: no stored frame in {version.id}" + (f" with {asked}" if asked else ""))
+    dataset, episode, step, camera, data = row
+    if out.suffix.lower() in (".jpg", ".jpeg"):
+        out.write_bytes(data)  # the stored bytes, as ingested
+    else:
+        import io
+
+        from PIL import Image
+
+        Image.open(io.BytesIO(data)).convert("RGB").save(out)
+    payload = {
+        "out": str(out),
+        "dataset": dataset,
+        "episode_id": episode,
+        "step_id": step,
+        "camera": camera,
+        "version": version.id,
+    }
+    _emit(args, payload, f"wrote {out}: {dataset} episode {episode} step {step} camera {camera} ({version.id})")
+    return 0
+
+
 def cmd_gc(args) -> int:
     from catalog.gc import collect
 
@@ -620,6 +861,22 @@ def _eval_config(args, **over):
     )
 
 
+def _require_demos(args) -> None:
+    """sim replays the expert demos it finds in the memory: refuse a memory without them, naming the
+    command that records and appends them (it builds the evaluation's memory first when ROOT is empty)."""
+    from catalog.versions import get_version
+    from schemas.errors import RTCacheError
+    from sim.demos import DEMO_DATASET
+
+    version = get_version(args.root, args.version)
+    if DEMO_DATASET not in version.datasets:
+        raise RTCacheError(
+            f"{args.root}: this memory holds no simulated demos ({DEMO_DATASET}), so nothing in it shows the task; "
+            f"record and append them with: rtcache eval --root {args.root} --encoder {args.encoder} --views {args.view} "
+            f"--objects {args.object} --trials 1 --horizons {args.horizon} --controllers rtcache"
+        )
+
+
 def cmd_sim(args) -> int:
     from flows.evaluation.config import CONTROLLERS as CONTROLLERS_ALL
     from flows.evaluation.memory import eval_model_dir, load_runtime
@@ -639,6 +896,7 @@ def cmd_sim(args) -> int:
     cfg = _eval_config(
         args, views=[args.view], objects=[args.object], controllers=[args.controller], horizons=[args.horizon], trials=1
     )
+    _require_demos(args)
     cfg.model_dir = eval_model_dir(args.root, cfg.encoder, cfg.model_dir)
     memory, records, encoder = load_runtime(args.root, cfg, args.version)
     memory.check_camera(args.view)
@@ -660,7 +918,7 @@ def cmd_sim(args) -> int:
 
         write_recording(args.record, frames, episode.horizon)
     payload = {
-        k: getattr(episode, k)
+        ("object" if k == "obj" else k): getattr(episode, k)  # `object`, as rtcache eval's rows name it
         for k in (
             "controller",
             "horizon",
@@ -772,6 +1030,15 @@ def add_search_options(parser: argparse.ArgumentParser, k: int) -> None:
     )
 
 
+def _package_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("rtcache")
+    except PackageNotFoundError:
+        return "(not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--root", default=None, help="lake root (default $RTCACHE_ROOT, else ./.rtcache)")
@@ -803,6 +1070,7 @@ def build_parser() -> argparse.ArgumentParser:
     stores.add_argument("--mongo-collection", default="steps")
 
     parser = argparse.ArgumentParser(prog="rtcache", description="RT-Cache: robot experience as a retrievable memory.")
+    parser.add_argument("--version", action="version", version=f"rtcache {_package_version()}", help="the package's version")
     sub = parser.add_subparsers(dest="command", required=True)
 
     fixtures_cmd = sub.add_parser("fixtures", parents=[common], help="write synthetic Open-X-shaped RLDS datasets")
@@ -829,12 +1097,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ingest_cmd.add_argument("--spec", action="append", help="dataset spec file, JSON or YAML (repeatable)")
     ingest_cmd.add_argument("--split", default=None, help="comma-separated tfds splits to read (default: every split)")
-    ingest_cmd.set_defaults(func=cmd_ingest, orchestrated=True)
+    ingest_cmd.set_defaults(func=cmd_ingest, orchestrated=True, preflight=preflight_sources)
 
     query_cmd = sub.add_parser("query", parents=[common], help="run SQL on the catalog views")
     query_cmd.add_argument("sql")
     query_cmd.add_argument("--version", default=None, help="pin a version (id, number or content-hash prefix)")
     query_cmd.add_argument("--limit", type=int, default=10_000, help="rows printed at most (default 10000; 0: every row)")
+    query_cmd.add_argument(
+        "--format", default="table", help="table (default), csv, tsv, markdown or json (= --json); values whole"
+    )
     query_cmd.add_argument(
         "--timeout", type=float, default=60.0, help="seconds before the query is interrupted (default 60; 0: none)"
     )
@@ -875,7 +1146,7 @@ def build_parser() -> argparse.ArgumentParser:
     build_cmd.add_argument("--batch-size", type=int, default=64)
     build_cmd.add_argument("--device", default="auto")
     build_cmd.add_argument("--no-publish", action="store_true", help="stop after the lake version (publish later)")
-    build_cmd.set_defaults(func=cmd_build, orchestrated=True)
+    build_cmd.set_defaults(func=cmd_build, orchestrated=True, preflight=preflight_sources)
 
     append_cmd = sub.add_parser(
         "append", parents=[common, beam_opts, stores], help="append new episodes (RLDS dir) to the memory"
@@ -887,7 +1158,7 @@ def build_parser() -> argparse.ArgumentParser:
     append_cmd.add_argument("--batch-size", type=int, default=64)
     append_cmd.add_argument("--device", default="auto")
     append_cmd.add_argument("--no-publish", action="store_true", help="do not upsert into the published targets")
-    append_cmd.set_defaults(func=cmd_append, orchestrated=True)
+    append_cmd.set_defaults(func=cmd_append, orchestrated=True, preflight=preflight_append)
 
     publish_cmd = sub.add_parser("publish", parents=[common, stores], help="publish a version to Qdrant (and MongoDB)")
     publish_cmd.add_argument("--version", default=None)
@@ -981,6 +1252,30 @@ def build_parser() -> argparse.ArgumentParser:
     anchor_cmd.add_argument("--horizon", type=int, default=3)
     anchor_cmd.set_defaults(func=cmd_anchor, orchestrated=True)
 
+    spec_cmd = sub.add_parser("spec", help="draft a dataset spec from a builder's features, or check one against it")
+    spec_sub = spec_cmd.add_subparsers(dest="spec_command", required=True)
+    spec_init_cmd = spec_sub.add_parser("init", parents=[common], help="draft a spec from the builder's features.json")
+    spec_init_cmd.add_argument("--source", required=True, help="tfds builder directory")
+    spec_init_cmd.add_argument("--hz", type=float, default=None, help="the dataset's control rate (not in features.json)")
+    spec_init_cmd.add_argument("--out", default=None, help="write the draft here (YAML); default: print it")
+    spec_init_cmd.add_argument("--force", action="store_true", help="overwrite --out")
+    spec_init_cmd.set_defaults(func=cmd_spec_init)
+    spec_check_cmd = spec_sub.add_parser("check", parents=[common], help="check a spec against the builder it is for")
+    spec_check_cmd.add_argument("--source", required=True, help="tfds builder directory")
+    spec_check_cmd.add_argument("--spec", required=True, help="spec file (JSON or YAML)")
+    spec_check_cmd.set_defaults(func=cmd_spec_check)
+
+    frames_cmd = sub.add_parser("frames", help="stored frames")
+    frames_sub = frames_cmd.add_subparsers(dest="frames_command", required=True)
+    export_cmd = frames_sub.add_parser("export", parents=[common], help="write one stored frame as an image (a query for search)")
+    export_cmd.add_argument("--out", required=True, help="image file: .png (decoded), .jpg (the stored bytes)")
+    export_cmd.add_argument("--dataset", default=None)
+    export_cmd.add_argument("--episode", default=None, help="episode id (default: the first)")
+    export_cmd.add_argument("--step", type=int, default=None, help="step id (default: the first)")
+    export_cmd.add_argument("--camera", default=None, help="camera role (default: the first)")
+    export_cmd.add_argument("--version", default=None, help="pin a version (id, number or content-hash prefix)")
+    export_cmd.set_defaults(func=cmd_frames_export)
+
     models_cmd = sub.add_parser("models", help="model utilities")
     msub = models_cmd.add_subparsers(dest="models_command", required=True)
     init_tiny_cmd = msub.add_parser("init-tiny", parents=[common], help="write tiny random DINOv2, SigLIP and CLIP models")
@@ -996,6 +1291,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = parser.parse_args(argv)
     args.root = os.path.abspath(args.root or default_root())
     orchestrated = getattr(args, "orchestrated", False)
+    if getattr(args, "preflight", None):  # input checked in milliseconds, before any server or heavy import
+        from schemas.errors import RTCacheError
+
+        try:
+            args.preflight(args)
+        except RTCacheError as exc:
+            print(f"rtcache: error: {one_line(exc)}", file=sys.stderr)
+            return EXIT_BAD_INPUT
     if orchestrated:
         from flows.runner import run as run_warm
 

@@ -12,9 +12,10 @@ from prefect.cache_policies import NO_CACHE
 
 from catalog.artifacts import EmbeddingsArtifact
 from catalog.drafts import add_files, dummy_frames
+from catalog.settings import model_dir_for, remember_model_dir
 from catalog.versions import Version, commit_version, get_version
 from lake.files import FileEntry, lake_dir, publish_staged, remove_staging
-from schemas.defaults import DEFAULT_ENCODER, model_dir_or_env
+from schemas.defaults import DEFAULT_ENCODER
 from schemas.errors import RTCacheError
 from transforms.encoders import EncoderInfo, resolve_encoder
 from transforms.tasks import FramesTask
@@ -110,7 +111,8 @@ def embed_flow(
 ) -> dict[str, Any]:
     """Embed every lake frame not yet embedded with this encoder's weights; commit a new version."""
     t0 = time.perf_counter()
-    info = resolve_encoder_task(encoder, model_dir_or_env(model_dir))
+    model_dir = model_dir_for(root, model_dir)  # --model-dir, $RTCACHE_MODEL_DIR, or what this root remembers
+    info = resolve_encoder_task(encoder, model_dir)
     parent, tasks = plan_embed_task(root, info)
     staging = f"staging/{time.time_ns()}-{os.getpid()}"
     try:
@@ -118,6 +120,8 @@ def embed_flow(
         version, created = commit_embed_task(root, info, tasks, files, staging) if tasks else (parent, False)
     finally:
         remove_staging(lake_dir(root), staging)
+    if info.part_dirs:
+        remember_model_dir(root, model_dir, info.name, info.weights_hash)
     rows = {t: sum(f.rows for f in files if f.table == t) for t in ("embeddings", "quarantine")}
     dummies = dummy_frames(lake_dir(root), [e for e in parent.files("frames") if e.path in {t.rel_path for t in tasks}])
     return {

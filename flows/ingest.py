@@ -23,8 +23,8 @@ from transforms.registry import resolve_specs
 
 @task(name="plan-ingest", cache_policy=NO_CACHE)
 def plan_task(sources: Sequence[str], spec_files: Sequence[str], splits: Optional[Sequence[str]] = None) -> list[DatasetPlan]:
-    specs = resolve_specs(load_spec_file(f) for f in spec_files)
-    return plan_ingest(sources, specs, splits)
+    user_specs = [load_spec_file(f) for f in spec_files]
+    return plan_ingest(sources, resolve_specs(user_specs), splits, given=[s.name for s in user_specs])
 
 
 @task(name="run-ingest-pipeline", cache_policy=NO_CACHE)
@@ -128,8 +128,25 @@ def _rewrites_in_place(parent: Optional[Version], names: set[str], files: list[F
     return bool(before) and all(e.sha256 for e in files) and before == {(e.path, e.sha256) for e in files}
 
 
+def quarantine_reasons(root: str, version: Version, names: Sequence[str], top: int = 3) -> dict[str, dict[str, int]]:
+    """The most frequent quarantine reasons of each named dataset that has any (reason -> episodes)."""
+    import collections
+
+    import pyarrow.parquet as pq
+
+    out = {}
+    for name in names:
+        files = [e for e in version.files("quarantine") if e.dataset == name and e.rows]
+        if files:
+            reasons = collections.Counter(
+                r for e in files for r in pq.read_table(lake_dir(root) / e.path, columns=["reason"]).column("reason").to_pylist()
+            )
+            out[name] = dict(reasons.most_common(top))
+    return out
+
+
 def ingest_report(
-    version: Version, names: Sequence[str], created: bool, wall_s: float, parent: Optional[Version] = None
+    root: str, version: Version, names: Sequence[str], created: bool, wall_s: float, parent: Optional[Version] = None
 ) -> dict[str, Any]:
     keys = (
         "status",
@@ -150,6 +167,7 @@ def ingest_report(
         "content_hash": version.content_hash,
         "created": created,
         "datasets": {n: {k: version.datasets[n].to_dict().get(k) for k in keys} for n in names},
+        "quarantine_reasons": quarantine_reasons(root, version, names),
         # datasets of a parent written under another lake schema are not carried into this version
         "datasets_not_carried": sorted(set(parent.datasets) - set(version.datasets)) if parent and created else [],
         "wall_s": round(wall_s, 3),
@@ -183,7 +201,7 @@ def ingest_flow(
     damage = damaged_files(root, names, current)
     same = _same_inputs(plans, current)
     if same and not damage:
-        return {**ingest_report(current, [p.name for p in plans], False, time.perf_counter() - t0), "repaired": []}
+        return {**ingest_report(root, current, [p.name for p in plans], False, time.perf_counter() - t0), "repaired": []}
     staging = f"staging/{time.time_ns()}-{os.getpid()}"
     try:
         files = pipeline_task(plans, root, staging, pipeline_args or [], progress)
@@ -191,7 +209,7 @@ def ingest_flow(
         version, created = commit_task(root, plans, files, staging, repairing=in_place)
     finally:
         remove_staging(lake_dir(root), staging)
-    report = ingest_report(version, [p.name for p in plans], created, time.perf_counter() - t0, current)
+    report = ingest_report(root, version, [p.name for p in plans], created, time.perf_counter() - t0, current)
     # a damaged dataset re-ingested from the same inputs: its lake files are rewritten (their names
     # derive from their content) and, byte for byte the same, the very version is whole again; a
     # damaged embeddings, index or ANN file cannot come from the source: that dataset's derived data

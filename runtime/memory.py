@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -300,6 +300,16 @@ class Memory:
     def check_camera(self, camera: Optional[str]) -> None:
         if camera is not None and camera not in self.cameras:
             raise RTCacheError(f"unknown camera role {camera!r} (this memory has: {', '.join(self.cameras)})")
+
+    def check_weights(self, weights_hash: str, where: Sequence[str] = ()) -> None:
+        """The encoder's weights are the ones this memory's embeddings were made with."""
+        art = self.version.artifacts.embeddings.get(self.encoder)
+        if art is not None and art.weights_hash != weights_hash:
+            raise RTCacheError(
+                f"encoder {self.encoder!r} loaded from {', '.join(where) or 'its default location'} has weights "
+                f"{weights_hash[:12]}, but {self.version.id}'s embeddings were made with {art.weights_hash[:12]}: "
+                f"pass --model-dir with those weights"
+            )
 
     def check_query(self, vector: np.ndarray, camera: Optional[str]) -> np.ndarray:
         flat = np.asarray(vector, dtype=np.float32).reshape(-1)

@@ -5,9 +5,6 @@ evaluation's config all read them from here, so they cannot drift apart. Imports
 
 from __future__ import annotations
 
-import os
-from typing import Optional
-
 DEFAULT_ENCODER = "dinov2-siglip"  # the paper's key: DINOv2 || SigLIP, 2176-d
 MODEL_DIR_ENV = "RTCACHE_MODEL_DIR"  # a local directory of model weights (there is no model hub)
 
@@ -41,8 +38,3 @@ HELP = {
     "router": "subcentroid: best match among each dataset's k-means sub-centroids; calibrated: a z-score against "
     "each dataset's spread; centroid: one mean per dataset (the paper's eq. 3)",
 }
-
-
-def model_dir_or_env(model_dir: Optional[str]) -> Optional[str]:
-    """The model directory given, else $RTCACHE_MODEL_DIR, else None (the local Hugging Face cache)."""
-    return model_dir or os.environ.get(MODEL_DIR_ENV) or None

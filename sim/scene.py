@@ -116,18 +116,22 @@ class Conditions:
 
 @contextlib.contextmanager
 def _quiet_stdout():
-    """pybullet's C code prints its build time and argv on stdout: keep `--json` output clean."""
+    """pybullet's C code prints its build time (on stderr, at import) and argv (on stdout, at connect):
+    keep `--json` output and the user's terminal clean. Both descriptors are silenced meanwhile."""
     import sys
 
     sys.stdout.flush()
-    saved = os.dup(1)
+    sys.stderr.flush()
+    saved = {fd: os.dup(fd) for fd in (1, 2)}
     devnull = os.open(os.devnull, os.O_WRONLY)
     try:
-        os.dup2(devnull, 1)
+        for fd in saved:
+            os.dup2(devnull, fd)
         yield
     finally:
-        os.dup2(saved, 1)
-        os.close(saved)
+        for fd, copy in saved.items():
+            os.dup2(copy, fd)
+            os.close(copy)
         os.close(devnull)
 
 

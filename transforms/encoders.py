@@ -84,9 +84,13 @@ def default_model_dir() -> Optional[str]:
     return os.environ.get(MODEL_DIR_ENV)
 
 
+def _hf_cache_base() -> Path:
+    return Path(os.environ.get("HF_HUB_CACHE") or Path(os.environ.get("HF_HOME", Path.home() / ".cache" / "huggingface")) / "hub")
+
+
 def _hf_cache_dirs(repo: str) -> list[Path]:
     """Snapshots of a repo in the local Hugging Face cache; a bare model name matches any org's."""
-    base = Path(os.environ.get("HF_HUB_CACHE") or Path(os.environ.get("HF_HOME", Path.home() / ".cache" / "huggingface")) / "hub")
+    base = _hf_cache_base()
     pattern = f"models--{repo.replace('/', '--')}" if "/" in repo else f"models--*--{repo}"
     return sorted(snap for d in sorted(base.glob(pattern)) if (d / "snapshots").is_dir() for snap in (d / "snapshots").iterdir())
 
@@ -102,7 +106,7 @@ def locate_part(part: PartSpec, model_dir: Optional[str]) -> Path:
     for cand in _hf_cache_dirs(part.repo):
         if (cand / "config.json").is_file():
             return cand
-    looked.append(f"the Hugging Face cache for {part.repo}")
+    looked.append(f"the Hugging Face cache {_hf_cache_base()} for {part.repo}")
     raise RTCacheError(
         f"model weights for {part.repo} not found (looked in {', '.join(looked)}); put the downloaded model "
         f"directory there (--model-dir or RTCACHE_MODEL_DIR), or run `rtcache models init-tiny --out DIR` for tiny random test models"

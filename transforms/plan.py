@@ -11,6 +11,7 @@ from typing import Iterable, Optional, Sequence
 from schemas.errors import SourceError
 from schemas.lake import LAKE_SCHEMA_VERSION, TARGET_HZ
 from schemas.spec import DatasetSpec
+from transforms.features import check_spec, read_features
 from transforms.identity import IDENTITY_SCHEME
 from transforms.images import JPEG_QUALITY
 from transforms.rlds import Source, resolve_source
@@ -64,11 +65,25 @@ def dataset_input_hash(source: Source, spec: DatasetSpec) -> str:
     return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()
 
 
+def _no_spec(name: str, given: Sequence[str]) -> str:
+    if not given:
+        return f"dataset {name!r} has no registry entry and no --spec file (write one: rtcache spec init --source DIR)"
+    names = ", ".join(repr(n) for n in given)
+    return (
+        f"dataset {name!r} (its dataset_info.json's name) has no registry entry, and the --spec files name {names}: "
+        f"a spec's `name` must be the builder's"
+    )
+
+
 def plan_ingest(
-    source_dirs: Iterable[str], specs: dict[str, DatasetSpec], splits: Optional[Sequence[str]] = None
+    source_dirs: Iterable[str],
+    specs: dict[str, DatasetSpec],
+    splits: Optional[Sequence[str]] = None,
+    given: Sequence[str] = (),
 ) -> list[DatasetPlan]:
-    """Resolve every source (every split, or the named ones); raise SourceError (naming the path)
-    on the first unusable one."""
+    """Resolve every source (every split, or the named ones) and check its spec against the
+    builder's features.json; raise SourceError (naming the path) on the first unusable one.
+    `given`: the names of the --spec files, for the error when none matches a builder's name."""
     plans: list[DatasetPlan] = []
     seen: dict[str, str] = {}
     dirs = list(source_dirs)
@@ -78,7 +93,8 @@ def plan_ingest(
         source = resolve_source(directory, splits)
         spec = specs.get(source.name)
         if spec is None:
-            raise SourceError(source.path, f"dataset {source.name!r} has no registry entry and no --spec file")
+            raise SourceError(source.path, _no_spec(source.name, given))
+        check_spec(spec, read_features(source.path), repr(spec.name))
         if source.name in seen:
             raise SourceError(source.path, f"dataset {source.name!r} is also given by {seen[source.name]}")
         seen[source.name] = source.path

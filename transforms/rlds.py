@@ -175,6 +175,36 @@ def _split_shards(builder: Path, name: str, file_format: str, split: SplitInfo) 
     return shards
 
 
+def builder_dirs(path: str | Path) -> list[Path]:
+    """The builder directories a --source names, cheaply (no shard is read): itself or its newest
+    version, or each dataset folder of a folder of datasets (as `rtcache fixtures` writes them);
+    else a SourceError naming the path and what it holds."""
+    folder = Path(path).expanduser()
+    if not folder.exists():
+        raise SourceError(str(folder), "source directory does not exist")
+    try:
+        return [_builder_dir(folder)]
+    except SourceError:
+        pass
+    inner = []
+    for child in sorted(p for p in folder.iterdir() if p.is_dir()) if folder.is_dir() else []:
+        try:
+            inner.append(_builder_dir(child))
+        except SourceError:
+            continue
+    if not inner:
+        raise SourceError(str(folder), "not a tfds builder directory (no dataset_info.json here or in a version folder below)")
+    return inner
+
+
+def check_source(builder: Path) -> str:
+    """The dataset name of a builder directory, after the checks that need no shard read
+    (features.json present, dataset_info.json readable): what the CLI checks before any server."""
+    if not (builder / "features.json").is_file():
+        raise SourceError(str(builder), "not a tfds builder directory (no features.json)")
+    return _read_info(builder)[0]
+
+
 def resolve_source(path: str | Path, splits: Optional[Sequence[str]] = None) -> Source:
     """Check that `path` is a readable tfds builder dir and list its shards with checksums: every
     split by default, else the named ones (an unknown split name is an error naming the path)."""

@@ -10,13 +10,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Optional
 
+from catalog.settings import SIM_MODELS, model_dir_for
 from catalog.versions import current_version
 from flows.append_episodes import append_episodes_flow
 from flows.build_memory import build_memory_flow
 from flows.embed import embed_flow
 from flows.evaluation.config import EvalConfig
 from flows.index import index_flow
-from schemas.defaults import model_dir_or_env
 from schemas.errors import RTCacheError
 from sim.conditions import few_shot_conditions
 from sim.demos import DEMO_DATASET, write_demos
@@ -26,15 +26,16 @@ from transforms.fixtures import DEFAULT_DATASETS, write_fixtures
 
 
 def eval_model_dir(root: str, encoder: str, model_dir: Optional[str]) -> Optional[str]:
-    """Real weights from --model-dir / $RTCACHE_MODEL_DIR; else tiny random models written under ROOT."""
+    """Real weights from --model-dir / $RTCACHE_MODEL_DIR / the directory ROOT remembers; else tiny
+    random models written under ROOT/sim/models."""
     if pixels_side(encoder):
         return None
-    given = model_dir_or_env(model_dir)
+    given = model_dir_for(root, model_dir)
     if given:
         return given
     from transforms.encoders import write_tiny_models
 
-    models = Path(root) / "sim" / "models"
+    models = Path(root).joinpath(*SIM_MODELS)
     if not (models / ".complete").exists():
         write_tiny_models(str(models))
         (models / ".complete").write_text("tiny random models\n")

@@ -201,14 +201,15 @@ def write_report(out_dir: str, doc: dict[str, Any], episodes, root: str, cfg) ->
         + (" Tiny random encoder weights: a weak key." if doc.get("tiny_random_weights") else ""),
         "Success rates carry their 95% Wilson interval.",
         "",
-        "| controller | N | view | object | trials | success [95% CI] | median time (s) | near miss | wrong turn | out of ws | deviation (m) | ended at a demo's goal |",
+        "| controller | N | view | objects | trials | success [95% CI] | median time (s) | near miss | wrong turn | out of ws | deviation (m) | ended at a demo's goal |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    objects = ", ".join(sorted({row["object"] for row in doc["rows"] if row["object"] != "all"})) or "all"
     for row in doc["rows"]:
-        if row["object"] == "all":
+        if row["object"] == "all":  # a view's row over every object (the per-object cells are in success_rates.png)
             outcomes = row["outcomes"]
             markdown.append(
-                f"| {row['controller']} | {row['horizon']} | {row['view']} | {row['object']} | {row['trials']} | {_rate(row)} | "
+                f"| {row['controller']} | {row['horizon']} | {row['view']} | {objects} | {row['trials']} | {_rate(row)} | "
                 f"{row['median_time_s'] if row['median_time_s'] is not None else '-'} | {outcomes['near_miss']} | {outcomes['wrong_turn']} | "
                 f"{outcomes['out_of_workspace']} | {row['mean_deviation_m']} | {row['ended_at_a_demo_goal']} |"
             )
