@@ -1291,22 +1291,20 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = parser.parse_args(argv)
     args.root = os.path.abspath(args.root or default_root())
     orchestrated = getattr(args, "orchestrated", False)
-    if getattr(args, "preflight", None):  # input checked in milliseconds, before any server or heavy import
-        from schemas.errors import RTCacheError
+    if orchestrated:
+        from flows.runner import run as run_warm
 
+        code = run_warm(argv)  # the warm runner (flows/runner.py; its child runs the checks below); None: run here
+        if code is not None:
+            return code
+    from schemas.errors import RTCacheError
+
+    if getattr(args, "preflight", None):  # input checked in milliseconds, before any server or heavy import
         try:
             args.preflight(args)
         except RTCacheError as exc:
             print(f"rtcache: error: {one_line(exc)}", file=sys.stderr)
             return EXIT_BAD_INPUT
-    if orchestrated:
-        from flows.runner import run as run_warm
-
-        code = run_warm(argv)  # the warm runner (flows/runner.py); None: run here
-        if code is not None:
-            return code
-    from schemas.errors import RTCacheError
-
     try:
         if orchestrated:
             from flows.server import ensure_api

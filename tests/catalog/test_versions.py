@@ -124,7 +124,7 @@ def test_killed_ingest_leaves_the_previous_version_current_and_reruns(fixtures_d
 
 
 def test_empty_root_is_a_clear_error(tmp_path):
-    with pytest.raises(RTCacheError, match="no lake version yet"):
+    with pytest.raises(RTCacheError, match="no lake here"):
         query(tmp_path, "SELECT 1")
 
 

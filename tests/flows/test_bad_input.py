@@ -129,18 +129,28 @@ def _spec_file(tmp_path, **action_changes):
 @pytest.mark.parametrize(
     "changes,reason",
     [
-        ({"translation": {"key": "action_missing"}}, "missing key 'action_missing'"),
-        ({"cameras": {"front": "no_such_image"}}, "missing image key"),
-        ({"rotation": {"repr": "quat", "start": 4}}, "action size mismatch"),
-        ({"translation": {"start": 5}}, "action size mismatch"),
+        ({"translation": {"key": "action_missing"}}, "key 'action_missing': no such step feature (did you mean action?)"),
+        ({"cameras": {"front": "no_such_image"}}, "camera front 'observation/no_such_image': no such step feature"),
+        (
+            {"rotation": {"repr": "quat", "start": 4}},
+            "rotation key 'action': holds 7 values (tensor float32 7); the spec reads up to value 8",
+        ),
+        (
+            {"translation": {"start": 5}},
+            "translation key 'action': holds 7 values (tensor float32 7); the spec reads up to value 8",
+        ),
     ],
     ids=["missing-action-key", "missing-image-key", "rotation-too-wide", "translation-out-of-range"],
 )
-def test_spec_that_does_not_fit_the_data_quarantines_with_reason(fixtures_dir, tmp_path, prefect_harness, changes, reason):
+def test_spec_that_does_not_fit_the_data_is_refused_before_any_work(fixtures_dir, tmp_path, prefect_harness, changes, reason):
+    """A spec naming a key the builder's features.json lacks, or more values than it holds, is refused
+    (exit 2, the key and the closest real one named) before anything runs: it used to commit a version
+    whose every episode was quarantined."""
     spec = _spec_file(tmp_path, **changes)
-    d = _ingest(tmp_path / "root", [builder(fixtures_dir, BASE)], [spec])["datasets"][BASE]
-    assert (d["episodes_ingested"], d["episodes_quarantined"]) == (0, 2)
-    assert all(reason in q["reason"] for q in _quarantine(tmp_path / "root"))
+    with pytest.raises(SourceError) as refused:
+        _ingest(tmp_path / "root", [builder(fixtures_dir, BASE)], [spec])
+    assert reason in str(refused.value) and "features.json" in str(refused.value)
+    assert list_versions(tmp_path / "root") == []
 
 
 def test_unknown_dataset_and_non_builder_dir_stop_before_commit(fixtures_dir, tmp_path, prefect_harness):
@@ -173,5 +183,7 @@ def test_cli_prints_one_line_and_exits_non_zero(tmp_path, prefect_harness):
     )
     assert out.returncode == 2
     lines = [line for line in out.stderr.splitlines() if line.strip()]
-    assert lines == [f"rtcache: error: {tmp_path / 'plain'}: not a tfds builder directory (no dataset_info.json)"], out.stderr
+    assert lines == [
+        f"rtcache: error: {tmp_path / 'plain'}: not a tfds builder directory (no dataset_info.json here or in a version folder below)"
+    ], out.stderr
     assert not (tmp_path / "root" / "lake" / "versions").exists()
