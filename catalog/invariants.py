@@ -216,7 +216,7 @@ def verify_lake(lake: Path, version, quick: bool = False) -> dict:
     violations = key_violations(lake, version.tables, intact)
     ann_violations, ann_damage = ann_problems(lake, version.tables, version.artifacts, intact)
     violations += ann_violations
-    damage += ann_damage
+    damage += [d for d in ann_damage if str(Path(lake) / d.path) not in {x.path for x in damage}]
     hashed_bytes = 0 if quick else sum(e.bytes for e in hashed)
     return {
         "version": version.id,

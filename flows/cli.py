@@ -858,6 +858,7 @@ def _eval_config(args, **over):
         image_size=args.image_size,
         key=args.key,
         state_weight=args.state_weight,
+        server=getattr(args, "server", None),
     )
 
 
@@ -896,11 +897,18 @@ def cmd_sim(args) -> int:
     cfg = _eval_config(
         args, views=[args.view], objects=[args.object], controllers=[args.controller], horizons=[args.horizon], trials=1
     )
-    _require_demos(args)
-    cfg.model_dir = eval_model_dir(args.root, cfg.encoder, cfg.model_dir)
-    memory, records, encoder = load_runtime(args.root, cfg, args.version)
-    memory.check_camera(args.view)
-    ctrl = make_controller(cfg.controller_spec(args.controller, args.view, args.horizon), memory, records, encoder)
+    spec = cfg.controller_spec(args.controller, args.view, args.horizon)
+    if args.server:  # the memory and the encoder are the server's
+        from serve.client import RemoteController, ServeClient
+
+        client = ServeClient(args.server, token=os.environ.get("RTCACHE_SERVE_TOKEN"))
+        ctrl, version = RemoteController(client, spec, version=args.version), client.request("health")["version"]
+    else:
+        _require_demos(args)
+        cfg.model_dir = eval_model_dir(args.root, cfg.encoder, cfg.model_dir)
+        memory, records, encoder = load_runtime(args.root, cfg, args.version)
+        memory.check_camera(args.view)
+        ctrl, version = make_controller(spec, memory, records, encoder), memory.version.id
     scene = PandaScene(args.image_size)
     frames: list = []
     try:
@@ -938,7 +946,7 @@ def cmd_sim(args) -> int:
     payload["final_ee"], payload["goal"], payload["version"], payload["record"] = (
         episode.path[-1],
         episode.goal,
-        memory.version.id,
+        version,
         args.record,
     )
     _emit(
@@ -947,6 +955,23 @@ def cmd_sim(args) -> int:
         f"{episode.controller} N={episode.horizon} {episode.view}/{episode.obj}: {episode.outcome} after {episode.steps} actions, "
         f"{episode.decisions} decisions, {episode.compute_ms:.1f} ms decision compute"
         + (f"; recorded {args.record}" if args.record else ""),
+    )
+    return 0
+
+
+def cmd_serve(args) -> int:
+    """The long-lived retrieval server (serve/server.py); runs until SIGTERM or Ctrl-C."""
+    from serve.server import serve_root
+
+    serve_root(
+        args.root,
+        args.host,
+        args.port,
+        args.encoder,
+        args.model_dir,
+        args.device,
+        args.request_timeout,
+        load_model=not args.no_encoder,
     )
     return 0
 
@@ -1223,6 +1248,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim_cmd.add_argument("--trial", type=int, default=0, help="which seeded test condition")
     sim_cmd.add_argument("--version", default=None)
     sim_cmd.add_argument("--record", default=None, help="write the active view as out.mp4 (H.264) or out.gif")
+    sim_cmd.add_argument("--server", default=None, help="decide through a running `rtcache serve` (ws://host:port)")
     sim_cmd.set_defaults(func=cmd_sim)
 
     eval_cmd = sub.add_parser("eval", parents=[common, ctl], help="the paper's evaluation protocol in simulation")
@@ -1242,6 +1268,11 @@ def build_parser() -> argparse.ArgumentParser:
     eval_cmd.add_argument("--controllers", default="rtcache,vinn")
     eval_cmd.add_argument("--horizons", default="1,3,5")
     eval_cmd.add_argument("--out", default=None, help="report directory (plots, report.md, eval.json)")
+    eval_cmd.add_argument(
+        "--server",
+        default=None,
+        help="decide through a running `rtcache serve` of this ROOT (ws://host:port); the memory is prepared here",
+    )
     eval_cmd.set_defaults(func=cmd_eval, orchestrated=True)
 
     anchor_cmd = sub.add_parser(
@@ -1275,6 +1306,18 @@ def build_parser() -> argparse.ArgumentParser:
     export_cmd.add_argument("--camera", default=None, help="camera role (default: the first)")
     export_cmd.add_argument("--version", default=None, help="pin a version (id, number or content-hash prefix)")
     export_cmd.set_defaults(func=cmd_frames_export)
+
+    serve_cmd = sub.add_parser(
+        "serve", parents=[common], help="serve search and decide over a websocket (msgpack-numpy), following appends"
+    )
+    serve_cmd.add_argument("--host", default="127.0.0.1", help="address to bind (beyond loopback: $RTCACHE_SERVE_TOKEN required)")
+    serve_cmd.add_argument("--port", type=int, default=8765)
+    serve_cmd.add_argument("--encoder", default=None, help="the memory's encoder (default: its only one)")
+    serve_cmd.add_argument("--model-dir", default=None, help=MODEL_DIR_HELP)
+    serve_cmd.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
+    serve_cmd.add_argument("--request-timeout", type=float, default=30.0, help="seconds a request may take")
+    serve_cmd.add_argument("--no-encoder", action="store_true", help="load no model: answer vector queries only")
+    serve_cmd.set_defaults(func=cmd_serve)
 
     models_cmd = sub.add_parser("models", help="model utilities")
     msub = models_cmd.add_subparsers(dest="models_command", required=True)

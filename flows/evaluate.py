@@ -43,6 +43,7 @@ def evaluate_flow(
     router: str = defaults.DEFAULT_ROUTER,
     key: str = defaults.DEFAULT_KEY,
     state_weight: float = defaults.STATE_WEIGHT,
+    server: Optional[str] = None,
 ) -> dict[str, Any]:
     """RT-Cache vs VINN on the simulated Panda: the JSON document of `rtcache eval --json`."""
     cfg = EvalConfig(
@@ -64,6 +65,7 @@ def evaluate_flow(
         image_size=image_size,
         key=key,
         state_weight=state_weight,
+        server=server,
     )
     doc = evaluate_task(root, cfg, out)
     table = [{name: (str(v) if isinstance(v, (dict, list)) else v) for name, v in r.items()} for r in doc["rows"]]

@@ -46,7 +46,17 @@ STARTING = "rtcache-runner.starting"
 LOG = "rtcache-runner.log"
 CHILD = "RTCACHE_RUNNER_CHILD"  # set in a command the runner runs: it runs in-process, never nested
 REPO = Path(__file__).resolve().parents[1]
-PACKAGES = ("flows", "sim", "runtime", "warehouse", "transforms", "catalog", "lake", "schemas")  # the rooms (pyproject.toml)
+PACKAGES = (
+    "flows",
+    "serve",
+    "sim",
+    "runtime",
+    "warehouse",
+    "transforms",
+    "catalog",
+    "lake",
+    "schemas",
+)  # the rooms (pyproject.toml)
 LIGHT = (
     "prefect.main",
     "flows.cli",
@@ -90,6 +100,21 @@ def fingerprint() -> str:
     return digest.hexdigest()
 
 
+def socket_path(home: Path) -> Path:
+    """PREFECT_HOME/rtcache-runner.sock, or, where that path is over a Unix socket's limit (107
+    bytes: a deep PREFECT_HOME), a socket named by a hash of the home in a 0700 folder of this
+    user's under /tmp (refused if another user owns it)."""
+    path = home / SOCKET
+    if len(os.fsencode(str(path))) < 100:
+        return path
+    short = Path("/tmp") / f"rtcache-{os.getuid()}"
+    short.mkdir(mode=0o700, exist_ok=True)
+    if short.stat().st_uid != os.getuid() or short.is_symlink():
+        raise OSError(f"{short} belongs to another user: no warm runner for {home}")
+    os.chmod(short, 0o700)
+    return short / f"{hashlib.sha1(str(home.resolve()).encode()).hexdigest()[:16]}.sock"
+
+
 def read_runner_state(home: Optional[Path] = None) -> Optional[dict]:
     """The runner's state file; one left by a runner that died (kill -9) is removed, with its socket."""
     home = home or _home()
@@ -99,7 +124,7 @@ def read_runner_state(home: Optional[Path] = None) -> Optional[dict]:
         return None
     if not isinstance(state, dict) or not isinstance(state.get("pid"), int) or not pid_alive(state["pid"]):
         (home / STATE).unlink(missing_ok=True)
-        (home / SOCKET).unlink(missing_ok=True)
+        socket_path(home).unlink(missing_ok=True)
         return None
     return state
 
@@ -167,7 +192,7 @@ def run(argv: list[str]) -> Optional[int]:
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     try:
         sock.settimeout(2.0)
-        sock.connect(str(home / SOCKET))
+        sock.connect(str(socket_path(home)))
         sock.settimeout(None)
         header = json.dumps({"argv": argv, "env": dict(os.environ), "cwd": os.getcwd(), "fingerprint": state["fingerprint"]})
         socket.send_fds(sock, [header.encode() + b"\n"], [0, 1, 2])
@@ -437,7 +462,7 @@ def main(command) -> int:
             importlib.import_module(name)
         except Exception as exc:  # a module that cannot preload is imported by the child instead
             print(f"rtcache runner: not preloaded: {name}: {exc}", file=sys.stderr)
-    path = home / SOCKET
+    path = socket_path(home)
     path.unlink(missing_ok=True)
     listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     old = os.umask(0o177)

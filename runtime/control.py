@@ -4,11 +4,11 @@ and the VINN baseline (every step, a softmax(-distance)-weighted k-NN average of
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
 from typing import Optional
 
 import numpy as np
 
+from runtime.decisions import Decision, Replayed
 from runtime.memory import Memory
 from runtime.records import RecordStore
 from runtime.search import SearchParams, StateQuery, search_vector
@@ -30,25 +30,6 @@ def one_blas_thread():
     if _THREADPOOLS is None:
         _THREADPOOLS = ThreadpoolController()
     return _THREADPOOLS.limit(limits=1, user_api="blas")
-
-
-@dataclass
-class Decision:
-    actions: np.ndarray  # [n, 3] translations to replay
-    timing_ms: dict[str, float]
-    neighbours: list[Replayed] = field(default_factory=list)  # the neighbour whose actions were replayed
-
-
-@dataclass(frozen=True)
-class Replayed:
-    """The stored step a decision replayed from, and how it was ranked."""
-
-    dataset: str
-    episode_id: str
-    step_id: int
-    camera: str
-    image_score: float
-    state_distance_m: Optional[float] = None  # with the image+state key, when comparable
 
 
 class RTCacheController:

@@ -25,6 +25,7 @@ BENCHES = {
         "filtered_index_p50_ms",
     ),
     "append": (["--sizes", "5000"], "ratio_large_to_small"),
+    "serve": (["--frames", "5000", "--datasets", "3", "--queries", "30"], "vector_overhead_p50_ms"),
     "cli": (["--episodes", "1", "--repeats", "1"], "noop_ingest_s"),
     "control": (["--encoder", "pixels", "--trials", "1", "--horizon", "1"], "rtcache_decisions_per_episode"),
     "sim_routing": (["--trials", "1"], None),
@@ -40,7 +41,7 @@ def test_every_bench_has_a_smoke_run():
 @pytest.mark.parametrize("name", sorted(BENCHES))
 def test_bench_runs_at_a_tiny_size(name, tmp_path, prefect_harness):
     args, key = BENCHES[name]
-    env = {**os.environ, "PREFECT_API_URL": prefect_harness, "TMPDIR": str(tmp_path)}
+    env = {**os.environ, "PREFECT_API_URL": prefect_harness, "TMPDIR": str(tmp_path)}  # a deep TMPDIR, as CI's may be
     done = subprocess.run(
         [sys.executable, str(REPO / "bench" / f"{name}.py"), *args, "--json"],
         cwd=REPO,

@@ -41,6 +41,7 @@ class EvalConfig:
     image_size: int = 128
     key: str = defaults.DEFAULT_KEY
     state_weight: float = defaults.STATE_WEIGHT
+    server: Optional[str] = None  # decide through `rtcache serve` at this URL (the memory is the server's)
 
     @property
     def placement(self) -> str:

@@ -17,7 +17,7 @@ from typing import Any, Optional
 import numpy as np
 
 from flows.evaluation.config import OUTCOMES, EvalConfig
-from flows.evaluation.memory import eval_model_dir, load_runtime, prepare_memory
+from flows.evaluation.memory import ZERO_SHOT_EXCLUDED, eval_model_dir, load_runtime, prepare_memory
 from flows.evaluation.report import write_report
 from flows.evaluation.stats import overlap, rate_with_interval
 from runtime.factory import make_controller
@@ -41,20 +41,36 @@ def nearest_demo_rows(cfg: EvalConfig) -> list[dict[str, Any]]:
     return rows
 
 
-def run_grid(root: str, cfg: EvalConfig, version: Optional[str] = None) -> tuple[list[Episode], dict[str, Any]]:
+def _controllers(root: str, cfg: EvalConfig, version: Optional[str]):
+    """(make(spec) -> controller, check(view), the version decided on): in-process, or through the
+    server at cfg.server (the same specs; zero-shot's exclusions travel with each request)."""
+    if cfg.server:
+        import os
+
+        from serve.client import RemoteController, ServeClient
+
+        client = ServeClient(cfg.server, token=os.environ.get("RTCACHE_SERVE_TOKEN"))
+        exclude = sorted(ZERO_SHOT_EXCLUDED) if cfg.protocol == "zero-shot" else ()
+        served = client.request("health")["version"]
+        return (lambda spec: RemoteController(client, spec, exclude, version)), (lambda view: None), version or served
     memory, records, encoder = load_runtime(root, cfg, version)
+    return (lambda spec: make_controller(spec, memory, records, encoder)), memory.check_camera, memory.version.id
+
+
+def run_grid(root: str, cfg: EvalConfig, version: Optional[str] = None) -> tuple[list[Episode], dict[str, Any]]:
+    make, check_camera, decided_on = _controllers(root, cfg, version)
     scene = PandaScene(cfg.image_size)
     episodes: list[Episode] = []
     try:
         for view in cfg.views:
-            memory.check_camera(view)
+            check_camera(view)
             specs = [
                 cfg.controller_spec(kind, view, horizon)
                 for kind in cfg.controllers
                 for horizon in (cfg.horizons if kind == "rtcache" else [1])
                 if kind == "rtcache" or cfg.with_demos
             ]  # VINN has no demos to average in zero-shot
-            ctrls = [make_controller(spec, memory, records, encoder) for spec in specs]
+            ctrls = [make(spec) for spec in specs]
             for obj in cfg.objects:
                 for trial in range(cfg.trials):
                     cond = trial_conditions(cfg.seed, view, obj, trial, cfg.placement)
@@ -65,7 +81,7 @@ def run_grid(root: str, cfg: EvalConfig, version: Optional[str] = None) -> tuple
                         episodes.append(episode)
     finally:
         scene.close()
-    return episodes, {"version": memory.version.id}
+    return episodes, {"version": decided_on}
 
 
 def _row(eps: list[Episode], controller: str, horizon: int, view: str, obj: str) -> dict[str, Any]:

@@ -78,6 +78,9 @@ def prepare_memory(
     return {"version": version.id, "steps": steps}
 
 
+ZERO_SHOT_EXCLUDED = (DEMO_DATASET, PUSH_DATASET)  # every dataset recorded in the sim scene
+
+
 def load_runtime(root: str, cfg: EvalConfig, version: Optional[str] = None):
     from runtime.factory import make_record_store
     from runtime.memory import Memory
@@ -85,7 +88,7 @@ def load_runtime(root: str, cfg: EvalConfig, version: Optional[str] = None):
 
     memory = Memory(root, cfg.encoder, version)
     if cfg.protocol == "zero-shot":
-        memory.exclude_datasets({DEMO_DATASET, PUSH_DATASET})
+        memory.exclude_datasets(set(ZERO_SHOT_EXCLUDED))
     records = make_record_store(root, memory.version.id)
     encoder = load_encoder(resolve_encoder(cfg.encoder, cfg.model_dir), "cpu")
     return memory, records, encoder

@@ -163,7 +163,7 @@ def test_verify_lake_names_a_missing_ann_file(memory_root, tmp_path):
     seg = next(iter(next(iter(current_version(copy).artifacts.ann["pixels"].datasets.values())).values()))[0]
     (copy / "lake" / seg["vectors"]).unlink()
     code, out, _ = run_cli(["verify", "--lake", "--root", str(copy), "--json"])
-    assert code == 1 and seg["vectors"] in [d["path"] for d in json.loads(out)["damaged_files"]]
+    assert code == 1 and [d["path"] for d in json.loads(out)["damaged_files"]] == [str(copy / "lake" / seg["vectors"])]
 
 
 def test_exact_and_filtered_modes_and_camera_filter(memory_root):
@@ -393,7 +393,7 @@ def test_search_command_end_to_end(memory_root, tmp_path, capsys):
     assert rtcache(["search", "--image", str(tmp_path / "bad.png"), "--encoder", "pixels", "--root", str(memory_root)]) == 2
     assert "not a readable image" in capsys.readouterr().err
     assert rtcache(["search", "--image", str(img), "--encoder", "pixels", "--root", str(tmp_path / "empty")]) == 2
-    assert "no lake version yet" in capsys.readouterr().err
+    assert "no such folder (no lake here)" in capsys.readouterr().err
     del base64
 
 

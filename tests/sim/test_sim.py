@@ -420,7 +420,7 @@ def test_sim_command_records_and_reports(sim_root, tmp_path, capsys):
     assert rtcache(["sim", "--root", root, "--encoder", "pixels", "--view", "top"]) == 2
     assert "unknown view 'top'" in capsys.readouterr().err
     assert rtcache(["sim", "--root", str(tmp_path / "empty"), "--encoder", "pixels"]) == 2
-    assert "no lake version yet" in capsys.readouterr().err
+    assert "no such folder (no lake here)" in capsys.readouterr().err
 
 
 def test_recording_refuses_what_it_cannot_write(tmp_path):

@@ -243,11 +243,13 @@ def test_undecodable_frame_is_quarantined_and_the_rest_embedded(fixtures_dir, pr
     # a lake that stored such a frame: the manifest records the file as it now is
     import json
 
+    from lake.checksums import file_sha256
+
     v = current_version(root)
     doc = v.to_dict()
     for e in doc["tables"]["frames"]:
         if e["path"] == entry.path:
-            e["bytes"] = path.stat().st_size
+            e["bytes"], e["sha256"] = path.stat().st_size, file_sha256(path)
     (lake_dir(root) / "versions" / f"{v.seq:06d}.json").write_text(json.dumps(doc))
     r = embed_flow(encoder="dinov2-siglip", model_dir=str(models), root=str(root))
     assert r["frames_quarantined"] == 1 and r["frames_embedded"] == entry.rows - 1

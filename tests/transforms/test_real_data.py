@@ -301,10 +301,11 @@ def test_a_re_export_with_one_episode_changed_lands_that_one_under_a_hashed_id(q
 
 
 def _tamper(root, table, dataset, edit):
-    """Rewrite one committed file of `table` through `edit(pyarrow table)` and record its new size in
-    the manifest (a lake whose content breaks an invariant while every listed file is intact)."""
+    """Rewrite one committed file of `table` through `edit(pyarrow table)` and record its new size and
+    checksum in the manifest (a lake whose content breaks an invariant while every listed file is intact)."""
     import pyarrow.parquet as pq
 
+    from lake.checksums import file_sha256
     from lake.files import lake_dir
 
     v = current_version(root)
@@ -315,6 +316,7 @@ def _tamper(root, table, dataset, edit):
     for e in doc["tables"][table]:
         if e["path"] == entry.path:
             e["bytes"], e["rows"] = path.stat().st_size, pq.ParquetFile(path).metadata.num_rows
+            e["sha256"] = file_sha256(path)
     (lake_dir(root) / "versions" / f"{v.seq:06d}.json").write_text(json.dumps(doc))
 
 
