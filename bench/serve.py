@@ -100,20 +100,20 @@ def vector_phase(root: Path, queries: np.ndarray, params: dict) -> dict:
         for q in queries[:20]:  # both sides warmed the same way
             client.search(vector=q, params=params)
             search_vector(memory, records, q, sp)
-        local_ms, remote_ms = [], []
-        for q in queries:  # interleaved, query by query
-            t = time.perf_counter()
-            search_vector(memory, records, q, sp)
-            local_ms.append((time.perf_counter() - t) * 1e3)
-            t = time.perf_counter()
-            client.search(vector=q, params=params)
-            remote_ms.append((time.perf_counter() - t) * 1e3)
-        out = {
-            "vector_in_process": pcts(local_ms),
-            "vector_served": pcts(remote_ms),
-            "vector_overhead_p50_ms": round(statistics.median([r - lo for r, lo in zip(remote_ms, local_ms)]), 3),
-            "target_vector_overhead_ms": 1.0,
-        }
+        out: dict = {}
+        for phase in ("first_pass", "warm"):  # the same queries twice: pages first touched, then mapped
+            local_ms, remote_ms = [], []
+            for q in queries:  # interleaved, query by query
+                t = time.perf_counter()
+                search_vector(memory, records, q, sp)
+                local_ms.append((time.perf_counter() - t) * 1e3)
+                t = time.perf_counter()
+                client.search(vector=q, params=params)
+                remote_ms.append((time.perf_counter() - t) * 1e3)
+            out[f"vector_in_process_{phase}"] = pcts(local_ms)
+            out[f"vector_served_{phase}"] = pcts(remote_ms)
+            out[f"vector_overhead_p50_ms_{phase}"] = round(statistics.median([r - lo for r, lo in zip(remote_ms, local_ms)]), 3)
+        out["target_vector_overhead_ms"] = 1.0
         for n in (1, 4, 16):
             lat: list[list[float]] = [[] for _ in range(n)]
 
@@ -211,6 +211,13 @@ def image_phase(work: Path, queries: int) -> dict:
 
 
 def main() -> None:
+    from runtime.control import one_blas_thread
+
+    with one_blas_thread():  # as the server and the sim's rollout run: one BLAS thread
+        _main()
+
+
+def _main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--frames", type=int, default=1_000_000)
     p.add_argument("--datasets", type=int, default=20)

@@ -25,7 +25,7 @@ BENCHES = {
         "filtered_index_p50_ms",
     ),
     "append": (["--sizes", "5000"], "ratio_large_to_small"),
-    "serve": (["--frames", "5000", "--datasets", "3", "--queries", "30"], "vector_overhead_p50_ms"),
+    "serve": (["--frames", "5000", "--datasets", "3", "--queries", "30"], "vector_overhead_p50_ms_warm"),
     "cli": (["--episodes", "1", "--repeats", "1"], "noop_ingest_s"),
     "control": (["--encoder", "pixels", "--trials", "1", "--horizon", "1"], "rtcache_decisions_per_episode"),
     "sim_routing": (["--trials", "1"], None),
