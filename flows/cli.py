@@ -970,8 +970,8 @@ def cmd_serve(args) -> int:
         args.encoder,
         args.model_dir,
         args.device,
-        args.request_timeout,
         load_model=not args.no_encoder,
+        default_mode=args.mode,
     )
     return 0
 
@@ -1315,7 +1315,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve_cmd.add_argument("--encoder", default=None, help="the memory's encoder (default: its only one)")
     serve_cmd.add_argument("--model-dir", default=None, help=MODEL_DIR_HELP)
     serve_cmd.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
-    serve_cmd.add_argument("--request-timeout", type=float, default=30.0, help="seconds a request may take")
+    serve_cmd.add_argument("--mode", default=None, help="the search mode of a request that names none (default: search's own)")
     serve_cmd.add_argument("--no-encoder", action="store_true", help="load no model: answer vector queries only")
     serve_cmd.set_defaults(func=cmd_serve)
 

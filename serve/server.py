@@ -14,12 +14,15 @@ gRPC stubs. Health and readiness are plain HTTP GETs on the same port (`/healthz
   or waits during the switch; a version that cannot be opened (a malformed manifest, a missing file)
   leaves the last good one served and is reported by `/info` and every reply's `reload_error`. A
   request may pin a version (`"version": "v3"`); a few pinned versions stay open (LRU).
-- Compute: requests are answered in arrival order by one worker thread (numpy and torch use the
-  cores; a queue keeps every client's wait fair); the event loop only decodes, routes and replies.
+- Compute: requests are answered one at a time, in arrival order, on the event loop's thread
+  (numpy and torch use the cores; every client waits its turn). Handing each request to a worker
+  thread cost ~0.4 ms a request in thread switches (bench/serve.py at 1M: overhead 1.05 -> 0.68 ms warm)
+  and bought nothing: a request cannot be cancelled half-way in either design, so its time is
+  bounded by its inputs instead (REQUEST_BOUNDS, a 4K image).
 - Safety: binds 127.0.0.1 by default; any other address needs $RTCACHE_SERVE_TOKEN, which every
   request's handshake must carry (`Authorization: Bearer ...`, compared in constant time). A message
   is at most serve/wire.py's MAX_MESSAGE_BYTES (a raw 4K RGB frame), an encoded image at most 4K
-  pixels, a request at most `request_timeout_s`; a bad request gets a one-line error and the server
+  pixels, k, m and n at most REQUEST_BOUNDS; a bad request gets a one-line error and the server
   keeps serving. Nothing a request carries names a file: images come as bytes or arrays, versions
   by id."""
 
@@ -37,7 +40,6 @@ import statistics
 import sys
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Optional
@@ -50,11 +52,12 @@ from serve.wire import MAX_IMAGE_PIXELS, MAX_MESSAGE_BYTES, pack, unpack
 TOKEN_ENV = "RTCACHE_SERVE_TOKEN"
 POLL_ENV = "RTCACHE_SERVE_POLL_S"
 PINNED_OPEN = 4  # pinned versions kept open besides the served one
+REQUEST_BOUNDS = {"k": 1000, "m": 100, "n": 100}  # what one request may ask for: its time is bounded by them
 
 
 def is_loopback(host: str) -> bool:
-    if host in ("localhost", ""):
-        return host == "localhost"
+    if host == "localhost":
+        return True
     try:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
@@ -90,6 +93,7 @@ class MemoryService:
         self.latency_ms: dict[str, collections.deque] = collections.defaultdict(lambda: collections.deque(maxlen=2000))
         self.stage_ms: dict[str, collections.deque] = collections.defaultdict(lambda: collections.deque(maxlen=2000))
         self.requests: collections.Counter = collections.Counter()
+        self.default_mode: Optional[str] = None  # `rtcache serve --mode`: a search request's mode when it names none
         self.current = self._open(None, frozenset())
 
     # --- versions --------------------------------------------------------------------------------
@@ -187,7 +191,10 @@ class MemoryService:
     def search(self, req: dict) -> dict:
         from runtime.search import SearchParams, StateQuery, search_vector
 
-        params = _params(SearchParams, req.get("params") or {})
+        given = dict(req.get("params") or {})
+        if self.default_mode and "mode" not in given:
+            given["mode"] = self.default_mode
+        params = _bounded(_params(SearchParams, given))
         opened = self.opened(req.get("version"), frozenset(req.get("exclude") or ()))
         timing: dict[str, float] = {}
         if "vector" in req:
@@ -212,7 +219,9 @@ class MemoryService:
 
         spec_doc = dict(req.get("controller") or {})
         search = _params(SearchParams, spec_doc.pop("search", None) or {})
-        spec = _params(ControllerSpec, spec_doc, search=search)
+        spec = _params(ControllerSpec, spec_doc, search=_bounded(search))
+        if not 1 <= spec.horizon <= REQUEST_BOUNDS["n"]:
+            raise RTCacheError(f"horizon must be 1 to {REQUEST_BOUNDS['n']}")
         if self.encoder is None:
             raise RTCacheError("this server loads no encoder (--no-encoder): decide needs one")
         opened = self.opened(req.get("version"), frozenset(req.get("exclude") or ()))
@@ -260,6 +269,13 @@ class MemoryService:
             self.stage_ms[stage].append(float(value))
 
 
+def _bounded(params):
+    for name, most in REQUEST_BOUNDS.items():
+        if getattr(params, name) > most:
+            raise RTCacheError(f"{name} is at most {most} in a served request (got {getattr(params, name)})")
+    return params
+
+
 def _params(cls, doc: dict, **fixed):
     """A dataclass from a request's fields: unknown fields are refused by name."""
     if not isinstance(doc, dict):
@@ -275,12 +291,11 @@ def _params(cls, doc: dict, **fixed):
 
 
 class Server:
-    """The websocket server over a MemoryService: one worker thread computes, a poller follows the
-    lake, the event loop decodes and replies; HTTP GETs on the same port for health."""
+    """The websocket server over a MemoryService: the event loop decodes, computes and replies, a
+    poller thread follows the lake; HTTP GETs on the same port for health."""
 
-    def __init__(self, service: MemoryService, token: Optional[str] = None, request_timeout_s: float = 30.0):
-        self.service, self.token, self.request_timeout_s = service, token, request_timeout_s
-        self.worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rtcache-serve")
+    def __init__(self, service: MemoryService, token: Optional[str] = None):
+        self.service, self.token = service, token
         self.stopping = threading.Event()
         self.ready = False
 
@@ -309,7 +324,6 @@ class Server:
         return None  # the websocket upgrade
 
     async def handle(self, ws) -> None:
-        loop = asyncio.get_running_loop()
         async for data in ws:
             started = time.perf_counter()
             req: dict = {}
@@ -322,13 +336,11 @@ class Server:
                     reply = {"ok": True, **self.service.info()}
                 elif op in ("search", "decide"):
                     fn: Callable[[dict], dict] = getattr(self.service, op)
-                    result = await asyncio.wait_for(loop.run_in_executor(self.worker, fn, req), self.request_timeout_s)
+                    result = fn(req)
                     reply = {"ok": True, **result}
                     self.service.record(op, (time.perf_counter() - started) * 1e3, result)
                 else:
                     raise RTCacheError(f"unknown op {op!r} (search, decide, health, info)")
-            except asyncio.TimeoutError:
-                reply = {"ok": False, "error": f"the request took over {self.request_timeout_s:g} s"}
             except RTCacheError as exc:
                 reply = {"ok": False, "error": one_line(exc)}
             except Exception as exc:  # a bug answers one line and the server keeps serving
@@ -368,7 +380,6 @@ class Server:
                 on_ready(bound)
             await stop
         self.stopping.set()
-        self.worker.shutdown(wait=False, cancel_futures=True)
 
 
 def serve_root(
@@ -378,15 +389,19 @@ def serve_root(
     encoder_name: Optional[str] = None,
     model_dir: Optional[str] = None,
     device: str = "auto",
-    request_timeout_s: float = 30.0,
     load_model: bool = True,
+    default_mode: Optional[str] = None,
 ) -> None:
     """Open ROOT's memory and the encoder (none with `load_model` False: vector queries only), then
     serve until SIGTERM or Ctrl-C."""
     from catalog.settings import model_dir_for
     from catalog.versions import get_version
+    from schemas.defaults import MODES
+    from schemas.errors import check_choice
     from transforms.encoders import load_encoder, resolve_encoder
 
+    if default_mode is not None:
+        check_choice("--mode", default_mode, MODES)
     token = os.environ.get(TOKEN_ENV) or None
     if not is_loopback(host) and not token:
         raise RTCacheError(f"--host {host}: serving beyond this machine needs ${TOKEN_ENV} (a shared secret every client sends)")
@@ -403,7 +418,8 @@ def serve_root(
         service = MemoryService(
             root, name, None, version.artifacts.embeddings[name].weights_hash if name in version.artifacts.embeddings else ""
         )
-    server = Server(service, token, request_timeout_s)
+    service.default_mode = default_mode
+    server = Server(service, token)
 
     def ready(bound: int) -> None:
         meta = service.info()

@@ -153,6 +153,7 @@ def test_bad_requests_get_one_line_and_the_server_keeps_serving(server):
         ({"op": "search", "image": np.zeros((4, 4), np.uint8)}, "shape (height, width, 3)"),
         ({"op": "search", "image_bytes": b"not an image"}, "not a readable image"),
         ({"op": "search", "image": image, "params": {"k": 0}}, "at least 1"),
+        ({"op": "search", "image": image, "params": {"k": 10**6}}, "k is at most 1000"),
         ({"op": "search", "image": image, "params": {"path": "/etc/passwd"}}, "unknown SearchParams field 'path'"),
         ({"op": "search", "image": image, "version": "v999"}, "no version 'v999'"),
         ({"op": "search", "image": image, "params": {"camera": "nope"}}, "unknown camera role"),
