@@ -366,11 +366,9 @@ class Server:
         poller = threading.Thread(target=self._poll, args=(float(os.environ.get(POLL_ENV, "0.25")),), daemon=True)
         poller.start()
         stop = asyncio.get_running_loop().create_future()
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            try:
+        if threading.current_thread() is threading.main_thread():  # `rtcache serve`; a test may run it in a thread
+            for sig in (signal.SIGTERM, signal.SIGINT):
                 asyncio.get_running_loop().add_signal_handler(sig, lambda: stop.done() or stop.set_result(None))
-            except (NotImplementedError, RuntimeError):
-                pass
         async with serve(
             self.handle, host, port, max_size=MAX_MESSAGE_BYTES, process_request=self.process_request, compression=None
         ) as server:
