@@ -78,6 +78,15 @@ def file_damage(lake: Path, entries: Iterable, datasets: Optional[set[str]] = No
     return out
 
 
+def content_damage(lake: Path, entries: Iterable) -> list[FileDamage]:
+    """Missing or resized files, then the checksums of the others recomputed: what a re-ingest
+    checks of the datasets it names."""
+    entries = list(entries)
+    damage = file_damage(lake, entries)
+    bad = {d.path for d in damage}
+    return damage + checksum_damage(lake, [e for e in entries if str(Path(lake) / e.path) not in bad])
+
+
 def checksum_damage(lake: Path, entries: Iterable) -> list[FileDamage]:
     """Files whose content no longer has the checksum the manifest recorded (read in full; entries
     without a recorded checksum, from manifests older than checksums, are skipped)."""

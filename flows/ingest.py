@@ -101,15 +101,11 @@ def damaged_files(root: str, datasets: set[str], current: Optional[Version]) -> 
     """Files of these datasets (tables and artifacts) the current version lists but the lake lacks or
     holds changed: size, then the full checksum (the cost of reading the dataset's lake files once,
     which an ingest of its source matches: it hashes every source shard)."""
-    from catalog.invariants import checksum_damage, file_damage
+    from catalog.invariants import content_damage
 
     if current is None:
         return []
-    lake = lake_dir(root)
-    entries = [e for e in current.all_files() if e.dataset in datasets]
-    damage = file_damage(lake, entries)
-    bad = {d.path for d in damage}
-    return damage + checksum_damage(lake, [e for e in entries if str(lake / e.path) not in bad])
+    return content_damage(lake_dir(root), [e for e in current.all_files() if e.dataset in datasets])
 
 
 SOURCE_TABLES = ("episodes", "steps", "frames", "quarantine", "duplicates")  # what an ingest writes from the source
@@ -189,16 +185,17 @@ def ingest_flow(
     current version whose files are damaged, from the sources their records name."""
     t0 = time.perf_counter()
     current = current_version(root)
+    checked = None  # the damage already found, when --repair looked at every dataset
     if repair and not sources:
         if current is None:
             raise RTCacheError(f"{lake_dir(root)}: no lake version to repair")
-        damage = damaged_files(root, set(current.datasets), current)
-        sources = sorted({current.datasets[d.dataset].source for d in damage if d.dataset in current.datasets})
+        checked = damaged_files(root, set(current.datasets), current)
+        sources = sorted({current.datasets[d.dataset].source for d in checked if d.dataset in current.datasets})
         if not sources:
             return {"version": current.id, "nothing_damaged": True, "repaired": [], "derived_dropped": []}
     plans = plan_task(sources, specs or [], splits)
     names = {p.name for p in plans}
-    damage = damaged_files(root, names, current)
+    damage = [d for d in checked if d.dataset in names] if checked is not None else damaged_files(root, names, current)
     same = _same_inputs(plans, current)
     if same and not damage:
         return {**ingest_report(root, current, [p.name for p in plans], False, time.perf_counter() - t0), "repaired": []}
@@ -214,7 +211,13 @@ def ingest_flow(
     # derive from their content) and, byte for byte the same, the very version is whole again; a
     # damaged embeddings, index or ANN file cannot come from the source: that dataset's derived data
     # is dropped in a new version, which `rtcache embed` and `rtcache index` (or `rtcache build`) rebuild
-    still = {d.path for d in damaged_files(root, names, version)}
+    from catalog.invariants import content_damage
+
+    damaged_paths = {d.path for d in damage}  # only the damaged files are read again: the rest was just checked
+    still = {
+        d.path
+        for d in content_damage(lake_dir(root), [e for e in version.all_files() if str(lake_dir(root) / e.path) in damaged_paths])
+    }
     report["repaired"] = sorted(d.path for d in damage if d.table in SOURCE_TABLES and d.path not in still)
     report["derived_dropped"] = (
         sorted(ds for ds in names if _has_embeddings(current, ds) and not _has_embeddings(version, ds)) if created else []
