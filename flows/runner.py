@@ -166,7 +166,6 @@ def _spawn() -> None:
         start_new_session=True,
         cwd=str(REPO),
         env={**env, "PREFECT_HOME": str(home)},
-        umask=0o077,
     )
     write_private(home / STARTING, str(proc.pid))
 
@@ -448,7 +447,8 @@ def status(home: Optional[Path] = None) -> dict:
 def main(command) -> int:
     """Preload, listen, serve commands with `command(argv) -> exit code` until idle or stopped."""
     home = _home()
-    os.umask(0o077)  # everything the runner and its children write under PREFECT_HOME: 0600
+    # no umask of its own: the commands it forks write the user's lake, with the user's umask; its
+    # own files are written 0600 one by one (write_private, the socket's bind below)
     from flows.server import private_home
 
     private_home(home)

@@ -87,6 +87,11 @@ def test_runner_ingest_lands_a_version(env, tmp_path, fixtures_dir):
     assert json.loads(done.stdout)["version"] and len(served(env)) == 1
     versions = rtcache(env, "versions", "--root", str(root), "--json")
     assert len(json.loads(versions.stdout)) == 1
+    # the runner's own files are private; the lake a command writes keeps the caller's umask (022 here)
+    umask = os.umask(0)
+    os.umask(umask)
+    manifest = next((root / "lake" / "versions").glob("*.json"))
+    assert (manifest.stat().st_mode & 0o777) == 0o666 & ~umask, oct(manifest.stat().st_mode)
 
 
 def _long_ingest(env, tmp_path) -> tuple[subprocess.Popen, int]:
