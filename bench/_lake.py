@@ -41,6 +41,7 @@ def steps_table(ds: str, episodes: list[str], steps: list[int], rng, length: int
             "is_terminal": pa.array(np.zeros(n, bool)),
             "language_instruction": [""] * n,
             "state": pa.nulls(n, pa.list_(pa.float32())),
+            "frame_step": pa.array(steps, pa.int32()),
         },
         schema=STEPS,
     )

@@ -5,7 +5,9 @@ verify --lake` on an existing one:
   sidecars) exists, with the size and the SHA-256 the manifest recorded (lake/checksums.py);
 - keys: `(dataset, episode_id)` unique in episodes, `(dataset, episode_id, step_id)` in steps,
   `(dataset, episode_id, step_id, camera)` in frames and, per encoder, in embeddings;
-- references: every step has its episode, every frame and every embedding its step;
+- references: every step has its episode, every frame and every embedding its step; each source
+  frame is stored once ((dataset, episode_id, camera, source_step) unique), under the first step
+  that shows it, and every step's `frame_step` names a stored frame;
 - ANN segments (artifact "ann", transforms/ann.py): per encoder and dataset, the segments hold as
   many rows as the embeddings files they were built from, and every segment file exists.
 
@@ -29,6 +31,9 @@ KEYS = {
     "frames": ("dataset", "episode_id", "step_id", "camera"),
     "embeddings": ("encoder", "dataset", "episode_id", "step_id", "camera"),
 }
+# Each source frame is stored once: a second key of frames (schemas/lake.py FRAMES)
+SOURCE_KEYS = {"frames": ("dataset", "episode_id", "camera", "source_step")}
+VIEW_COLUMNS = {"frames": (*KEYS["frames"], "source_step"), "steps": (*KEYS["steps"], "frame_step")}
 # (child table, parent table, join columns): every child row needs its parent row
 REFERENCES = (
     ("steps", "episodes", ("dataset", "episode_id")),
@@ -122,12 +127,12 @@ def key_violations(lake: Path, tables: dict, datasets: Iterable[str]) -> list[Vi
             files = [str(Path(lake) / e.path) for e in tables.get(table, []) if e.dataset in datasets and e.rows]
             if files:
                 con.execute(
-                    f"CREATE VIEW {table} AS SELECT {', '.join(cols)} FROM "
+                    f"CREATE VIEW {table} AS SELECT {', '.join(VIEW_COLUMNS.get(table, cols))} FROM "
                     f"read_parquet({sql_string_list(files)}, hive_partitioning = false)"
                 )
                 present.add(table)
         out = []
-        for table, cols in KEYS.items():
+        for table, cols in [*KEYS.items(), *SOURCE_KEYS.items()]:
             if table in present:
                 rows = con.execute(
                     f"SELECT dataset, count(*) FROM (SELECT {', '.join(cols)} FROM {table} GROUP BY ALL "
@@ -148,9 +153,30 @@ def key_violations(lake: Path, tables: dict, datasets: Iterable[str]) -> list[Vi
                     f"GROUP BY dataset ORDER BY dataset"
                 ).fetchall()
             out += [Violation(child, ds, f"keys without their {parent} row", int(n)) for ds, n in rows]
+        if {"steps", "frames"} <= present:
+            out += _frame_step_violations(con)
         return out
     finally:
         con.close()
+
+
+def _frame_step_violations(con) -> list[Violation]:
+    """Steps whose `frame_step` names no stored frame (in a dataset that stores frames), and frames
+    stored under a step that does not show them first (its frame_step is another step)."""
+    missing = con.execute(
+        "SELECT dataset, count(*) FROM steps s WHERE dataset IN (SELECT DISTINCT dataset FROM frames) AND NOT EXISTS "
+        "(SELECT 1 FROM frames f WHERE f.dataset = s.dataset AND f.episode_id = s.episode_id AND f.step_id = s.frame_step) "
+        "GROUP BY dataset ORDER BY dataset"
+    ).fetchall()
+    misplaced = con.execute(
+        "SELECT dataset, count(*) FROM (SELECT DISTINCT dataset, episode_id, step_id FROM frames) f "
+        "JOIN steps s USING (dataset, episode_id, step_id) WHERE s.frame_step IS DISTINCT FROM s.step_id "
+        "GROUP BY dataset ORDER BY dataset"
+    ).fetchall()
+    return [Violation("steps", ds, "steps whose frame_step names no stored frame", int(n)) for ds, n in missing] + [
+        Violation("frames", ds, "frames stored under a step that is not their first (steps.frame_step)", int(n))
+        for ds, n in misplaced
+    ]
 
 
 def touched_datasets(parent_tables: dict, draft_tables: dict) -> set[str]:

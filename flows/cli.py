@@ -760,6 +760,13 @@ def cmd_spec_check(args) -> int:
     return 0
 
 
+# a step shows the frame stored under its frame_step (each source frame is stored once)
+SHOWN_AT_STEP = (
+    "step_id IN (SELECT s.frame_step FROM steps s WHERE s.dataset = frames.dataset "
+    "AND s.episode_id = frames.episode_id AND s.step_id = ?)"
+)
+
+
 def cmd_frames_export(args) -> int:
     """One stored frame out of the lake as an image file (a query image for `rtcache search`)."""
     from pathlib import Path
@@ -782,7 +789,7 @@ def cmd_frames_export(args) -> int:
             ("camera", args.camera),
         ):
             if value is not None:
-                where.append(f"{column} = ?")
+                where.append(f"{column} = ?" if column != "step_id" else SHOWN_AT_STEP)
                 params.append(value)
         row = con.execute(
             f"SELECT dataset, episode_id, step_id, camera, jpeg FROM frames WHERE {' AND '.join(where)} "

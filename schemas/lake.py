@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pyarrow as pa
 
-LAKE_SCHEMA_VERSION = "2"  # 2: episodes.split, steps.state, frames.dummy, the duplicates table
+LAKE_SCHEMA_VERSION = "3"  # 2: episodes.split, steps.state, frames.dummy, the duplicates table; 3: one frame per source frame
 TARGET_HZ = 10.0
 ACTION_DIM = 7  # [dx, dy, dz, droll, dpitch, dyaw, gripper]; metres, radians, gripper 1=open 0=closed
 STATE_DIM = 3  # end-effector position (x, y, z), in the dataset's own frame and units
@@ -41,9 +41,15 @@ STEPS = pa.schema(
         # the source step whose frame the step stores; null when the dataset's spec names no `state`
         # (a variable-size list: Parquet cannot round-trip a null fixed-size list)
         ("state", pa.list_(pa.float32())),
+        # the step whose frames rows hold this step's images: the first unified step that shows the
+        # same source frame (a 3 Hz source resampled to 10 Hz shows each frame on ~3.3 steps; it is
+        # stored, embedded and indexed once, under its first step)
+        ("frame_step", pa.int32()),
     ]
 )
 
+# One row per source frame and camera, keyed by the first unified step that shows it (step_id); the
+# steps that show it too name it by `steps.frame_step`.
 FRAMES = pa.schema(
     [
         ("dataset", pa.string()),
@@ -56,6 +62,9 @@ FRAMES = pa.schema(
         # a placeholder the source stored for a missing image (RLDS fills a constant frame and may
         # flag it, e.g. episode_metadata/has_image_k): kept, counted, never embedded or searched
         ("dummy", pa.bool_()),
+        # the source step the image was recorded at: (dataset, episode_id, camera, source_step) is
+        # unique too (each source frame stored once)
+        ("source_step", pa.int32()),
     ]
 )
 

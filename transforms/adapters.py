@@ -139,6 +139,19 @@ def _states(episode: DecodedEpisode, spec: DatasetSpec, frame_index: np.ndarray)
     return [values[k].astype(np.float32).tolist() for k in frame_index.tolist()]
 
 
+FRAME_COLUMNS = ("dataset", "episode_id", "step_id", "camera", "jpeg", "height", "width", "dummy", "source_step")
+
+
+def first_steps(frame_index: np.ndarray) -> np.ndarray:
+    """For each unified step, the first unified step that shows the same source frame (the frame
+    index never decreases along an episode: a repeated frame is a run of equal indices)."""
+    frame_index = np.asarray(frame_index, np.int64)
+    if len(frame_index) == 0:
+        return np.zeros(0, np.int64)
+    starts = np.r_[True, frame_index[1:] != frame_index[:-1]]
+    return np.flatnonzero(starts)[np.cumsum(starts) - 1]
+
+
 def check_unified_length(n_source: int, hz: float) -> None:
     """Refuse, before resampling, an episode whose unified length passes the per-episode limit."""
     n = int(math.ceil(n_source / hz * TARGET_HZ))
@@ -162,9 +175,12 @@ def unify_episode(episode: DecodedEpisode, spec: DatasetSpec, ref: RecordRef, ep
     last_terminal = bool(is_terminal_src[-1]) if is_terminal_src else False
 
     n = len(unified.times)
-    frames: dict[str, list] = {k: [] for k in ("dataset", "episode_id", "step_id", "camera", "jpeg", "height", "width", "dummy")}
+    shown = first_steps(unified.frame_index)
+    keep = np.flatnonzero(shown == np.arange(n))
+    frames: dict[str, list] = {k: [] for k in FRAME_COLUMNS}
     for role, obs_key in spec.cameras.items():
-        for j, (frame, dummy) in enumerate(_camera_frames(episode, spec, role, obs_key, unified.frame_index)):
+        converted = _camera_frames(episode, spec, role, obs_key, unified.frame_index[keep])
+        for j, (frame, dummy) in zip(keep.tolist(), converted):
             for name, value in (
                 ("dataset", spec.name),
                 ("episode_id", episode_id),
@@ -174,6 +190,7 @@ def unify_episode(episode: DecodedEpisode, spec: DatasetSpec, ref: RecordRef, ep
                 ("height", frame.height),
                 ("width", frame.width),
                 ("dummy", dummy),
+                ("source_step", int(unified.frame_index[j])),
             ):
                 frames[name].append(value)
 
@@ -189,6 +206,7 @@ def unify_episode(episode: DecodedEpisode, spec: DatasetSpec, ref: RecordRef, ep
         "is_terminal": [j == n - 1 and last_terminal for j in step_ids],
         "language_instruction": [language] * n,
         "state": _states(episode, spec, unified.frame_index),
+        "frame_step": shown.tolist(),
     }
     episodes = {
         "dataset": [spec.name],

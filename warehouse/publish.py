@@ -79,7 +79,9 @@ def publish_qdrant(
         store.close()
 
 
-def _step_doc(version: Version, ds: str, episode_id: str, step_id: int, timestamp: float, action, language, cams) -> dict:
+def _step_doc(
+    version: Version, ds: str, episode_id: str, step_id: int, timestamp: float, action, language, cams, frame_step: int
+) -> dict:
     return {
         "_id": step_doc_id(ds, episode_id, step_id),
         "dataset": ds,
@@ -89,7 +91,7 @@ def _step_doc(version: Version, ds: str, episode_id: str, step_id: int, timestam
         "action": [float(x) for x in action],
         "language": language,
         "lake_version": version.id,
-        "frames": {c: point_id(ds, episode_id, int(step_id), c) for c in cams},
+        "frames": {c: point_id(ds, episode_id, int(frame_step), c) for c in cams},  # the stored frame it shows
     }
 
 
@@ -97,11 +99,11 @@ def step_documents(con, version: Version, dataset: str) -> list[dict]:
     """Mongo documents of one dataset's steps, read through an open catalog connection."""
     cams = [r[0] for r in con.execute("SELECT DISTINCT camera FROM frames WHERE dataset = ? ORDER BY 1", [dataset]).fetchall()]
     rows = con.execute(
-        """SELECT episode_id, step_id, t, action, language_instruction FROM steps
+        """SELECT episode_id, step_id, t, action, language_instruction, frame_step FROM steps
                           WHERE dataset = ? ORDER BY episode_id, step_id""",
         [dataset],
     ).fetchall()
-    return [_step_doc(version, dataset, ep, st, t, act, lang, cams) for ep, st, t, act, lang in rows]
+    return [_step_doc(version, dataset, ep, st, t, act, lang, cams, fs) for ep, st, t, act, lang, fs in rows]
 
 
 def step_documents_from_files(root: str, version: Version, steps_files: list[str], cameras: dict[str, list[str]]) -> list[dict]:
@@ -109,7 +111,7 @@ def step_documents_from_files(root: str, version: Version, steps_files: list[str
     docs = []
     for rel in steps_files:
         table = pq.read_table(
-            lake_dir(root) / rel, columns=["dataset", "episode_id", "step_id", "t", "action", "language_instruction"]
+            lake_dir(root) / rel, columns=["dataset", "episode_id", "step_id", "t", "action", "language_instruction", "frame_step"]
         )
         docs += [
             _step_doc(
@@ -121,6 +123,7 @@ def step_documents_from_files(root: str, version: Version, steps_files: list[str
                 r["action"],
                 r["language_instruction"],
                 cameras.get(r["dataset"], []),
+                r["frame_step"],
             )
             for r in table.to_pylist()
         ]

@@ -75,20 +75,64 @@ def test_unified_path_recovers_the_source_motion(lake, name):
         assert ep["n_steps"] == len(t)
 
 
-def test_every_step_has_one_frame_per_camera(lake):
+def test_every_step_shows_one_stored_frame_per_camera(lake):
     root, _ = lake
     rows = query(
         root,
         """
         SELECT s.dataset, count(*) AS n, count(f.jpeg) AS with_frame
         FROM steps s JOIN (SELECT DISTINCT dataset, camera FROM frames) c USING (dataset)
-        LEFT JOIN frames f ON f.dataset = s.dataset AND f.episode_id = s.episode_id AND f.step_id = s.step_id AND f.camera = c.camera
+        LEFT JOIN frames f ON f.dataset = s.dataset AND f.episode_id = s.episode_id AND f.step_id = s.frame_step AND f.camera = c.camera
         GROUP BY s.dataset""",
     ).to_pylist()
     assert rows and all(r["n"] == r["with_frame"] for r in rows)
     cams = query(root, "SELECT dataset, list(DISTINCT camera ORDER BY camera) AS cams FROM frames GROUP BY dataset").to_pylist()
     for r in cams:
         assert r["cams"] == sorted(registry()[r["dataset"]].cameras)
+
+
+def test_each_source_frame_is_stored_once_under_the_first_step_that_shows_it(lake, fixtures_dir):
+    """A 3 Hz source resampled to 10 Hz shows each frame on ~3.3 unified steps: the lake stores it
+    once. Oracle: the source's own images (distinct per step in the fixtures) and rates."""
+    root, _ = lake
+    per = {
+        r["dataset"]: r
+        for r in query(
+            root,
+            """SELECT dataset, count(*) AS frames, count(DISTINCT md5(jpeg)) AS images,
+                      count(DISTINCT (episode_id, camera, source_step)) AS sources
+               FROM frames WHERE NOT dummy GROUP BY dataset""",
+        ).to_pylist()
+    }
+    steps = {
+        r["dataset"]: r
+        for r in query(
+            root,
+            """SELECT s.dataset, count(*) * any_value(c.cams) AS shown, count(DISTINCT (s.episode_id, s.frame_step)) * any_value(c.cams) AS firsts
+               FROM steps s JOIN (SELECT dataset, count(DISTINCT camera) AS cams FROM frames GROUP BY dataset) c USING (dataset)
+               GROUP BY s.dataset""",
+        ).to_pylist()
+    }
+    fractal = per["fractal20220817_data"]
+    assert fractal["frames"] == fractal["sources"] == fractal["images"]  # one row per source image
+    assert fractal["frames"] * 3 <= steps["fractal20220817_data"]["shown"]  # 3 Hz: each shown on >= 3 steps
+    src = _source_images(builder(fixtures_dir, "fractal20220817_data"), "image")
+    first = query(
+        root,
+        """SELECT count(*) AS n FROM frames f JOIN episodes e USING (dataset, episode_id)
+           WHERE dataset = 'fractal20220817_data' AND e.record_index = 0""",
+    ).to_pylist()[0]["n"]
+    assert first == len(src)  # every source frame of the episode, once
+    for ds, r in per.items():
+        total = query(root, f"SELECT count(*) AS n FROM frames WHERE dataset = '{ds}'").to_pylist()[0]["n"]
+        assert total == steps[ds]["firsts"], ds  # a frame per (step that shows it first, camera)
+    # a step shows its frame_step's images, and that step is the first that shows them
+    rows = query(
+        root,
+        """SELECT count(*) AS n FROM steps s JOIN steps f ON f.dataset = s.dataset AND f.episode_id = s.episode_id
+           AND f.step_id = s.frame_step WHERE f.frame_step <> f.step_id OR s.frame_step > s.step_id""",
+    ).to_pylist()
+    assert rows[0]["n"] == 0
 
 
 def _source_images(builder_dir, key):

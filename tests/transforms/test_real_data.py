@@ -400,7 +400,9 @@ def test_an_old_schema_lake_is_listed_never_mixed(quirky, tmp_path, prefect_harn
     doc = v.to_dict() | {"schema_version": "1"}
     (root / "lake" / "versions" / f"{v.seq:06d}.json").write_text(json.dumps(doc))
     assert rtcache(["query", "SELECT 1", "--root", str(root)]) == 2
-    assert "lake schema 1; this code reads schema 2" in _err()
+    from schemas.lake import LAKE_SCHEMA_VERSION
+
+    assert f"lake schema 1; this code reads schema {LAKE_SCHEMA_VERSION}: re-ingest" in _err()
     assert rtcache(["versions", "--root", str(root), "--json"]) == 0 and len(_json()) == 1
     from transforms.fixtures import write_fixture
 
