@@ -111,7 +111,8 @@ def step_documents_from_files(root: str, version: Version, steps_files: list[str
     docs = []
     for rel in steps_files:
         table = pq.read_table(
-            lake_dir(root) / rel, columns=["dataset", "episode_id", "step_id", "t", "action", "language_instruction", "frame_step"]
+            lake_dir(root) / rel,
+            columns=["dataset", "episode_id", "step_id", "t", "action", "language_instruction", "frame_step"],
         )
         docs += [
             _step_doc(

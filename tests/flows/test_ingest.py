@@ -123,7 +123,7 @@ def test_each_source_frame_is_stored_once_under_the_first_step_that_shows_it(lak
            WHERE dataset = 'fractal20220817_data' AND e.record_index = 0""",
     ).to_pylist()[0]["n"]
     assert first == len(src)  # every source frame of the episode, once
-    for ds, r in per.items():
+    for ds in per:
         total = query(root, f"SELECT count(*) AS n FROM frames WHERE dataset = '{ds}'").to_pylist()[0]["n"]
         assert total == steps[ds]["firsts"], ds  # a frame per (step that shows it first, camera)
     # a step shows its frame_step's images, and that step is the first that shows them
