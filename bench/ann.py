@@ -6,7 +6,7 @@ usearch HNSW (int8 and float16 storage) side by side on one block of the retriev
 
 Per configuration: build time (2 threads), file size, open time (memory-mapped: faiss IO_FLAG_MMAP,
 usearch view=True), p50 query latency, recall@10 and @50 against an exact float32 scan. The memory
-uses the winner (transforms/ann.py); README "Publishing and retrieval" carries the figures."""
+uses the winner (lake/ann.py); README "Publishing and retrieval" carries the figures."""
 
 from __future__ import annotations
 

@@ -53,7 +53,7 @@ def add_synthetic_background(root: str, frames: int, datasets: int, seed: int = 
     from catalog.versions import VersionDraft, commit_version
     from lake.files import FileEntry, lake_dir, write_parquet
     from schemas.lake import CENTROIDS, EMBEDDINGS, LOCAL_INDEX
-    from transforms.ann import AnnParams, write_dataset_segments
+    from lake.ann import AnnParams, write_dataset_segments
     from transforms.sampling import priority, write_mmap_sidecars
     from transforms.tasks import IndexParams
 
@@ -171,8 +171,8 @@ def add_synthetic_background(root: str, frames: int, datasets: int, seed: int = 
         ann = art.ann.get(ENCODER)
         if ann is not None:  # the full-memory ANN segments, without their HNSW graphs: over random
             # vectors 20 graphs take ~50 min to build here, setup rather than the append measured;
-            # a segment without a graph is scanned exactly (transforms/ann.py)
-            params = dataclasses.replace(AnnParams(**ann.params), min_rows=2**62)
+            # a segment without a graph is scanned exactly (lake/ann.py)
+            params = dataclasses.replace(AnnParams.from_record(ann.params), min_rows=2**62)
             for ds in records:
                 mine = sorted(e.path for e in files if e.table == "embeddings" and e.dataset == ds)
                 ann = ann.with_segments(ds, write_dataset_segments(lake, ENCODER, ds, mine, "synthetic", params), mine)

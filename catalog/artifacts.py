@@ -164,7 +164,7 @@ class IndexArtifact:
 
 @dataclass(frozen=True)
 class AnnArtifact:
-    """One encoder's full-memory ANN segments (transforms/ann.py): the graph parameters, the
+    """One encoder's full-memory ANN segments (lake/ann.py): the graph parameters, the
     embeddings files they were built from, and per dataset and camera the list of segment records
     (rows, vectors, ids and, for large segments, index)."""
 
@@ -253,7 +253,7 @@ class Artifacts:
         for ann in self.ann.values():
             for ds in ann.datasets:
                 for seg in ann.segments(ds):
-                    out.update({seg[k]: ("ann", ds) for k in ("vectors", "ids", "index") if k in seg})
+                    out.update({seg[k]: ("ann", ds) for k in ("vectors", "ids", "index", "ivf") if k in seg})
         for idx in self.index.values():
             for ds, cams in idx.datasets.items():
                 for rec in cams.values():

@@ -8,7 +8,7 @@ verify --lake` on an existing one:
 - references: every step has its episode, every frame and every embedding its step; each source
   frame is stored once ((dataset, episode_id, camera, source_step) unique), under the first step
   that shows it, and every step's `frame_step` names a stored frame;
-- ANN segments (artifact "ann", transforms/ann.py): per encoder and dataset, the segments hold as
+- ANN segments (artifact "ann", lake/ann.py): per encoder and dataset, the segments hold as
   many rows as the embeddings files they were built from, and every segment file exists.
 
 A commit checks the keys of the datasets it touched only (an append's cost stays independent of
@@ -227,7 +227,7 @@ def ann_problems(lake: Path, tables: dict, artifacts, datasets: Iterable[str]) -
             if got != expected:
                 violations.append(Violation("ann", ds, f"rows in the {encoder} ANN segments for {expected} embeddings", got))
             for seg in segs:
-                for key in ("vectors", "ids", "index"):
+                for key in ("vectors", "ids", "index", "ivf"):
                     if key in seg and not (lake / seg[key]).exists():
                         damage.append(FileDamage(seg[key], ds, "ann", "missing"))
     return violations, damage

@@ -33,7 +33,7 @@ from lake.faults import kill_point
 from lake.files import FileEntry, lake_dir, publish_staged, remove_staging, write_partition_file
 from schemas.errors import RTCacheError, SourceError
 from schemas.spec import load_spec_file
-from transforms.ann import AnnParams, staged_entries, write_dataset_segments
+from lake.ann import AnnParams, staged_entries, write_dataset_segments
 from transforms.encoders import EncoderInfo, resolve_encoder
 from transforms.fold import drop_episodes, fold_centroids, fold_local_index
 from transforms.plan import DatasetPlan, plan_ingest
@@ -228,7 +228,9 @@ def fold_encoder(
     ann = artifacts.ann.get(info.name)
     if ann is not None and new_emb:
         sums: dict = {}
-        segs = write_dataset_segments(lake, info.name, dataset, new_emb, "append", AnnParams(**ann.params), staging, sums)
+        segs = write_dataset_segments(
+            lake, info.name, dataset, new_emb, "append", AnnParams.from_record(ann.params), staging, sums
+        )
         publish_staged(lake, staged_entries(staging, dataset, segs, sums), staging)  # hashed again at the commit: small
         artifacts = artifacts.with_ann(info.name, ann.with_segments(dataset, segs, new_emb))
     return artifacts, fold_pub, old_files

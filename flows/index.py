@@ -18,7 +18,7 @@ from catalog.versions import Version, commit_version, get_version
 from lake.files import FileEntry, lake_dir, publish_staged, remove_staging
 from schemas.defaults import DEFAULT_ENCODER
 from schemas.errors import RTCacheError
-from transforms.ann import ANN_TABLES, AnnParams, segments_from_entries
+from lake.ann import ANN_TABLES, AnnParams, segments_from_entries
 from transforms.sampling import write_mmap_sidecars
 from transforms.tasks import EmbeddingsTask, IndexParams
 
@@ -52,6 +52,7 @@ def index_up_to_date(version: Version, params: IndexParams) -> bool:
     if idx is None or params.encoder not in version.artifacts.ann:  # no ANN: built before the segments existed
         return False
     same = idx.same_params(params.sample_size, params.sampling, params.seed, params.clusters)
+    same = same and AnnParams.from_record(version.artifacts.ann[params.encoder].params).key() == AnnParams().key()
     return same and sorted(idx.built_from) == sorted(_embeddings_outputs(version, params.encoder))
 
 

@@ -8,12 +8,12 @@ segments of one encoder in one lake version, searched three ways.
 - `exact`: a scan of every memory-mapped float16 vector (usearch's SIMD brute force); the ground truth.
 Camera-consistent by default: only frames (and centroids) of the query's camera role.
 
-Opening maps files (transforms/ann.py): no vector is copied into the heap until a query reads it. A
+Opening maps files (lake/ann.py): no vector is copied into the heap until a query reads it. A
 version indexed before the ANN segments existed (or not indexed) is served from its embeddings
 files, read on first use, with exact scans.
 
 Routing (the first stage of `hierarchical` and `filtered`): `subcentroid` (the default) scores a
-dataset by its best-matching k-means centre of its sample (transforms/ann.py `subcentroids`), right
+dataset by its best-matching k-means centre of its sample (lake/ann.py `subcentroids`), right
 for tight and diverse datasets alike; `centroid` ranks by cos(q, c), the paper's eq. 3;
 `calibrated` by (cos(q, c) - mean) / spread of the dataset's own frames' cosine to c. Measured
 (bench/retrieval.py): a z-score discards the absolute similarity, so a tight dataset that matches
@@ -30,7 +30,7 @@ import numpy as np
 from catalog.artifacts import AnnArtifact, IndexArtifact
 from schemas.defaults import DEFAULT_ROUTER, MODES, ROUTERS, SEARCH_K, SEARCH_M, SEARCH_MODE
 from schemas.errors import RTCacheError
-from transforms.ann import AnnParams, Segment, subcentroids
+from lake.ann import AnnParams, Segment, subcentroids
 
 ROUTE_MIN_STD = 1e-3  # a dataset of identical frames: typical only of itself, not infinitely so
 
@@ -78,7 +78,7 @@ class Memory:
         self._index_stats = self._index.datasets if self._index else {}
         self._synthetic = False
         self._ann: Optional[AnnArtifact] = self.version.artifacts.ann.get(encoder)
-        self.ann_params = AnnParams(**self._ann.params) if self._ann else AnnParams()
+        self.ann_params = AnnParams.from_record(self._ann.params) if self._ann else AnnParams()
         self._segments: dict[tuple[str, str], list[Segment]] = {}
         self._all_loaded = False
         self._local: dict[tuple[str, str], Block] = {}
@@ -89,10 +89,16 @@ class Memory:
 
     @classmethod
     def from_blocks(
-        cls, encoder: str, full: list[Block], local: list[Block], version_id: str = "in-memory", ann: bool = True
+        cls,
+        encoder: str,
+        full: list[Block],
+        local: list[Block],
+        version_id: str = "in-memory",
+        ann: bool = True,
+        params: Optional[AnnParams] = None,
     ) -> "Memory":
         """A memory over in-process arrays (benchmarks, synthetic memories): same search code. Blocks of
-        at least AnnParams.min_rows rows get an HNSW (built here) unless `ann` is False."""
+        at least min_rows rows get an index of `params`' kind (built here) unless `ann` is False."""
         from types import SimpleNamespace
 
         self = cls.__new__(cls)
@@ -101,7 +107,7 @@ class Memory:
         self.dim = full[0].vectors.shape[1]
         self._index, self._index_stats, self._synthetic, self._outputs = None, {}, True, ()
         self._ann = None
-        self.ann_params = AnnParams()
+        self.ann_params = params or AnnParams()
         self._segments = {}
         for block in full:
             self._segments[(block.dataset, block.camera)] = [
@@ -172,7 +178,7 @@ class Memory:
             lake = self._lake()
             for ds, cams in sorted(self._ann.datasets.items()):
                 for cam, recs in sorted(cams.items()):
-                    self._segments[(ds, cam)] = [Segment(lake, r, self.ann_params) for r in recs]
+                    self._segments[(ds, cam)] = [Segment.open(lake, r, self.ann_params) for r in recs]
         else:
             self._segments_from_embeddings()
         self._all_loaded = True
@@ -182,7 +188,7 @@ class Memory:
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        from transforms.ann import block_rows
+        from lake.ann import block_rows
 
         outputs = set(self._outputs)
         tables = [

@@ -3,7 +3,7 @@
     embeddings files | ReadEmbeddings -+-> per (dataset, camera) and per dataset: CombinePerKey(mean)
                      |                 \\-> sample: bottom-k by seeded hash (random) or k-means + even
                      |                     draw per cluster (cluster)
-                     \\-> per dataset: its files -> one ANN segment per camera (transforms/ann.py)
+                     \\-> per dataset: its files -> one ANN segment per camera (lake/ann.py)
 
 Samples are per (dataset, camera), so each holds frames of one viewpoint. Random sampling keeps, the S frames with the smallest seeded hash priority: a uniform
 sample without replacement that stays uniform when frames are appended later (new frames enter only
@@ -18,7 +18,7 @@ import apache_beam as beam
 import numpy as np
 
 from lake.files import FileEntry
-from transforms.ann import AnnParams, staged_entries, write_dataset_segments
+from lake.ann import AnnParams, staged_entries, write_dataset_segments
 from transforms.lakeio import TableRows, WriteLakePartitionsFn, run_to_staging
 from transforms.sampling import ALL_CAMERAS, priority, routing_stats, write_mmap_sidecars  # noqa: F401 (re-exported)
 from transforms.tasks import EmbeddingsTask, IndexParams
@@ -138,7 +138,7 @@ def cluster_sample(items: list, sample_size: int, clusters: int, seed: int) -> l
 
 class WriteAnnSegmentsFn(beam.DoFn):
     """(dataset, embeddings paths) -> that dataset's ANN segment files (one per camera, staged),
-    emitted as FileEntry rows of the tables in ANN_TABLES (transforms/ann.py)."""
+    emitted as FileEntry rows of the tables in ANN_TABLES (lake/ann.py)."""
 
     def __init__(self, lake: str, staging_subdir: str, encoder: str, params: AnnParams):
         self._lake, self._subdir, self._encoder, self._params = lake, staging_subdir, encoder, params

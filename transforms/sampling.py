@@ -11,7 +11,7 @@ import numpy as np
 
 from lake.files import FileEntry
 from schemas.names import check_name, inside
-from transforms.ann import subcentroids
+from lake.ann import subcentroids
 from transforms.tasks import IndexParams
 
 ALL_CAMERAS = None  # camera value of dataset-wide centroids and samples

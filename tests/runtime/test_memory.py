@@ -492,7 +492,9 @@ def test_mongo_publish_killed_mid_way_completes_on_rerun_and_an_append_reaches_i
         pymongo.MongoClient(mongo_uri).drop_database(db)
 
 
-def test_filtered_hnsw_on_a_large_block_keeps_recall():
+@pytest.mark.parametrize("kind", ["ivf-rabitq", "hnsw"])
+def test_filtered_ann_on_a_large_block_keeps_recall(kind):
+    from lake.ann import AnnParams
     from runtime.memory import Block, Memory
 
     rng = np.random.default_rng(0)
@@ -507,7 +509,7 @@ def test_filtered_hnsw_on_a_large_block_keeps_recall():
         Block("big", "front", [f"e{i // 30}" for i in range(6000)], np.arange(6000) % 30, unit(big)),
         Block("small", "front", [f"e{i // 30}" for i in range(500)], np.arange(500) % 30, unit(small)),
     ]
-    mem = Memory.from_blocks("synthetic", blocks, blocks)
+    mem = Memory.from_blocks("synthetic", blocks, blocks, params=AnnParams(kind=kind))
     assert mem._segments[("big", "front")][0].index is not None and mem._segments[("small", "front")][0].index is None
     queries = unit(centers[rng.integers(0, 40, 20)] + 0.3 * rng.normal(0, 1, (20, 64)).astype(np.float32))
     exact = [
@@ -534,7 +536,7 @@ def test_filtered_skips_a_routed_segment_only_when_its_probe_is_below_the_kth_sc
     """Two datasets of the same scene both hold neighbours: both are searched in full and the
     result keeps the exact top k's recall; a routed dataset of another scene is probed and skipped."""
     from runtime.memory import Block, Memory
-    from transforms.ann import Segment
+    from lake.ann import Segment
 
     rng = np.random.default_rng(2)
     dim, rows = 64, 3000

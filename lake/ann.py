@@ -1,29 +1,37 @@
 """The full-memory ANN index: one set of immutable files per (dataset, camera) segment, written by the
 index stage (one segment per block) and by each append (one small segment per block it touches), and
-opened by the runtime with memory mapping.
+opened by the runtime (vectors memory-mapped, the compact index read into RAM).
 
 A segment's files, beside each other under data/ann/<encoder>/dataset=<name>/:
 
-    <camera>-<tag>.f16.npy      float16 [rows, dim] unit vectors: exact scan and rescoring
+    <camera>-<tag>.f16.npy      float16 [rows, dim] unit vectors, (episode, step) order: exact scan
+                                and rescoring (read in place, never copied into the heap)
     <camera>-<tag>.ids.parquet  episode_id, step_id of each row (same order)
-    <camera>-<tag>.usearch      usearch HNSW (inner product, float16) over the rows, keys = row
-                                numbers (only segments of >= ANN_MIN_ROWS rows; smaller ones are
-                                scanned exactly, which is as fast)
+    <camera>-<tag>.ivf          kind "ivf-rabitq" (the default): a faiss IVF over 1-bit RaBitQ codes
+                                of the full vectors (~290 B a row in RAM); a query scans `nprobe`
+                                lists with an 8-bit query, and the best `rescore` rows are rescored
+                                exactly from the .f16.npy
+    <camera>-<tag>.usearch      kind "hnsw": usearch HNSW in float16 (~9 KB a row with its own copy
+                                of the vectors; the earlier default, kept as an option)
+
+Only segments of >= min_rows rows get an index; smaller ones are scanned exactly, which is as fast.
 
 Why one index per block and not one over everything with a filter: search stays camera-consistent
-and restricted to the routed datasets for free, a block's graph builds in seconds, and an append writes a segment of its own rows only (its cost does not grow with
-the memory). Why usearch HNSW in float16: measured against faiss IVF-SQ8 (with float16 rescoring)
-and usearch int8 side by side (bench/ann.py; README "Publishing and retrieval"): at 50k x 2176 per block it
-answers in 0.32 ms at recall@50 0.996 where IVF-SQ8 gives 0.942 in 1.7 ms, and `Index.restore(view=
-True)` memory-maps the file (nothing read until a query walks the graph). The exact scan is usearch's
-SIMD float16 brute force over the memory-mapped .f16.npy (10x numpy's float32 conversion).
+and restricted to the routed datasets for free, a block indexes in seconds, and an append writes a
+segment of its own rows only (its cost does not grow with the memory). Why IVF-RaBitQ: the HNSW's
+graph and float16 copy cost ~9 GB a million frames, so 3M left RAM (bench/retrieval.py, README
+"Open-X scale"); RaBitQ's estimator does not depend on the vectors' spectrum (a PCA projection lost
+half the top 50 on the bench's isotropic clusters at 256 dims), and 1-bit codes + 100 float16
+rescores reach recall@50 ~0.98 there.
 
-Beam-free (numpy, pyarrow, usearch; faiss for k-means): the index pipeline, the append's fold and the runtime share it."""
+The file format of the ANN segments, in the lake room below both of its users: the index pipeline
+and the append (transforms, flows) write it, the runtime reads it. numpy, pyarrow, usearch and faiss
+only (no Beam)."""
 
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Optional
 
@@ -34,22 +42,46 @@ from schemas.names import check_name, inside
 SUBCENTROIDS = 32  # routing centres per block (k-means on its sample)
 # A segment's files as staged FileEntry rows (the index pipeline's output); after the commit they are
 # named by the version's artifacts ("ann"), not listed among its tables.
-ANN_TABLES = ("ann_vectors", "ann_ids", "ann_index")
-SUFFIXES = {"ann_vectors": (".f16.npy", "vectors"), "ann_ids": (".ids.parquet", "ids"), "ann_index": (".usearch", "index")}
+ANN_TABLES = ("ann_vectors", "ann_ids", "ann_index", "ann_ivf")
+SUFFIXES = {
+    "ann_vectors": (".f16.npy", "vectors"),
+    "ann_ids": (".ids.parquet", "ids"),
+    "ann_index": (".usearch", "index"),
+    "ann_ivf": (".ivf", "ivf"),
+}
+INDEX_KEYS = ("index", "ivf")  # a segment record's compact index, by kind
+KINDS = ("ivf-rabitq", "hnsw")
 
 
 @dataclass(frozen=True)
 class AnnParams:
     """How segments are indexed and searched; recorded in the artifact (part of the index's key)."""
 
+    kind: str = "ivf-rabitq"
     connectivity: int = 32  # HNSW M
     expansion_add: int = 128  # efConstruction
     expansion_search: int = 64  # ef at query time
     probe_expansion: int = 16  # ef of the one-neighbour probe that decides whether a segment is searched
-    min_rows: int = 2048  # segments this large get an HNSW graph; smaller ones are scanned
+    min_rows: int = 2048  # segments this large get an index; smaller ones are scanned
+    lists_per_sqrt: float = 4.0  # IVF lists = 4 sqrt(rows) (at most rows / 39: k-means wants 39 points a list)
+    nprobe: int = 32  # IVF lists scanned per query
+    probe_nprobe: int = 4  # lists of the one-neighbour probe
+    rescore: int = 100  # candidates rescored from the float16 vectors (>= k)
+    query_bits: int = 8  # RaBitQ: the query quantized to 8 bits (faster scan, same recall)
+    seed: int = 0  # k-means of the IVF lists
+
+    @classmethod
+    def from_record(cls, params: dict) -> "AnnParams":
+        """The params an artifact recorded; one written before `kind` existed is an HNSW's."""
+        return cls(**{"kind": "hnsw", **params})
 
     def key(self) -> str:
-        return f"usearch-hnsw-f16|M{self.connectivity}|efc{self.expansion_add}|min{self.min_rows}"
+        if self.kind == "hnsw":
+            return f"usearch-hnsw-f16|M{self.connectivity}|efc{self.expansion_add}|min{self.min_rows}"
+        return f"faiss-ivf-rabitq1|lists{self.lists_per_sqrt:g}sqrt|seed{self.seed}|min{self.min_rows}"
+
+    def lists(self, rows: int) -> int:
+        return max(1, min(int(round(self.lists_per_sqrt * np.sqrt(rows))), rows // 39))
 
 
 def build_hnsw(vectors: np.ndarray, params: AnnParams) -> Any:
@@ -66,6 +98,23 @@ def build_hnsw(vectors: np.ndarray, params: AnnParams) -> Any:
         expansion_search=params.expansion_search,
     )
     index.add(np.arange(len(vectors), dtype=np.uint64), np.ascontiguousarray(vectors, np.float16), threads=0)
+    return index
+
+
+def build_ivf(vectors: np.ndarray, params: AnnParams) -> Any:
+    """A faiss IVF over 1-bit RaBitQ codes of `vectors` (unit rows), inner product; row i has id i.
+    The lists are k-means centres of a seeded sample of 39 rows a list (all rows when fewer)."""
+    import faiss
+
+    n, dim = vectors.shape
+    nlist = params.lists(n)
+    index = faiss.IndexIVFRaBitQ(faiss.IndexFlatIP(dim), dim, nlist, faiss.METRIC_INNER_PRODUCT, True, 1)
+    index.cp.seed = params.seed
+    take = min(n, 39 * nlist * 2)
+    rows = np.sort(np.random.default_rng(params.seed).choice(n, take, replace=False)) if take < n else slice(None)
+    index.train(np.ascontiguousarray(vectors[rows], np.float32))
+    for start in range(0, n, 65536):  # float32 a chunk at a time: never the whole segment
+        index.add(np.ascontiguousarray(vectors[start : start + 65536], np.float32))
     return index
 
 
@@ -94,6 +143,12 @@ def segment_base(encoder: str, dataset: str, camera: str, key: str) -> str:
     return (
         f"data/ann/{check_name('encoder', encoder)}/dataset={check_name('dataset', dataset)}/{check_name('camera', camera)}-{tag}"
     )
+
+
+def check_kind(params: AnnParams) -> AnnParams:
+    if params.kind not in KINDS:
+        raise ValueError(f"unknown ANN kind {params.kind!r} ({', '.join(KINDS)})")
+    return params
 
 
 def write_segment(
@@ -126,11 +181,18 @@ def write_segment(
         pq.write_table(ids, out)
     sums[f"{base}.ids.parquet"] = (out.size, out.digest)
     info: dict[str, Any] = {"vectors": f"{base}.f16.npy", "ids": f"{base}.ids.parquet", "rows": int(len(v16))}
-    if len(v16) >= params.min_rows:
+    if len(v16) >= params.min_rows and params.kind == "hnsw":
         path = out_dir / f"{base}.usearch"
         build_hnsw(v16, params).save(str(path))
         sums[f"{base}.usearch"] = (path.stat().st_size, file_sha256(path))
         info["index"] = f"{base}.usearch"
+    elif len(v16) >= params.min_rows:
+        import faiss
+
+        with HashingFile(out_dir / f"{base}.ivf") as out:
+            out.write(faiss.serialize_index(build_ivf(v16, params)))
+        sums[f"{base}.ivf"] = (out.size, out.digest)
+        info["ivf"] = f"{base}.ivf"
     return info
 
 
@@ -221,32 +283,47 @@ def segments_from_entries(entries) -> dict[str, dict[str, list[dict[str, Any]]]]
 
 
 class Segment:
-    """One segment opened for search: vectors memory-mapped (nothing copied into the heap at open),
-    the HNSW viewed from its file when there is one, ids read on first use."""
+    """One segment opened for search: vectors memory-mapped or in this process, the compact index (an
+    IVF read into RAM, or an HNSW viewed from its file) loaded on first use, ids read on first use.
+    Build one with `Segment.open` (a published segment's files) or `Segment.in_memory` (arrays)."""
 
-    def __init__(self, lake: Path, record: dict[str, Any], params: AnnParams):
-        self.vectors = np.load(lake / record["vectors"], mmap_mode="r")
-        self._ids_path = lake / record["ids"]
-        self._index_path = lake / record["index"] if "index" in record else None
-        self._index = None
-        self._ids: Optional[tuple[list[str], np.ndarray]] = None
+    def __init__(
+        self,
+        vectors: np.ndarray,
+        params: AnnParams,
+        ids_path: Optional[Path] = None,
+        ids: Optional[tuple[list[str], np.ndarray]] = None,
+        index_path: Optional[Path] = None,
+        index: Any = None,
+    ):
+        self.vectors = vectors
+        self.params = check_kind(params)
+        self._ids_path, self._ids = ids_path, ids
+        self._index_path, self._index = index_path, index
         self._f32: Optional[np.ndarray] = None
-        self.params = params
+
+    @classmethod
+    def open(cls, lake: Path, record: dict[str, Any], params: AnnParams) -> "Segment":
+        """A published segment: its record's files under `lake` (nothing but the vectors' map opened now)."""
+        key = next((k for k in INDEX_KEYS if k in record), None)
+        return cls(
+            np.load(lake / record["vectors"], mmap_mode="r"),
+            replace(params, kind="hnsw") if key == "index" else params,
+            ids_path=lake / record["ids"],
+            index_path=lake / record[key] if key else None,
+        )
 
     @classmethod
     def in_memory(
         cls, vectors: np.ndarray, episode_ids: list[str], step_ids: np.ndarray, params: Optional[AnnParams] = None
     ) -> "Segment":
-        """A segment over arrays in this process (an HNSW built here when `params` is given and the
+        """A segment over arrays in this process (an index built here when `params` is given and the
         segment is large enough)."""
-        self = cls.__new__(cls)
-        self.vectors = np.ascontiguousarray(vectors, np.float16)
-        self._ids_path = self._index_path = None
-        self._ids = (list(episode_ids), np.asarray(step_ids))
-        self.params = params or AnnParams()
-        self._f32 = None
-        self._index = build_hnsw(self.vectors, params) if params and len(vectors) >= params.min_rows else None
-        return self
+        v16 = np.ascontiguousarray(vectors, np.float16)
+        index = None
+        if params is not None and len(v16) >= params.min_rows:
+            index = build_hnsw(v16, params) if params.kind == "hnsw" else build_ivf(v16, params)
+        return cls(v16, params or AnnParams(), ids=(list(episode_ids), np.asarray(step_ids)), index=index)
 
     def __len__(self) -> int:
         return int(self.vectors.shape[0])
@@ -254,10 +331,15 @@ class Segment:
     @property
     def index(self):
         if self._index is None and self._index_path is not None:
-            from usearch.index import Index
+            if self.params.kind == "hnsw":
+                from usearch.index import Index
 
-            self._index = Index.restore(str(self._index_path), view=True)
-            self._index.expansion_search = self.params.expansion_search
+                self._index = Index.restore(str(self._index_path), view=True)
+                self._index.expansion_search = self.params.expansion_search
+            else:
+                import faiss
+
+                self._index = faiss.read_index(str(self._index_path))
         return self._index
 
     def ids(self) -> tuple[list[str], np.ndarray]:
@@ -292,22 +374,40 @@ class Segment:
         return self._rescore(q, m.keys)
 
     def search(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """(scores, rows): through the HNSW when the segment has one (scores from its float16
-        distances), else exact."""
+        """(scores, rows): through the index when the segment has one, else exact. An HNSW's scores
+        are its float16 distances; an IVF's candidates (the `rescore` best by their codes) are
+        rescored exactly and the k best kept."""
         index = self.index
         if index is None:
             return self.exact(q, k)
-        m = index.search(np.asarray(q, np.float16), min(k, len(self)), threads=1)
-        return 1.0 - np.asarray(m.distances, np.float32), np.asarray(m.keys, np.int64)
+        if self.params.kind == "hnsw":
+            m = index.search(np.asarray(q, np.float16), min(k, len(self)), threads=1)
+            return 1.0 - np.asarray(m.distances, np.float32), np.asarray(m.keys, np.int64)
+        rows = self._candidates(q, max(k, self.params.rescore), self.params.nprobe)
+        scores, rows = self._rescore(q, rows)
+        best = np.argsort(-scores, kind="stable")[:k]
+        return scores[best], rows[best]
+
+    def _candidates(self, q: np.ndarray, n: int, nprobe: int) -> np.ndarray:
+        import faiss
+
+        params = faiss.IVFRaBitQSearchParameters()
+        params.nprobe, params.qb = nprobe, self.params.query_bits
+        _, keys = self.index.search(np.asarray(q, np.float32).reshape(1, -1), min(n, len(self)), params=params)
+        return keys[0][keys[0] >= 0]
 
     def best_score(self, q: np.ndarray) -> float:
-        """The segment's best score for q by a cheap probe (one neighbour at ef `probe_expansion`:
-        ef, not k, sets a search's cost): an approximate search's best is a lower bound of the true
-        best, and close to it. +inf without a graph (a small segment is scanned exactly, which
-        costs less than deciding)."""
+        """The segment's best score for q by a cheap probe (HNSW: one neighbour at ef
+        `probe_expansion`, ef and not k setting a search's cost; IVF: the best code of `probe_nprobe`
+        lists, rescored exactly): the score of a row it holds, so a lower bound of its true best,
+        and close to it. +inf without an index (a small segment is scanned exactly, which costs less
+        than deciding)."""
         index = self.index
         if index is None:
             return float("inf")
+        if self.params.kind != "hnsw":
+            rows = self._candidates(q, 1, self.params.probe_nprobe)
+            return float(self._rescore(q, rows)[0].max()) if len(rows) else float("-inf")
         index.expansion_search = self.params.probe_expansion
         try:
             m = index.search(np.asarray(q, np.float16), 1, threads=1)
