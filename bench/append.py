@@ -51,9 +51,9 @@ def add_synthetic_background(root: str, frames: int, datasets: int, seed: int = 
 
     from catalog.artifacts import DatasetRecord
     from catalog.versions import VersionDraft, commit_version
+    from lake.ann import AnnParams, write_dataset_segments
     from lake.files import FileEntry, lake_dir, write_parquet
     from schemas.lake import CENTROIDS, EMBEDDINGS, LOCAL_INDEX
-    from lake.ann import AnnParams, write_dataset_segments
     from transforms.sampling import priority, write_mmap_sidecars
     from transforms.tasks import IndexParams
 

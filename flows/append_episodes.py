@@ -29,11 +29,11 @@ from catalog.drafts import dataset_record, dummy_frames, extend_dataset
 from catalog.settings import model_dir_for
 from catalog.versions import Version, VersionDraft, commit_version, current_version, get_version
 from flows.index import index_stats
+from lake.ann import AnnParams, staged_entries, write_dataset_segments
 from lake.faults import kill_point
 from lake.files import FileEntry, lake_dir, publish_staged, remove_staging, write_partition_file
 from schemas.errors import RTCacheError, SourceError
 from schemas.spec import load_spec_file
-from lake.ann import AnnParams, staged_entries, write_dataset_segments
 from transforms.encoders import EncoderInfo, resolve_encoder
 from transforms.fold import drop_episodes, fold_centroids, fold_local_index
 from transforms.plan import DatasetPlan, plan_ingest

@@ -15,10 +15,10 @@ from prefect.cache_policies import NO_CACHE
 from catalog.artifacts import AnnArtifact, IndexArtifact
 from catalog.drafts import add_files
 from catalog.versions import Version, commit_version, get_version
+from lake.ann import ANN_TABLES, AnnParams, segments_from_entries
 from lake.files import FileEntry, lake_dir, publish_staged, remove_staging
 from schemas.defaults import DEFAULT_ENCODER
 from schemas.errors import RTCacheError
-from lake.ann import ANN_TABLES, AnnParams, segments_from_entries
 from transforms.sampling import write_mmap_sidecars
 from transforms.tasks import EmbeddingsTask, IndexParams
 

@@ -28,9 +28,9 @@ from typing import Optional, Sequence
 import numpy as np
 
 from catalog.artifacts import AnnArtifact, IndexArtifact
+from lake.ann import AnnParams, Segment, subcentroids
 from schemas.defaults import DEFAULT_ROUTER, MODES, ROUTERS, SEARCH_K, SEARCH_M, SEARCH_MODE
 from schemas.errors import RTCacheError
-from lake.ann import AnnParams, Segment, subcentroids
 
 ROUTE_MIN_STD = 1e-3  # a dataset of identical frames: typical only of itself, not infinitely so
 

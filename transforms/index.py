@@ -17,8 +17,8 @@ from typing import Optional, Sequence
 import apache_beam as beam
 import numpy as np
 
-from lake.files import FileEntry
 from lake.ann import AnnParams, staged_entries, write_dataset_segments
+from lake.files import FileEntry
 from transforms.lakeio import TableRows, WriteLakePartitionsFn, run_to_staging
 from transforms.sampling import ALL_CAMERAS, priority, routing_stats, write_mmap_sidecars  # noqa: F401 (re-exported)
 from transforms.tasks import EmbeddingsTask, IndexParams

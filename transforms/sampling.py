@@ -9,9 +9,9 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from lake.ann import subcentroids
 from lake.files import FileEntry
 from schemas.names import check_name, inside
-from lake.ann import subcentroids
 from transforms.tasks import IndexParams
 
 ALL_CAMERAS = None  # camera value of dataset-wide centroids and samples

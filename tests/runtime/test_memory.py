@@ -535,8 +535,8 @@ def test_filtered_ann_on_a_large_block_keeps_recall(kind):
 def test_filtered_skips_a_routed_segment_only_when_its_probe_is_below_the_kth_score(monkeypatch):
     """Two datasets of the same scene both hold neighbours: both are searched in full and the
     result keeps the exact top k's recall; a routed dataset of another scene is probed and skipped."""
-    from runtime.memory import Block, Memory
     from lake.ann import Segment
+    from runtime.memory import Block, Memory
 
     rng = np.random.default_rng(2)
     dim, rows = 64, 3000
