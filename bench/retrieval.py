@@ -35,32 +35,74 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 DIM = 2176
 
 
-def synth(n: int, n_datasets: int, seed: int):
+SPECTRA = ("clusters", "powerlaw")
+
+
+class Spectrum:
+    """What the synthetic vectors assume about real embeddings' covariance.
+
+    - `clusters` (the default, and the harder one for compression): every dimension has the same
+      variance: datasets, clusters, episodes and the within-episode walk are isotropic Gaussians, so
+      a query's top 50 among one cluster's frames is decided by noise spread over all 2176 dims
+      (PCA to 256 dims keeps half of it; bench/ann.py).
+    - `powerlaw`: the same structure drawn with per-dimension scales sd_i ~ i^(-alpha/2) (eigenvalues
+      ~ i^-alpha, alpha 1: what ViT features' spectra look like, a few hundred directions holding
+      most variance), then turned by a seeded block-orthogonal rotation (17 blocks of 128 after a
+      permutation) so no axis is special."""
+
+    def __init__(self, kind: str = "clusters", seed: int = 0, alpha: float = 1.0):
+        if kind not in SPECTRA:
+            raise SystemExit(f"unknown spectrum {kind!r} ({', '.join(SPECTRA)})")
+        self.kind = kind
+        self.sd = np.ones(DIM, np.float32)
+        self.rotation = None
+        if kind == "powerlaw":
+            sd = np.arange(1, DIM + 1, dtype=np.float64) ** (-alpha / 2)
+            self.sd = (sd / np.sqrt(np.mean(sd**2))).astype(np.float32)
+            rng = np.random.default_rng(10_000 + seed)
+            blocks = [np.linalg.qr(rng.normal(size=(128, 128)))[0].astype(np.float32) for _ in range(DIM // 128)]
+            self.rotation = (rng.permutation(DIM), blocks)
+
+    def draw(self, rng, shape) -> np.ndarray:
+        return rng.normal(0, 1, shape).astype(np.float32) * self.sd
+
+    def turn(self, x: np.ndarray) -> np.ndarray:
+        if self.rotation is None:
+            return x
+        perm, blocks = self.rotation
+        x = x[:, perm]
+        return np.concatenate([x[:, i * 128 : (i + 1) * 128] @ b for i, b in enumerate(blocks)], axis=1)
+
+
+def synth(n: int, n_datasets: int, seed: int, spectrum: Spectrum | None = None):
     """[(name, frames, cluster centres)] of datasets summing to ~n frames, and the generator to draw
     their frames from (call `frames` in list order)."""
+    spectrum = spectrum or Spectrum()
     rng = np.random.default_rng(seed)
     sizes = np.exp(rng.uniform(np.log(1000), np.log(100_000), n_datasets))
     sizes = np.maximum(200, (sizes / sizes.sum() * n).astype(int))
     datasets = []
     for d, size in enumerate(sizes):
-        center = rng.normal(0, 1, DIM).astype(np.float32)
+        center = spectrum.draw(rng, DIM)
         k = int(rng.integers(5, 40))
         spread = float(rng.uniform(0.3, 2.0))  # tight datasets (one scene) beside diverse ones (many)
-        clusters = center + spread * rng.normal(0, 1, (k, DIM)).astype(np.float32)
+        clusters = center + spread * spectrum.draw(rng, (k, DIM))
         datasets.append((f"ds{d:02d}", int(size), clusters))
     return datasets, rng
 
 
-def frames(rng, clusters, count: int, episode_len: int = 30):
+def frames(rng, clusters, count: int, episode_len: int = 30, spectrum: Spectrum | None = None):
     """Episodes: a random walk around one cluster centre, ~30 correlated frames each."""
+    spectrum = spectrum or Spectrum()
     out = np.empty((count, DIM), np.float32)
     i = 0
     while i < count:
         n = min(episode_len, count - i)
         c = clusters[rng.integers(len(clusters))]
-        walk = np.cumsum(0.08 * rng.normal(0, 1, (n, DIM)).astype(np.float32), axis=0)
-        out[i : i + n] = c + 0.3 * rng.normal(0, 1, DIM).astype(np.float32) + walk
+        walk = np.cumsum(0.08 * spectrum.draw(rng, (n, DIM)), axis=0)
+        out[i : i + n] = c + 0.3 * spectrum.draw(rng, DIM) + walk
         i += n
+    out = spectrum.turn(out)
     out /= np.linalg.norm(out, axis=1, keepdims=True)
     return out
 
@@ -92,14 +134,17 @@ def rss_gb() -> float:
     return peak if peak is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
 
 
-def build_lake(root: Path, n: int, datasets: int, seed: int, sample_size: int) -> dict:
+def build_lake(root: Path, n: int, datasets: int, seed: int, sample_size: int, spectrum: str = "clusters") -> dict:
     from bench._lake import ENCODER, commit_synthetic_lake, disk_bytes
     from flows.index import index_flow
     from flows.server import ensure_api
 
-    spec, rng = synth(n, datasets, seed)
+    shape = Spectrum(spectrum, seed)
+    spec, rng = synth(n, datasets, seed, shape)
     t = time.perf_counter()
-    frames_n = commit_synthetic_lake(str(root), ((name, frames(rng, clusters, size)) for name, size, clusters in spec), seed)
+    frames_n = commit_synthetic_lake(
+        str(root), ((name, frames(rng, clusters, size, spectrum=shape)) for name, size, clusters in spec), seed
+    )
     write_s = time.perf_counter() - t
     ensure_api()
     t = time.perf_counter()
@@ -115,7 +160,9 @@ def build_lake(root: Path, n: int, datasets: int, seed: int, sample_size: int) -
     }
 
 
-def serve(root: str, n: int, datasets: int, seed: int, queries: int, recall_queries: int, m: int) -> dict:
+def serve(
+    root: str, n: int, datasets: int, seed: int, queries: int, recall_queries: int, m: int, spectrum: str = "clusters"
+) -> dict:
     """The fresh process: open, first query, then the per-query figures."""
     t0 = time.perf_counter()
     from bench._lake import ENCODER
@@ -126,11 +173,12 @@ def serve(root: str, n: int, datasets: int, seed: int, queries: int, recall_quer
     mem = Memory(root, ENCODER)
     open_s = time.perf_counter() - t0
     samples = [memory_split()]  # heap and mapped file pages at each phase's end: which one peaks
-    spec, _ = synth(n, datasets, seed)
+    shape = Spectrum(spectrum, seed)
+    spec, _ = synth(n, datasets, seed, shape)
     qrng = np.random.default_rng(seed + 1)
     weights = np.array([s for _, s, _ in spec], float)
     owner = qrng.choice(len(spec), queries, p=weights / weights.sum())
-    qs = [frames(qrng, spec[d][2], 1)[0] for d in owner]
+    qs = [frames(qrng, spec[d][2], 1, spectrum=shape)[0] for d in owner]
     mem.search(qs[0], k=50, m=m, mode="filtered", camera="front")
     first_s = time.perf_counter() - t0
     samples.append(memory_split())
@@ -158,6 +206,14 @@ def serve(root: str, n: int, datasets: int, seed: int, queries: int, recall_quer
         got, _ = mem.search(q, k=50, m=m, mode="hierarchical", camera="front")
         hier_ms.append((time.perf_counter() - t) * 1e3)
         hier.append([(x.dataset, x.episode_id, x.step_id) for x in got])
+    loaded_before = memory_split().get("rss_anon", 0.0)
+    for segs in mem._all_segments().values():  # every segment's index and ids in RAM: what serving them all costs
+        for seg in segs:
+            _ = seg.index, seg.ids()
+    loaded = memory_split().get("rss_anon", 0.0)
+    out["heap_gb_all_segments_loaded"] = round(loaded, 3)
+    out["heap_growth_gb_loading_the_rest"] = round(loaded - loaded_before, 3)
+    out["heap_bytes_per_frame_over_open"] = round((loaded - samples[0].get("rss_anon", 0.0)) * 1e9 / n, 1)
     serving_rss = rss_gb()  # before exact mode, which reads every vector (file-backed pages count in RSS)
     serving_mem = memory_split()
     samples.append(serving_mem)
@@ -179,6 +235,7 @@ def serve(root: str, n: int, datasets: int, seed: int, queries: int, recall_quer
         {
             "filtered_index_p50_ms": pct(index_ms, 50),
             "filtered_index_p99_ms": pct(index_ms, 99),
+            "filtered_index_p99_ms_after_100": pct(index_ms[100:], 99) if len(index_ms) > 100 else None,
             "filtered_index_warm_p50_ms": pct(warm_ms, 50),
             "filtered_index_warm_p99_ms": pct(warm_ms, 99),
             "filtered_index_warm_unprobed_p50_ms": pct(unpruned_ms, 50),
@@ -222,20 +279,21 @@ def main(argv=None) -> int:
     p.add_argument("--sample-size", type=int, default=5000)
     p.add_argument("--m", type=int, default=3)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--spectrum", default="clusters", choices=SPECTRA, help="what the synthetic vectors assume (Spectrum)")
     p.add_argument("--keep", default=None, help="keep each size's lake under DIR/<size>")
     p.add_argument("--serve", default=None, help=argparse.SUPPRESS)  # the fresh process
     p.add_argument("--n", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     if a.serve:
-        print(json.dumps(serve(a.serve, a.n, a.datasets, a.seed, a.queries, a.recall_queries, a.m)))
+        print(json.dumps(serve(a.serve, a.n, a.datasets, a.seed, a.queries, a.recall_queries, a.m, a.spectrum)))
         return 0
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "ERROR")
     results = []
     for size in (int(x) for x in a.sizes.split(",")):
         work = Path(a.keep) / str(size) if a.keep else Path(tempfile.mkdtemp(prefix=f"rtcache-retrieval-{size}-"))
         try:
-            row = {"n": size, **build_lake(work, size, a.datasets, a.seed, a.sample_size)}
+            row = {"n": size, "spectrum": a.spectrum, **build_lake(work, size, a.datasets, a.seed, a.sample_size, a.spectrum)}
             child = subprocess.run(
                 [
                     sys.executable,
@@ -254,6 +312,8 @@ def main(argv=None) -> int:
                     str(a.recall_queries),
                     "--m",
                     str(a.m),
+                    "--spectrum",
+                    a.spectrum,
                 ],
                 capture_output=True,
                 text=True,

@@ -110,7 +110,7 @@ def build_ivf(vectors: np.ndarray, params: AnnParams) -> Any:
     nlist = params.lists(n)
     index = faiss.IndexIVFRaBitQ(faiss.IndexFlatIP(dim), dim, nlist, faiss.METRIC_INNER_PRODUCT, True, 1)
     index.cp.seed = params.seed
-    take = min(n, 39 * nlist * 2)
+    take = min(n, 39 * nlist)  # faiss's floor of points a list; more costs k-means time, not recall
     rows = np.sort(np.random.default_rng(params.seed).choice(n, take, replace=False)) if take < n else slice(None)
     index.train(np.ascontiguousarray(vectors[rows], np.float32))
     for start in range(0, n, 65536):  # float32 a chunk at a time: never the whole segment
@@ -282,6 +282,20 @@ def segments_from_entries(entries) -> dict[str, dict[str, list[dict[str, Any]]]]
 # --- the runtime's side ------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class EpisodeIds:
+    """Row -> episode id through a dictionary: `names[codes[row]]`."""
+
+    names: list[str]
+    codes: np.ndarray
+
+    def __getitem__(self, row: int) -> str:
+        return self.names[int(self.codes[row])]
+
+    def __len__(self) -> int:
+        return len(self.codes)
+
+
 class Segment:
     """One segment opened for search: vectors memory-mapped or in this process, the compact index (an
     IVF read into RAM, or an HNSW viewed from its file) loaded on first use, ids read on first use.
@@ -342,12 +356,18 @@ class Segment:
                 self._index = faiss.read_index(str(self._index_path))
         return self._index
 
-    def ids(self) -> tuple[list[str], np.ndarray]:
+    def ids(self) -> tuple[Any, np.ndarray]:
+        """(episode ids, step ids) by row: a published segment's episode ids dictionary-encoded
+        (int32 codes + one string per episode, ~4 B a row instead of a Python string's ~60)."""
         if self._ids is None:
             import pyarrow.parquet as pq
 
             table = pq.read_table(self._ids_path)
-            self._ids = (table.column("episode_id").to_pylist(), np.asarray(table.column("step_id").to_numpy()))
+            episodes = table.column("episode_id").combine_chunks().dictionary_encode()
+            self._ids = (
+                EpisodeIds(episodes.dictionary.to_pylist(), np.asarray(episodes.indices.to_numpy(), np.int32)),
+                np.asarray(table.column("step_id").to_numpy(), np.int32),
+            )
         return self._ids
 
     def _small(self) -> np.ndarray:
@@ -383,10 +403,15 @@ class Segment:
         if self.params.kind == "hnsw":
             m = index.search(np.asarray(q, np.float16), min(k, len(self)), threads=1)
             return 1.0 - np.asarray(m.distances, np.float32), np.asarray(m.keys, np.int64)
-        rows = self._candidates(q, max(k, self.params.rescore), self.params.nprobe)
-        scores, rows = self._rescore(q, rows)
-        best = np.argsort(-scores, kind="stable")[:k]
-        return scores[best], rows[best]
+        rows = np.sort(self._candidates(q, max(k, self.params.rescore), self.params.nprobe))
+        if len(rows) <= k:
+            return self._rescore(q, rows)
+        from usearch.index import MetricKind, search
+
+        # ranked by usearch's SIMD float16 scan of the gathered rows (4x numpy's float32 conversion),
+        # the k kept scored in float32 like exact mode's
+        m = search(np.ascontiguousarray(self.vectors[rows]), np.asarray(q, np.float16), k, MetricKind.IP, exact=True, threads=1)
+        return self._rescore(q, rows[np.asarray(m.keys, np.int64)])
 
     def _candidates(self, q: np.ndarray, n: int, nprobe: int) -> np.ndarray:
         import faiss
