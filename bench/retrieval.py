@@ -134,27 +134,55 @@ def rss_gb() -> float:
     return peak if peak is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
 
 
+def embedded_version(root: Path):
+    """The id of the first version of a synthetic lake kept under `root` (its embeddings), else None."""
+    from catalog.versions import list_versions
+
+    if not (root / "lake").exists():
+        return None
+    versions = list_versions(str(root))
+    return versions[0].id if versions else None
+
+
+def evict(root: Path) -> int:
+    """Drop every lake file's pages from the page cache (posix_fadvise DONTNEED: clean pages of files
+    this user can open; no root needed), so the serving process reads from disk; returns the bytes."""
+    total = 0
+    for path in (root / "lake").rglob("*"):
+        if path.is_file():
+            with open(path, "rb") as f:
+                os.posix_fadvise(f.fileno(), 0, 0, os.POSIX_FADV_DONTNEED)
+            total += path.stat().st_size
+    return total
+
+
 def build_lake(root: Path, n: int, datasets: int, seed: int, sample_size: int, spectrum: str = "clusters") -> dict:
     from bench._lake import ENCODER, commit_synthetic_lake, disk_bytes
+    from catalog.versions import current_version
     from flows.index import index_flow
     from flows.server import ensure_api
 
-    shape = Spectrum(spectrum, seed)
-    spec, rng = synth(n, datasets, seed, shape)
-    t = time.perf_counter()
-    frames_n = commit_synthetic_lake(
-        str(root), ((name, frames(rng, clusters, size, spectrum=shape)) for name, size, clusters in spec), seed
-    )
-    write_s = time.perf_counter() - t
+    kept = embedded_version(root)  # a lake an earlier `--keep` run wrote: indexed again, not rewritten
+    write_s = None
+    if kept is None:
+        shape = Spectrum(spectrum, seed)
+        spec, rng = synth(n, datasets, seed, shape)
+        t = time.perf_counter()
+        commit_synthetic_lake(
+            str(root), ((name, frames(rng, clusters, size, spectrum=shape)) for name, size, clusters in spec), seed
+        )
+        write_s = round(time.perf_counter() - t, 1)
     ensure_api()
     t = time.perf_counter()
-    index_flow(root=str(root), encoder=ENCODER, sample_size=sample_size, seed=seed)
+    index_flow(root=str(root), encoder=ENCODER, sample_size=sample_size, seed=seed, version=kept)
     index_s = time.perf_counter() - t
+    frames_n = sum(r.steps for r in current_version(root).datasets.values())
     ann = disk_bytes(root / "lake" / "data" / "ann")
     return {
         "frames": frames_n,
-        "write_lake_s": round(write_s, 1),
+        "write_lake_s": write_s,
         "index_stage_s": round(index_s, 1),
+        "index_frames_per_s": round(frames_n / index_s),
         "disk_gb": round(disk_bytes(root) / 1e9, 2),
         "ann_disk_gb": round(ann / 1e9, 2),
     }
@@ -280,6 +308,7 @@ def main(argv=None) -> int:
     p.add_argument("--m", type=int, default=3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--spectrum", default="clusters", choices=SPECTRA, help="what the synthetic vectors assume (Spectrum)")
+    p.add_argument("--evict", action="store_true", help="drop the lake's pages from the page cache before serving")
     p.add_argument("--keep", default=None, help="keep each size's lake under DIR/<size>")
     p.add_argument("--serve", default=None, help=argparse.SUPPRESS)  # the fresh process
     p.add_argument("--n", type=int, default=None, help=argparse.SUPPRESS)
@@ -294,6 +323,8 @@ def main(argv=None) -> int:
         work = Path(a.keep) / str(size) if a.keep else Path(tempfile.mkdtemp(prefix=f"rtcache-retrieval-{size}-"))
         try:
             row = {"n": size, "spectrum": a.spectrum, **build_lake(work, size, a.datasets, a.seed, a.sample_size, a.spectrum)}
+            if a.evict:
+                row["evicted_gb"] = round(evict(work) / 1e9, 2)
             child = subprocess.run(
                 [
                     sys.executable,

@@ -63,9 +63,11 @@ class AnnParams:
     expansion_search: int = 64  # ef at query time
     probe_expansion: int = 16  # ef of the one-neighbour probe that decides whether a segment is searched
     min_rows: int = 2048  # segments this large get an index; smaller ones are scanned
-    lists_per_sqrt: float = 4.0  # IVF lists = 4 sqrt(rows) (at most rows / 39: k-means wants 39 points a list)
-    nprobe: int = 32  # IVF lists scanned per query
-    probe_nprobe: int = 4  # lists of the one-neighbour probe
+    lists_per_sqrt: float = 1.0  # IVF lists = sqrt(rows) (at most rows / 39: k-means wants 39 points a list)
+    kmeans_iterations: int = 10
+    nprobe: int = 16  # IVF lists scanned per query
+    probe_nprobe: int = 4  # lists of the probe that decides whether a segment is searched
+    probe_candidates: int = 10  # its best codes, rescored: the probe's bound is their best exact score
     rescore: int = 100  # candidates rescored from the float16 vectors (>= k)
     query_bits: int = 8  # RaBitQ: the query quantized to 8 bits (faster scan, same recall)
     seed: int = 0  # k-means of the IVF lists
@@ -78,7 +80,7 @@ class AnnParams:
     def key(self) -> str:
         if self.kind == "hnsw":
             return f"usearch-hnsw-f16|M{self.connectivity}|efc{self.expansion_add}|min{self.min_rows}"
-        return f"faiss-ivf-rabitq1|lists{self.lists_per_sqrt:g}sqrt|seed{self.seed}|min{self.min_rows}"
+        return f"faiss-ivf-rabitq1|lists{self.lists_per_sqrt:g}sqrt|it{self.kmeans_iterations}|seed{self.seed}|min{self.min_rows}"
 
     def lists(self, rows: int) -> int:
         return max(1, min(int(round(self.lists_per_sqrt * np.sqrt(rows))), rows // 39))
@@ -109,7 +111,7 @@ def build_ivf(vectors: np.ndarray, params: AnnParams) -> Any:
     n, dim = vectors.shape
     nlist = params.lists(n)
     index = faiss.IndexIVFRaBitQ(faiss.IndexFlatIP(dim), dim, nlist, faiss.METRIC_INNER_PRODUCT, True, 1)
-    index.cp.seed = params.seed
+    index.cp.seed, index.cp.niter = params.seed, params.kmeans_iterations
     take = min(n, 39 * nlist)  # faiss's floor of points a list; more costs k-means time, not recall
     rows = np.sort(np.random.default_rng(params.seed).choice(n, take, replace=False)) if take < n else slice(None)
     index.train(np.ascontiguousarray(vectors[rows], np.float32))
@@ -423,15 +425,15 @@ class Segment:
 
     def best_score(self, q: np.ndarray) -> float:
         """The segment's best score for q by a cheap probe (HNSW: one neighbour at ef
-        `probe_expansion`, ef and not k setting a search's cost; IVF: the best code of `probe_nprobe`
-        lists, rescored exactly): the score of a row it holds, so a lower bound of its true best,
+        `probe_expansion`, ef and not k setting a search's cost; IVF: the `probe_candidates` best codes
+        of `probe_nprobe` lists, rescored exactly): the score of a row it holds, so a lower bound of its true best,
         and close to it. +inf without an index (a small segment is scanned exactly, which costs less
         than deciding)."""
         index = self.index
         if index is None:
             return float("inf")
         if self.params.kind != "hnsw":
-            rows = self._candidates(q, 1, self.params.probe_nprobe)
+            rows = self._candidates(q, self.params.probe_candidates, self.params.probe_nprobe)
             return float(self._rescore(q, rows)[0].max()) if len(rows) else float("-inf")
         index.expansion_search = self.params.probe_expansion
         try:

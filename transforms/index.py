@@ -1,8 +1,8 @@
 """Centroids (paper eq. 2) and sampled local indexes (paper Stage 2) from the lake's embeddings.
 
     embeddings files | ReadEmbeddings -+-> per (dataset, camera) and per dataset: CombinePerKey(mean)
-                     |                 \\-> sample: bottom-k by seeded hash (random) or k-means + even
-                     |                     draw per cluster (cluster)
+                     |  (chunks of     \\-> sample: bottom-k by seeded hash (random) or k-means + even
+                     |   <= 4096 rows)     draw per cluster (cluster)
                      \\-> per dataset: its files -> one ANN segment per camera (lake/ann.py)
 
 Samples are per (dataset, camera), so each holds frames of one viewpoint. Random sampling keeps, the S frames with the smallest seeded hash priority: a uniform
@@ -11,6 +11,7 @@ if their priority is among the S smallest), and is reproducible by seed."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -23,31 +24,55 @@ from transforms.lakeio import TableRows, WriteLakePartitionsFn, run_to_staging
 from transforms.sampling import ALL_CAMERAS, priority, routing_stats, write_mmap_sidecars  # noqa: F401 (re-exported)
 from transforms.tasks import EmbeddingsTask, IndexParams
 
+CHUNK_ROWS = 4096  # rows a record batch: the pipeline moves chunks, not frames (~60 us of Beam overhead each)
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """One record batch's rows of one (dataset, camera) from one embeddings file."""
+
+    dataset: str
+    camera: str
+    episodes: list
+    steps: np.ndarray  # int32
+    vectors: np.ndarray  # float16 [rows, dim]
+
 
 class ReadEmbeddingsFn(beam.DoFn):
     def process(self, task: EmbeddingsTask):
+        import pyarrow.compute as pc
         import pyarrow.parquet as pq
 
         parquet_file = pq.ParquetFile(task.path)
-        for batch in parquet_file.iter_batches(batch_size=1024, columns=["dataset", "episode_id", "step_id", "camera", "vector"]):
-            vec = batch.column("vector")
-            dim = len(vec[0]) if len(vec) else 0
-            values = vec.values.to_numpy(zero_copy_only=False).reshape(-1, dim) if dim else np.zeros((0, 0), np.float16)
-            d = batch.select(["dataset", "episode_id", "step_id", "camera"]).to_pydict()
-            for i, (ds, episode_id, step_id, cam) in enumerate(zip(d["dataset"], d["episode_id"], d["step_id"], d["camera"])):
-                yield ds, episode_id, int(step_id), cam, values[i]
+        columns = ["dataset", "episode_id", "step_id", "camera", "vector"]
+        for batch in parquet_file.iter_batches(batch_size=CHUNK_ROWS, columns=columns):
+            for (ds, cam), rows in _groups(batch):
+                sub = batch.take(rows) if len(rows) < batch.num_rows else batch
+                vec = sub.column("vector")
+                dim = len(vec[0]) if len(vec) else 0
+                values = pc.list_flatten(vec).to_numpy(zero_copy_only=False).reshape(-1, dim)
+                yield Chunk(ds, cam, sub.column("episode_id").to_pylist(), np.asarray(sub.column("step_id"), np.int32), values)
+
+
+def _groups(batch) -> list:
+    """((dataset, camera), row numbers) of a record batch's rows, in first-seen order."""
+    keys = list(zip(batch.column("dataset").to_pylist(), batch.column("camera").to_pylist()))
+    out: dict = {}
+    for i, key in enumerate(keys):
+        out.setdefault(key, []).append(i)
+    return [(key, np.asarray(rows)) for key, rows in out.items()]
 
 
 class MeanCombineFn(beam.CombineFn):
-    """Exact mean in float64: (sum, count) accumulators merge associatively."""
+    """Exact mean in float64 of (sum, count) partials: a sum of float16 values in float64 is exact
+    (53 bits hold any sum of 11-bit mantissas this size), so the order partials merge in never
+    changes a bit."""
 
     def create_accumulator(self):
         return None, 0
 
-    def add_input(self, acc, vector):
-        total, n = acc
-        vector = np.asarray(vector, dtype=np.float64)
-        return (vector.copy() if total is None else total + vector), n + 1
+    def add_input(self, acc, partial):
+        return self.merge_accumulators([acc, partial])
 
     def merge_accumulators(self, accs):
         total, n = None, 0
@@ -62,9 +87,10 @@ class MeanCombineFn(beam.CombineFn):
         return (total / n if n else None), n
 
 
-def _scopes(item):
-    ds, episode_id, step_id, cam, vec = item
-    return [((ds, cam), item), ((ds, ALL_CAMERAS), item)]
+def _chunk_sums(chunk: Chunk):
+    """The chunk's (sum, count) for its (dataset, camera) and for its dataset (all cameras)."""
+    partial = (np.asarray(chunk.vectors, np.float64).sum(axis=0), len(chunk.steps))
+    return [((chunk.dataset, chunk.camera), partial), ((chunk.dataset, ALL_CAMERAS), partial)]
 
 
 def _centroid_rows(kv, encoder: str) -> TableRows:
@@ -78,9 +104,37 @@ def _centroid_rows(kv, encoder: str) -> TableRows:
     )
 
 
-def _with_priority(kv, seed: int):
-    (ds, scope), (dataset, episode_id, step_id, cam, vec) = kv
-    return (ds, scope), (priority(seed, ds, scope, episode_id, step_id, cam), episode_id, step_id, cam, vec)
+def _candidates(chunk: Chunk, seed: int, keep: Optional[int]):
+    """((dataset, camera), [(priority, episode_id, step_id, camera, vector)]): the chunk's rows with
+    their seeded priorities, only the `keep` smallest (by the full key) when given."""
+    prio = np.asarray(
+        [priority(seed, chunk.dataset, chunk.camera, e, int(s), chunk.camera) for e, s in zip(chunk.episodes, chunk.steps)]
+    )
+    rows = np.arange(len(prio))
+    if keep is not None and len(prio) > keep:
+        rows = rows[prio <= np.partition(prio, keep - 1)[keep - 1]]  # ties at the border kept, cut below
+    items = [(float(prio[i]), chunk.episodes[i], int(chunk.steps[i]), chunk.camera, chunk.vectors[i].copy()) for i in rows]
+    return (chunk.dataset, chunk.camera), (sorted(items, key=lambda x: x[:4])[:keep] if keep is not None else items)
+
+
+class BottomKFn(beam.CombineFn):
+    """The k items smallest by (priority, episode_id, step_id, camera) of lists of candidates: what
+    Top.SmallestPerKey gives over single items, merged a chunk's list at a time."""
+
+    def __init__(self, k: int):
+        self._k = k
+
+    def create_accumulator(self):
+        return []
+
+    def add_input(self, acc, items):
+        return self.merge_accumulators([acc, items])
+
+    def merge_accumulators(self, accs):
+        return sorted((x for acc in accs for x in acc), key=lambda x: x[:4])[: self._k]
+
+    def extract_output(self, acc):
+        return acc
 
 
 def _sample_rows(kv, encoder: str, params_key: str) -> list[TableRows]:
@@ -163,28 +217,32 @@ class BuildIndex(beam.PTransform):
 
     def expand(self, tasks):
         pipeline = self._p
-        frames = tasks | "ReadEmbeddings" >> beam.ParDo(ReadEmbeddingsFn())
+        chunks = tasks | "ReadEmbeddings" >> beam.ParDo(ReadEmbeddingsFn())
         centroids = (
-            frames
-            | "ByScope" >> beam.FlatMap(_scopes)
-            | "VectorsByScope" >> beam.Map(lambda kv: (kv[0], kv[1][4]))
+            chunks
+            | "SumsByScope" >> beam.FlatMap(_chunk_sums)
             | "Mean" >> beam.CombinePerKey(MeanCombineFn())
             | "CentroidRows" >> beam.Map(_centroid_rows, pipeline.encoder)
         )
-        prioritised = (
-            frames
-            | "ByCamera" >> beam.Map(lambda item: ((item[0], item[3]), item))
-            | "Priority" >> beam.Map(_with_priority, pipeline.seed)
-        )
         if pipeline.sampling == "random":
-            sampled = prioritised | "BottomK" >> beam.combiners.Top.SmallestPerKey(pipeline.sample_size, key=lambda x: x[:4])
+            sampled = (
+                chunks
+                | "Candidates" >> beam.Map(_candidates, pipeline.seed, pipeline.sample_size)
+                | "BottomK" >> beam.CombinePerKey(BottomKFn(pipeline.sample_size))
+            )
         else:
             sampled = (
-                prioritised
+                chunks
+                | "Candidates" >> beam.Map(_candidates, pipeline.seed, None)
                 | "GroupScope" >> beam.GroupByKey()
                 | "ClusterDraw"
                 >> beam.Map(
-                    lambda kv: (kv[0], cluster_sample(list(kv[1]), pipeline.sample_size, pipeline.clusters, pipeline.seed))
+                    lambda kv: (
+                        kv[0],
+                        cluster_sample(
+                            [x for part in kv[1] for x in part], pipeline.sample_size, pipeline.clusters, pipeline.seed
+                        ),
+                    )
                 )
             )
         samples = sampled | "SampleRows" >> beam.FlatMap(_sample_rows, pipeline.encoder, pipeline.key())
