@@ -1,12 +1,15 @@
-"""The ANN library choice, measured: faiss IVF-SQ8 (with and without rescoring from float16) and
-usearch HNSW (int8 and float16 storage) side by side on one block of the retrieval bench's memory
-(one dataset of `--n` frames, 2176-d unit vectors, clustered episodes), one query thread, in one run.
+"""The ANN library choice, measured: faiss IVF-RaBitQ (1 and 2 bits, rescored from float16; the
+memory's default), PCA projections (128/256/512 dims) + IVF-SQ8 rescored from float16, faiss IVF-SQ8
+and usearch HNSW (int8 and float16) side by side on one block of the retrieval bench's memory (one
+dataset of `--n` frames, 2176-d unit vectors, clustered episodes), one query thread, in one run,
+under either assumption about the vectors' spectrum (`--spectrum`, bench/retrieval.py Spectrum).
 
-    .venv/bin/python bench/ann.py [--n 50000] [--queries 200] [--json]
+    .venv/bin/python bench/ann.py [--n 50000] [--queries 200] [--spectrum clusters|powerlaw] [--json]
 
-Per configuration: build time (2 threads), file size, open time (memory-mapped: faiss IO_FLAG_MMAP,
-usearch view=True), p50 query latency, recall@10 and @50 against an exact float32 scan. The memory
-uses the winner (lake/ann.py); README "Publishing and retrieval" carries the figures."""
+Per configuration: build time (2 threads), file size, RAM bytes a row (codes, lists, ids; the
+float16 rescoring rows stay on disk), open time, p50 query latency, candidate recall (the exact
+top 50 among the candidates before rescoring) and recall@10/@50 against an exact float32 scan of
+the stored values. The memory uses the winner (lake/ann.py); README "Open-X scale" has the figures."""
 
 from __future__ import annotations
 
@@ -22,7 +25,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.retrieval import DIM, frames, synth  # noqa: E402
+from bench.retrieval import DIM, SPECTRA, Spectrum, frames, synth  # noqa: E402
 
 
 def recall(got, truth, k: int) -> float:
@@ -41,6 +44,112 @@ def timed(fn, queries) -> tuple[float, list]:
 def rescore(x16: np.ndarray, ids: np.ndarray, q: np.ndarray, k: int = 50) -> np.ndarray:
     """The k best of the candidate `ids` by their stored float16 vectors against the float32 query."""
     return ids[np.argsort(-(x16[ids].astype(np.float32) @ q))[:k]]
+
+
+def candidate_recall(cands, truth) -> float:
+    return round(float(np.mean([len(set(np.asarray(c).tolist()) & set(t[:50].tolist())) / 50 for c, t in zip(cands, truth)])), 4)
+
+
+def rabitq_rows(x16, xf, queries, truth, work: str, rng) -> list[dict]:
+    """IVF (sqrt(n) lists) over b-bit RaBitQ codes of the full vectors, the best R codes rescored."""
+    import faiss
+
+    n = len(xf)
+    rows = []
+    for bits in (1, 2):
+        faiss.omp_set_num_threads(2)
+        t = time.perf_counter()
+        nlist = max(1, min(int(np.sqrt(n)), n // 39))
+        index = faiss.IndexIVFRaBitQ(faiss.IndexFlatIP(DIM), DIM, nlist, faiss.METRIC_INNER_PRODUCT, True, bits)
+        index.cp.niter = 10
+        index.train(xf[rng.choice(n, min(n, 39 * nlist), replace=False)])
+        index.add(xf)
+        build = time.perf_counter() - t
+        path = f"{work}/rabitq{bits}.faiss"
+        faiss.write_index(index, path)
+        t = time.perf_counter()
+        index = faiss.read_index(path)
+        open_ms = (time.perf_counter() - t) * 1e3
+        faiss.omp_set_num_threads(1)
+        for nprobe, cands in ((8, 100), (16, 100), (16, 200)):
+            params = faiss.IVFRaBitQSearchParameters()
+            params.nprobe, params.qb = nprobe, 8
+            pool = []
+
+            def one(q, cands=cands, params=params, index=index, pool=pool):
+                _, ids = index.search(q[None], cands, params=params)
+                ids = ids[0][ids[0] >= 0]
+                pool.append(ids)
+                return rescore(x16, ids, q)
+
+            p50, got = timed(one, queries)
+            rows.append(
+                {
+                    "library": "faiss",
+                    "config": f"IVF{nlist}-RaBitQ {bits}-bit nprobe {nprobe} rescore {cands}",
+                    "p50_ms": p50,
+                    "candidate_recall": candidate_recall(pool, truth),
+                    "recall_at_10": recall(got, truth, 10),
+                    "recall_at_50": recall(got, truth, 50),
+                    "build_s": round(build, 1),
+                    "open_ms": round(open_ms, 1),
+                    "mb": round(os.path.getsize(path) / 1e6),
+                    "ram_bytes_per_row": round(os.path.getsize(path) / n),
+                }
+            )
+    return rows
+
+
+def pca_rows(x16, xf, queries, truth, work: str, rng) -> list[dict]:
+    """A PCA projection learned on a sample, IVF-SQ8 over it (sqrt(n) lists, nprobe 16), the best R
+    candidates rescored from float16: candidate recall says what the projection keeps."""
+    import faiss
+
+    n = len(xf)
+    rows = []
+    sample = xf[rng.choice(n, min(n, 20000), replace=False)]
+    for dims in (128, 256, 512):
+        faiss.omp_set_num_threads(2)
+        t = time.perf_counter()
+        pca = faiss.PCAMatrix(DIM, dims)
+        pca.train(sample)
+        nlist = max(1, min(int(np.sqrt(n)), n // 39))
+        ivf = faiss.IndexIVFScalarQuantizer(
+            faiss.IndexFlatIP(dims), dims, nlist, faiss.ScalarQuantizer.QT_8bit, faiss.METRIC_INNER_PRODUCT
+        )
+        index = faiss.IndexPreTransform(pca, ivf)
+        index.train(sample)
+        index.add(xf)
+        build = time.perf_counter() - t
+        path = f"{work}/pca{dims}.faiss"
+        faiss.write_index(index, path)
+        faiss.omp_set_num_threads(1)
+        ivf.nprobe = 16
+        for cands in (100, 200, 500):
+            pool = []
+
+            def one(q, cands=cands, index=index, pool=pool):
+                _, ids = index.search(q[None], cands)
+                ids = ids[0][ids[0] >= 0]
+                pool.append(ids)
+                return rescore(x16, ids, q)
+
+            p50, got = timed(one, queries)
+            rows.append(
+                {
+                    "library": "faiss",
+                    "config": f"PCA{dims} IVF{nlist}-SQ8 nprobe 16 rescore {cands}",
+                    "p50_ms": p50,
+                    "candidate_recall": candidate_recall(pool, truth),
+                    "recall_at_10": recall(got, truth, 10),
+                    "recall_at_50": recall(got, truth, 50),
+                    "build_s": round(build, 1),
+                    "open_ms": None,
+                    "mb": round(os.path.getsize(path) / 1e6),
+                    "ram_bytes_per_row": round(os.path.getsize(path) / n),
+                }
+            )
+    return rows
 
 
 def faiss_rows(x16, xf, queries, truth, work: str, rng) -> list[dict]:
@@ -136,25 +245,31 @@ def main(argv=None) -> int:
     p.add_argument("--n", type=int, default=50_000)
     p.add_argument("--queries", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--spectrum", default="clusters", choices=SPECTRA)
+    p.add_argument("--only-compact", action="store_true", help="only the RaBitQ and PCA rows (the HNSW and SQ8 ones take long)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
-    spec, rng = synth(a.n * 20, 20, a.seed)
+    shape = Spectrum(a.spectrum, a.seed)
+    spec, rng = synth(a.n * 20, 20, a.seed, shape)
     _, _, clusters = spec[0]
-    x = frames(rng, clusters, a.n)
-    queries = frames(rng, clusters, a.queries)
+    x = frames(rng, clusters, a.n, spectrum=shape)
+    queries = frames(rng, clusters, a.queries, spectrum=shape)
     x16 = x.astype(np.float16)
     xf = x16.astype(np.float32)  # the stored values: the ground truth is exact over them
     truth = np.argsort(-(queries @ xf.T), axis=1)[:, :50]
     with tempfile.TemporaryDirectory() as work:
-        rows = faiss_rows(x16, xf, queries, truth, work, rng) + usearch_rows(x16, queries, truth, work)
+        rows = rabitq_rows(x16, xf, queries, truth, work, rng) + pca_rows(x16, xf, queries, truth, work, rng)
+        if not a.only_compact:
+            rows += faiss_rows(x16, xf, queries, truth, work, rng) + usearch_rows(x16, queries, truth, work)
     if a.json:
-        print(json.dumps({"n": a.n, "queries": a.queries, "rows": rows}))
+        print(json.dumps({"n": a.n, "queries": a.queries, "spectrum": a.spectrum, "rows": rows}))
         return 0
-    print(f"one block of {a.n} x {DIM}, {a.queries} queries, one query thread")
+    print(f"one block of {a.n} x {DIM} ({a.spectrum} spectrum), {a.queries} queries, one query thread")
     for r in rows:
         print(
-            f"{r['library']:>8} {r['config']:<40} p50 {r['p50_ms']:7.3f} ms  r@10 {r['recall_at_10']:.3f}  r@50 {r['recall_at_50']:.3f}"
-            f"  build {r['build_s']:5.1f} s  open {r['open_ms']:6.1f} ms  {r['mb']} MB"
+            f"{r['library']:>8} {r['config']:<44} p50 {r['p50_ms']:7.3f} ms  cand {r.get('candidate_recall', '-')!s:>6}"
+            f"  r@10 {r['recall_at_10']:.3f}  r@50 {r['recall_at_50']:.3f}  build {r['build_s']:5.1f} s"
+            f"  {r['mb']} MB  {r.get('ram_bytes_per_row', '-')} B/row"
         )
     return 0
 

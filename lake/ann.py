@@ -65,10 +65,10 @@ class AnnParams:
     min_rows: int = 2048  # segments this large get an index; smaller ones are scanned
     lists_per_sqrt: float = 1.0  # IVF lists = sqrt(rows) (at most rows / 39: k-means wants 39 points a list)
     kmeans_iterations: int = 10
-    nprobe: int = 16  # IVF lists scanned per query
+    nprobe: int = 32  # IVF lists scanned per query
     probe_nprobe: int = 4  # lists of the probe that decides whether a segment is searched
     probe_candidates: int = 10  # its best codes, rescored: the probe's bound is their best exact score
-    rescore: int = 100  # candidates rescored from the float16 vectors (>= k)
+    rescore: int = 300  # candidates rescored from the float16 vectors (>= k)
     query_bits: int = 8  # RaBitQ: the query quantized to 8 bits (faster scan, same recall)
     seed: int = 0  # k-means of the IVF lists
 
@@ -198,14 +198,29 @@ def write_segment(
     return info
 
 
+def _in_episode_order(table) -> bool:
+    """Rows already sorted by (episode_id, step_id) (the embed stage writes them so)."""
+    import pyarrow.compute as pc
+
+    if table.num_rows < 2:
+        return True
+    order = pc.sort_indices(
+        table.select(["episode_id", "step_id"]), sort_keys=[("episode_id", "ascending"), ("step_id", "ascending")]
+    )
+    return bool(np.array_equal(order.to_numpy(), np.arange(table.num_rows)))
+
+
 def block_rows(table) -> dict[str, tuple[np.ndarray, list[str], np.ndarray]]:
     """An embeddings-shaped Arrow table split by camera, each sorted by (episode_id, step_id): the
     same rows in the same order whatever the file layout, so a rebuild gives the same segment."""
     import pyarrow.compute as pc
 
     out = {}
-    for cam in sorted(set(table.column("camera").to_pylist())):
-        sub = table.filter(pc.equal(table["camera"], cam)).sort_by([("episode_id", "ascending"), ("step_id", "ascending")])
+    cameras = sorted(set(table.column("camera").to_pylist()))
+    for cam in cameras:
+        sub = table if len(cameras) == 1 else table.filter(pc.equal(table["camera"], cam))
+        if not _in_episode_order(sub):  # a take of the vector column costs ~15 ms a 1,000 rows: only when needed
+            sub = sub.sort_by([("episode_id", "ascending"), ("step_id", "ascending")])
         vec = sub.column("vector").combine_chunks()
         dim = len(vec[0]) if len(vec) else 0
         arr = vec.values.to_numpy(zero_copy_only=False).reshape(-1, dim)

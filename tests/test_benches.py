@@ -16,7 +16,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 BENCHES = {
-    "ann": (["--n", "3000", "--queries", "20"], "rows"),
+    "ann": (["--n", "3000", "--queries", "20", "--spectrum", "powerlaw"], "rows"),
     "verify": (["--frames", "3000", "--datasets", "2"], "verify_full_mb_per_s"),
     "ingest": (["--episodes", "2", "--image-size", "32"], "ratio_flow_to_tfds"),
     "embed": (["--episodes", "1", "--image-size", "32", "--repeats", "1", "--datasets", "1"], "ratio_pipeline_to_forward"),

@@ -692,3 +692,36 @@ def test_search_refuses_the_state_key_without_a_state(memory_root, tmp_path):
         ]
     )
     assert code != 0 and "--state: not 3 finite" in err
+
+
+def test_one_source_frame_one_vector_and_a_top_50_of_distinct_images(memory_root):
+    """Issue 26: frames stored = embeddings = indexed rows per dataset, fewer than the steps that show
+    them for a low-rate source (bridge, 5 Hz), and a query's top 50 holds 50 distinct images."""
+    from catalog.versions import current_version
+    from runtime.memory import Memory
+
+    version = current_version(memory_root)
+    counts = {
+        r["dataset"]: r
+        for r in query(
+            memory_root,
+            """SELECT f.dataset, count(*) AS frames, (SELECT count(*) FROM embeddings e WHERE e.dataset = f.dataset) AS embedded,
+                      (SELECT count(*) FROM steps s WHERE s.dataset = f.dataset) * count(DISTINCT f.camera) AS shown
+               FROM frames f WHERE NOT f.dummy GROUP BY f.dataset""",
+        ).to_pylist()
+    }
+    ann = version.artifacts.ann["pixels"]
+    for ds, r in counts.items():
+        assert r["frames"] == r["embedded"] == sum(int(s["rows"]) for s in ann.segments(ds)), ds
+    assert counts["bridge"]["frames"] * 2 <= counts["bridge"]["shown"]  # 5 Hz: each frame shown on 2 steps
+    mem = Memory(str(memory_root), "pixels")
+    row = query(memory_root, "SELECT vector FROM embeddings WHERE dataset = 'bridge' AND camera = 'front' LIMIT 1")
+    q = np.asarray(row.to_pylist()[0]["vector"], np.float32)
+    hits, _ = mem.search(q, k=50, mode="exact", camera="front")
+    keys = ", ".join(f"('{n.dataset}', '{n.episode_id}', {n.step_id})" for n in hits)
+    images = query(
+        memory_root,
+        f"""SELECT md5(f.jpeg) AS h FROM frames f JOIN (VALUES {keys}) v(dataset, episode_id, step_id)
+            USING (dataset, episode_id, step_id) WHERE f.camera = 'front'""",
+    ).to_pylist()
+    assert len(hits) == 50 and len(images) == 50 and len({r["h"] for r in images}) == 50
