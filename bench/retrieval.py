@@ -224,6 +224,21 @@ def serve(
     mem.probe_segments = False  # the same warm queries searching every routed segment in full: the probe's gain
     unpruned_ms = [mem.search(q, k=50, m=m, mode="filtered", camera="front")[1]["knn"] for q in qs]
     mem.probe_segments = True
+    loaded_before = memory_split().get("rss_anon", 0.0)
+    for segs in mem._all_segments().values():  # every segment's index and ids in RAM (before the hierarchical
+        # mode loads its float32 samples, a per-dataset cost): what serving all the frames costs
+        for seg in segs:
+            _ = seg.index, seg.ids()
+    loaded = memory_split().get("rss_anon", 0.0)
+    out["heap_gb_all_segments_loaded"] = round(loaded, 3)
+    out["heap_growth_gb_loading_the_rest"] = round(loaded - loaded_before, 3)
+    out["heap_bytes_per_frame_over_open"] = round((loaded - samples[0].get("rss_anon", 0.0)) * 1e9 / n, 1)
+    index_bytes = sum(
+        (seg._index_path.stat().st_size if seg._index_path else 0) + seg.ids()[1].nbytes + seg.ids()[0].codes.nbytes
+        for segs in mem._all_segments().values()
+        for seg in segs
+    )
+    out["index_ram_bytes_per_frame"] = round(index_bytes / n, 1)  # codes + lists + ids (the IVF file is read whole)
     records = LakeRecordStore(root)
     whole, hier_ms, hier = [], [], []
     for q in qs:
@@ -234,14 +249,6 @@ def serve(
         got, _ = mem.search(q, k=50, m=m, mode="hierarchical", camera="front")
         hier_ms.append((time.perf_counter() - t) * 1e3)
         hier.append([(x.dataset, x.episode_id, x.step_id) for x in got])
-    loaded_before = memory_split().get("rss_anon", 0.0)
-    for segs in mem._all_segments().values():  # every segment's index and ids in RAM: what serving them all costs
-        for seg in segs:
-            _ = seg.index, seg.ids()
-    loaded = memory_split().get("rss_anon", 0.0)
-    out["heap_gb_all_segments_loaded"] = round(loaded, 3)
-    out["heap_growth_gb_loading_the_rest"] = round(loaded - loaded_before, 3)
-    out["heap_bytes_per_frame_over_open"] = round((loaded - samples[0].get("rss_anon", 0.0)) * 1e9 / n, 1)
     serving_rss = rss_gb()  # before exact mode, which reads every vector (file-backed pages count in RSS)
     serving_mem = memory_split()
     samples.append(serving_mem)
