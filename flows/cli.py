@@ -483,6 +483,7 @@ def cmd_index(args) -> int:
         clusters=args.clusters,
         version=args.version,
         pipeline_args=_pipeline_args(args),
+        ann_kind=args.ann_kind,
     )
     rows = [
         {"dataset": ds, "camera": cam, "frames": st["frames"], "sampled": st["rows"], "fraction": st["fraction"]}
@@ -1161,6 +1162,12 @@ def build_parser() -> argparse.ArgumentParser:
     index_cmd.add_argument("--seed", type=int, default=0)
     index_cmd.add_argument("--clusters", type=int, default=16, help="k of k-means for --sampling cluster")
     index_cmd.add_argument("--version", default=None, help="build from this version's embeddings (default: current)")
+    index_cmd.add_argument(
+        "--ann-kind",
+        choices=["ivf-rabitq", "hnsw"],
+        default="ivf-rabitq",
+        help="full-memory index of each segment: compact IVF-RaBitQ (~290 B a frame in RAM) or float16 HNSW (~9 KB)",
+    )
     index_cmd.set_defaults(func=cmd_index, orchestrated=True)
 
     build_cmd = sub.add_parser(

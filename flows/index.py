@@ -15,7 +15,7 @@ from prefect.cache_policies import NO_CACHE
 from catalog.artifacts import AnnArtifact, IndexArtifact
 from catalog.drafts import add_files
 from catalog.versions import Version, commit_version, get_version
-from lake.ann import ANN_TABLES, AnnParams, segments_from_entries
+from lake.ann import ANN_TABLES, KINDS, AnnParams, segments_from_entries
 from lake.files import FileEntry, lake_dir, publish_staged, remove_staging
 from schemas.defaults import DEFAULT_ENCODER
 from schemas.errors import RTCacheError
@@ -52,7 +52,7 @@ def index_up_to_date(version: Version, params: IndexParams) -> bool:
     if idx is None or params.encoder not in version.artifacts.ann:  # no ANN: built before the segments existed
         return False
     same = idx.same_params(params.sample_size, params.sampling, params.seed, params.clusters)
-    same = same and AnnParams.from_record(version.artifacts.ann[params.encoder].params).key() == AnnParams().key()
+    same = same and AnnParams.from_record(version.artifacts.ann[params.encoder].params) == AnnParams(kind=params.ann_kind)
     return same and sorted(idx.built_from) == sorted(_embeddings_outputs(version, params.encoder))
 
 
@@ -124,7 +124,9 @@ def commit_index_task(
             tuple(sorted(e.path for e in published)),
             dict(stats),
         )
-        ann = AnnArtifact.from_dict({"params": asdict(AnnParams()), "built_from": source_outputs, "datasets": segments})
+        ann = AnnArtifact.from_dict(
+            {"params": asdict(AnnParams(kind=params.ann_kind)), "built_from": source_outputs, "datasets": segments}
+        )
         artifacts = parent.artifacts.with_index(params.encoder, index).with_ann(params.encoder, ann)
         draft = add_files(parent, "index", published, artifacts, drop=lambda e: e.path in old)
         return replace(draft, artifact_files=ann_files)
@@ -144,10 +146,13 @@ def index_flow(
     clusters: int = 16,
     version: Optional[str] = None,
     pipeline_args: Optional[list[str]] = None,
+    ann_kind: str = "ivf-rabitq",
 ) -> dict[str, Any]:
     """Build per-dataset centroids and seeded local-index samples; commit a new version."""
     t0 = time.perf_counter()
-    params = IndexParams(encoder, sample_size, sampling, seed, clusters)
+    if ann_kind not in KINDS:
+        raise RTCacheError(f"unknown ANN kind {ann_kind!r} ({', '.join(KINDS)})")
+    params = IndexParams(encoder, sample_size, sampling, seed, clusters, ann_kind)
     built_from, tasks = plan_index_task(root, params, version)
     if version is None and index_up_to_date(built_from, params):
         idx = built_from.artifacts.index[encoder]

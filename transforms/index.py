@@ -255,7 +255,8 @@ class BuildIndex(beam.PTransform):
             tasks
             | "PathsByDataset" >> beam.Map(lambda t: (t.dataset, t.path))
             | "GroupDatasetFiles" >> beam.GroupByKey()
-            | "WriteAnnSegments" >> beam.ParDo(WriteAnnSegmentsFn(self._lake, self._subdir, pipeline.encoder, AnnParams()))
+            | "WriteAnnSegments"
+            >> beam.ParDo(WriteAnnSegmentsFn(self._lake, self._subdir, pipeline.encoder, AnnParams(kind=pipeline.ann_kind)))
         )
         return (table_files, ann_files) | "AllStagedFiles" >> beam.Flatten()
 

@@ -43,6 +43,7 @@ class IndexParams:
     sampling: str  # random | cluster
     seed: int
     clusters: int = 16
+    ann_kind: str = "ivf-rabitq"  # the full-memory segments' index (lake/ann.py KINDS); not part of the samples' key
 
     def key(self) -> str:
         return f"{self.encoder}|S{self.sample_size}|{self.sampling}|seed{self.seed}|k{self.clusters}"

@@ -91,3 +91,25 @@ def test_an_artifact_recorded_before_kinds_existed_reads_as_hnsw():
         from lake.ann import Segment
 
         Segment(np.zeros((1, 4), np.float16), AnnParams(kind="lsh"))
+
+
+def test_the_hnsw_kind_stays_an_option_and_a_default_index_replaces_it(indexed):
+    from bench._lake import ENCODER
+    from catalog.versions import current_version
+    from runtime.memory import Memory
+
+    root, centres, rng = indexed
+    code, out, err = run_cli(
+        ["index", "--root", str(root), "--encoder", ENCODER, "--sample-size", "300", "--ann-kind", "hnsw", "--json"]
+    )
+    assert code == 0, err
+    big = current_version(root).artifacts.ann[ENCODER].datasets["big"]["front"][0]
+    assert "index" in big and "ivf" not in big and big["index"].endswith(".usearch")
+    mem = Memory(str(root), ENCODER)
+    q = _unit(centres[0] + 0.35 * rng.normal(0, 1, DIM))
+    hnsw = {(n.episode_id, n.step_id) for n in mem.search(q, k=20, m=2, mode="filtered", camera="front")[0]}
+    want = {(n.episode_id, n.step_id) for n in mem.search(q, k=20, mode="exact", camera="front")[0]}
+    assert mem._segments[("big", "front")][0].params.kind == "hnsw" and len(hnsw & want) >= 18
+    code, out, err = run_cli(["index", "--root", str(root), "--encoder", ENCODER, "--sample-size", "300", "--json"])
+    assert code == 0 and json.loads(out)["created"], err  # another kind: not up to date, rebuilt
+    assert "ivf" in current_version(root).artifacts.ann[ENCODER].datasets["big"]["front"][0]
