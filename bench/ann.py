@@ -101,35 +101,36 @@ def rabitq_rows(x16, xf, queries, truth, work: str, rng) -> list[dict]:
 
 
 def pca_rows(x16, xf, queries, truth, work: str, rng) -> list[dict]:
-    """A PCA projection learned on a sample, IVF-SQ8 over it (sqrt(n) lists, nprobe 16), the best R
+    """A projection on the top `dims` eigenvectors of a sample's second moments (uncentred: a centred
+    PCA, faiss PCAMatrix, subtracts the mean, which changes inner-product rankings when the frames
+    share a large mean, as a dataset's do), IVF-SQ8 over it (sqrt(n) lists, nprobe 16), the best R
     candidates rescored from float16: candidate recall says what the projection keeps."""
     import faiss
 
     n = len(xf)
     rows = []
     sample = xf[rng.choice(n, min(n, 20000), replace=False)]
+    _, vecs = np.linalg.eigh(sample.T.astype(np.float64) @ sample / len(sample))
     for dims in (128, 256, 512):
         faiss.omp_set_num_threads(2)
         t = time.perf_counter()
-        pca = faiss.PCAMatrix(DIM, dims)
-        pca.train(sample)
+        basis = np.ascontiguousarray(vecs[:, ::-1][:, :dims], np.float32)
         nlist = max(1, min(int(np.sqrt(n)), n // 39))
         ivf = faiss.IndexIVFScalarQuantizer(
             faiss.IndexFlatIP(dims), dims, nlist, faiss.ScalarQuantizer.QT_8bit, faiss.METRIC_INNER_PRODUCT
         )
-        index = faiss.IndexPreTransform(pca, ivf)
-        index.train(sample)
-        index.add(xf)
+        ivf.train(sample @ basis)
+        ivf.add(xf @ basis)
         build = time.perf_counter() - t
         path = f"{work}/pca{dims}.faiss"
-        faiss.write_index(index, path)
+        faiss.write_index(ivf, path)
         faiss.omp_set_num_threads(1)
         ivf.nprobe = 16
         for cands in (100, 200, 500):
             pool = []
 
-            def one(q, cands=cands, index=index, pool=pool):
-                _, ids = index.search(q[None], cands)
+            def one(q, cands=cands, ivf=ivf, basis=basis, pool=pool):
+                _, ids = ivf.search((q @ basis)[None], cands)
                 ids = ids[0][ids[0] >= 0]
                 pool.append(ids)
                 return rescore(x16, ids, q)
@@ -138,7 +139,7 @@ def pca_rows(x16, xf, queries, truth, work: str, rng) -> list[dict]:
             rows.append(
                 {
                     "library": "faiss",
-                    "config": f"PCA{dims} IVF{nlist}-SQ8 nprobe 16 rescore {cands}",
+                    "config": f"proj{dims} IVF{nlist}-SQ8 nprobe 16 rescore {cands}",
                     "p50_ms": p50,
                     "candidate_recall": candidate_recall(pool, truth),
                     "recall_at_10": recall(got, truth, 10),
