@@ -19,10 +19,11 @@ Only segments of >= min_rows rows get an index; smaller ones are scanned exactly
 Why one index per block and not one over everything with a filter: search stays camera-consistent
 and restricted to the routed datasets for free, a block indexes in seconds, and an append writes a
 segment of its own rows only (its cost does not grow with the memory). Why IVF-RaBitQ: the HNSW's
-graph and float16 copy cost ~9 GB a million frames, so 3M left RAM (bench/retrieval.py, README
-"Open-X scale"); RaBitQ's estimator does not depend on the vectors' spectrum (a PCA projection lost
-half the top 50 on the bench's isotropic clusters at 256 dims), and 1-bit codes + 100 float16
-rescores reach recall@50 ~0.98 there.
+graph and float16 copy cost ~9 KB a frame, so 3M frames left RAM; 1-bit RaBitQ codes are ~290 B a
+frame and their recall does not hang on the vectors' spectrum the way a learned projection's does
+(bench/ann.py: 256 projected dims keep 0.999 of a block's top 50 among 100 candidates on a power-law
+spectrum but 0.60 on the bench's isotropic clusters; RaBitQ 0.94 / 0.97 among 200). Measured at 1M
+and 3M in bench/retrieval.py (README "Open-X scale").
 
 The file format of the ANN segments, in the lake room below both of its users: the index pipeline
 and the append (transforms, flows) write it, the runtime reads it. numpy, pyarrow, usearch and faiss
