@@ -81,7 +81,7 @@ class AnnParams:
     def key(self) -> str:
         if self.kind == "hnsw":
             return f"usearch-hnsw-f16|M{self.connectivity}|efc{self.expansion_add}|min{self.min_rows}"
-        return f"faiss-ivf-rabitq1-fastscan|lists{self.lists_per_sqrt:g}sqrt|it{self.kmeans_iterations}|seed{self.seed}|min{self.min_rows}"
+        return f"faiss-ivf-rabitq1|lists{self.lists_per_sqrt:g}sqrt|it{self.kmeans_iterations}|seed{self.seed}|min{self.min_rows}"
 
     def lists(self, rows: int) -> int:
         return max(1, min(int(round(self.lists_per_sqrt * np.sqrt(rows))), rows // 39))
@@ -111,11 +111,8 @@ def build_ivf(vectors: np.ndarray, params: AnnParams) -> Any:
 
     n, dim = vectors.shape
     nlist = params.lists(n)
-    # the fast-scan layout (codes in blocks of 32, scanned by SIMD table lookups): 1.8x the plain
-    # IVF-RaBitQ scan at the same recall on a 200k block (README "Open-X scale")
-    index = faiss.IndexIVFRaBitQFastScan(faiss.IndexFlatIP(dim), dim, nlist, faiss.METRIC_INNER_PRODUCT, 32, True, 1)
+    index = faiss.IndexIVFRaBitQ(faiss.IndexFlatIP(dim), dim, nlist, faiss.METRIC_INNER_PRODUCT, True, 1)
     index.cp.seed, index.cp.niter = params.seed, params.kmeans_iterations
-    index.qb = params.query_bits
     take = min(n, 39 * nlist)  # faiss's floor of points a list; more costs k-means time, not recall
     rows = np.sort(np.random.default_rng(params.seed).choice(n, take, replace=False)) if take < n else slice(None)
     index.train(np.ascontiguousarray(vectors[rows], np.float32))
@@ -437,12 +434,8 @@ class Segment:
     def _candidates(self, q: np.ndarray, n: int, nprobe: int) -> np.ndarray:
         import faiss
 
-        if isinstance(self.index, faiss.IndexIVFRaBitQFastScan):  # the query's bits are the index's own
-            params = faiss.IVFSearchParameters()
-            params.nprobe = nprobe
-        else:  # a plain IVF-RaBitQ file (written before the fast-scan layout)
-            params = faiss.IVFRaBitQSearchParameters()
-            params.nprobe, params.qb = nprobe, self.params.query_bits
+        params = faiss.IVFRaBitQSearchParameters()
+        params.nprobe, params.qb = nprobe, self.params.query_bits
         _, keys = self.index.search(np.asarray(q, np.float32).reshape(1, -1), min(n, len(self)), params=params)
         return keys[0][keys[0] >= 0]
 
