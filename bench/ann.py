@@ -50,6 +50,32 @@ def candidate_recall(cands, truth) -> float:
     return round(float(np.mean([len(set(np.asarray(c).tolist()) & set(t[:50].tolist())) / 50 for c, t in zip(cands, truth)])), 4)
 
 
+def rescored_row(config: str, search, x16, queries, truth, path: str, build: float, open_ms) -> dict:
+    """One configuration's row: `search(q)` gives a query's candidate ids, rescored from float16."""
+    pool = []
+
+    def one(q):
+        ids = search(q)
+        ids = ids[ids >= 0]
+        pool.append(ids)
+        return rescore(x16, ids, q)
+
+    p50, got = timed(one, queries)
+    size = os.path.getsize(path)
+    return {
+        "library": "faiss",
+        "config": config,
+        "p50_ms": p50,
+        "candidate_recall": candidate_recall(pool, truth),
+        "recall_at_10": recall(got, truth, 10),
+        "recall_at_50": recall(got, truth, 50),
+        "build_s": round(build, 1),
+        "open_ms": None if open_ms is None else round(open_ms, 1),
+        "mb": round(size / 1e6),
+        "ram_bytes_per_row": round(size / len(x16)),
+    }
+
+
 def rabitq_rows(x16, xf, queries, truth, work: str, rng) -> list[dict]:
     """IVF (sqrt(n) lists) over b-bit RaBitQ codes of the full vectors, the best R codes rescored."""
     import faiss
@@ -74,28 +100,17 @@ def rabitq_rows(x16, xf, queries, truth, work: str, rng) -> list[dict]:
         for nprobe, cands in ((8, 100), (16, 100), (16, 200)):
             params = faiss.IVFRaBitQSearchParameters()
             params.nprobe, params.qb = nprobe, 8
-            pool = []
-
-            def one(q, cands=cands, params=params, index=index, pool=pool):
-                _, ids = index.search(q[None], cands, params=params)
-                ids = ids[0][ids[0] >= 0]
-                pool.append(ids)
-                return rescore(x16, ids, q)
-
-            p50, got = timed(one, queries)
             rows.append(
-                {
-                    "library": "faiss",
-                    "config": f"IVF{nlist}-RaBitQ {bits}-bit nprobe {nprobe} rescore {cands}",
-                    "p50_ms": p50,
-                    "candidate_recall": candidate_recall(pool, truth),
-                    "recall_at_10": recall(got, truth, 10),
-                    "recall_at_50": recall(got, truth, 50),
-                    "build_s": round(build, 1),
-                    "open_ms": round(open_ms, 1),
-                    "mb": round(os.path.getsize(path) / 1e6),
-                    "ram_bytes_per_row": round(os.path.getsize(path) / n),
-                }
+                rescored_row(
+                    f"IVF{nlist}-RaBitQ {bits}-bit nprobe {nprobe} rescore {cands}",
+                    lambda q, cands=cands, params=params, index=index: index.search(q[None], cands, params=params)[1][0],
+                    x16,
+                    queries,
+                    truth,
+                    path,
+                    build,
+                    open_ms,
+                )
             )
     return rows
 
@@ -127,28 +142,17 @@ def pca_rows(x16, xf, queries, truth, work: str, rng) -> list[dict]:
         faiss.omp_set_num_threads(1)
         ivf.nprobe = 16
         for cands in (100, 200, 500):
-            pool = []
-
-            def one(q, cands=cands, ivf=ivf, basis=basis, pool=pool):
-                _, ids = ivf.search((q @ basis)[None], cands)
-                ids = ids[0][ids[0] >= 0]
-                pool.append(ids)
-                return rescore(x16, ids, q)
-
-            p50, got = timed(one, queries)
             rows.append(
-                {
-                    "library": "faiss",
-                    "config": f"proj{dims} IVF{nlist}-SQ8 nprobe 16 rescore {cands}",
-                    "p50_ms": p50,
-                    "candidate_recall": candidate_recall(pool, truth),
-                    "recall_at_10": recall(got, truth, 10),
-                    "recall_at_50": recall(got, truth, 50),
-                    "build_s": round(build, 1),
-                    "open_ms": None,
-                    "mb": round(os.path.getsize(path) / 1e6),
-                    "ram_bytes_per_row": round(os.path.getsize(path) / n),
-                }
+                rescored_row(
+                    f"proj{dims} IVF{nlist}-SQ8 nprobe 16 rescore {cands}",
+                    lambda q, cands=cands, ivf=ivf, basis=basis: ivf.search((q @ basis)[None], cands)[1][0],
+                    x16,
+                    queries,
+                    truth,
+                    path,
+                    build,
+                    None,
+                )
             )
     return rows
 

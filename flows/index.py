@@ -15,7 +15,7 @@ from prefect.cache_policies import NO_CACHE
 from catalog.artifacts import AnnArtifact, IndexArtifact
 from catalog.drafts import add_files
 from catalog.versions import Version, commit_version, get_version
-from lake.ann import ANN_TABLES, KINDS, AnnParams, segments_from_entries
+from lake.ann import ANN_TABLES, AnnParams, segments_from_entries
 from lake.files import FileEntry, lake_dir, publish_staged, remove_staging
 from schemas.defaults import DEFAULT_ENCODER
 from schemas.errors import RTCacheError
@@ -150,8 +150,10 @@ def index_flow(
 ) -> dict[str, Any]:
     """Build per-dataset centroids and seeded local-index samples; commit a new version."""
     t0 = time.perf_counter()
-    if ann_kind not in KINDS:
-        raise RTCacheError(f"unknown ANN kind {ann_kind!r} ({', '.join(KINDS)})")
+    try:
+        AnnParams(kind=ann_kind)
+    except ValueError as exc:
+        raise RTCacheError(str(exc)) from None
     params = IndexParams(encoder, sample_size, sampling, seed, clusters, ann_kind)
     built_from, tasks = plan_index_task(root, params, version)
     if version is None and index_up_to_date(built_from, params):

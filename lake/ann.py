@@ -73,6 +73,10 @@ class AnnParams:
     query_bits: int = 8  # RaBitQ: the query quantized to 8 bits (faster scan, same recall)
     seed: int = 0  # k-means of the IVF lists
 
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"unknown ANN kind {self.kind!r} ({', '.join(KINDS)})")
+
     @classmethod
     def from_record(cls, params: dict) -> "AnnParams":
         """The params an artifact recorded; one written before `kind` existed is an HNSW's."""
@@ -148,12 +152,6 @@ def segment_base(encoder: str, dataset: str, camera: str, key: str) -> str:
     )
 
 
-def check_kind(params: AnnParams) -> AnnParams:
-    if params.kind not in KINDS:
-        raise ValueError(f"unknown ANN kind {params.kind!r} ({', '.join(KINDS)})")
-    return params
-
-
 def write_segment(
     out_dir: str | Path,
     base: str,
@@ -199,16 +197,16 @@ def write_segment(
     return info
 
 
-def _in_episode_order(table) -> bool:
-    """Rows already sorted by (episode_id, step_id) (the embed stage writes them so)."""
+def _sorted_by_episode(table):
+    """The table sorted by (episode_id, step_id), sorting the key columns only: the rows are taken
+    (~15 ms a 1,000 rows for the vector column) only when they are not in that order already, as
+    the embed stage writes them."""
     import pyarrow.compute as pc
 
-    if table.num_rows < 2:
-        return True
     order = pc.sort_indices(
         table.select(["episode_id", "step_id"]), sort_keys=[("episode_id", "ascending"), ("step_id", "ascending")]
-    )
-    return bool(np.array_equal(order.to_numpy(), np.arange(table.num_rows)))
+    ).to_numpy()
+    return table if np.array_equal(order, np.arange(table.num_rows)) else table.take(order)
 
 
 def block_rows(table) -> dict[str, tuple[np.ndarray, list[str], np.ndarray]]:
@@ -220,8 +218,7 @@ def block_rows(table) -> dict[str, tuple[np.ndarray, list[str], np.ndarray]]:
     cameras = sorted(set(table.column("camera").to_pylist()))
     for cam in cameras:
         sub = table if len(cameras) == 1 else table.filter(pc.equal(table["camera"], cam))
-        if not _in_episode_order(sub):  # a take of the vector column costs ~15 ms a 1,000 rows: only when needed
-            sub = sub.sort_by([("episode_id", "ascending"), ("step_id", "ascending")])
+        sub = _sorted_by_episode(sub)
         vec = sub.column("vector").combine_chunks()
         dim = len(vec[0]) if len(vec) else 0
         arr = vec.values.to_numpy(zero_copy_only=False).reshape(-1, dim)
@@ -329,7 +326,7 @@ class Segment:
         index: Any = None,
     ):
         self.vectors = vectors
-        self.params = check_kind(params)
+        self.params = params
         self._ids_path, self._ids = ids_path, ids
         self._index_path, self._index = index_path, index
         self._f32: Optional[np.ndarray] = None
