@@ -11,6 +11,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Iterable, Mapping, Optional
 
+from lake.ann import FILE_KEYS as ANN_FILE_KEYS
+
 
 def _known(cls, doc: Mapping[str, Any]) -> dict[str, Any]:
     """The keys of `d` that are fields of `cls` (a manifest may carry keys a newer writer added)."""
@@ -253,7 +255,7 @@ class Artifacts:
         for ann in self.ann.values():
             for ds in ann.datasets:
                 for seg in ann.segments(ds):
-                    out.update({seg[k]: ("ann", ds) for k in ("vectors", "ids", "index", "ivf") if k in seg})
+                    out.update({seg[k]: ("ann", ds) for k in ANN_FILE_KEYS if k in seg})
         for idx in self.index.values():
             for ds, cams in idx.datasets.items():
                 for rec in cams.values():

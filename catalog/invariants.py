@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Iterable, Optional
 
 from catalog.sql import sql_string_list
+from lake.ann import FILE_KEYS as ANN_FILE_KEYS
 from schemas.lake import LAKE_TABLES
 
 TABLE_FILES = set(LAKE_TABLES)  # Parquet files whose footer row count the manifest records
@@ -227,7 +228,7 @@ def ann_problems(lake: Path, tables: dict, artifacts, datasets: Iterable[str]) -
             if got != expected:
                 violations.append(Violation("ann", ds, f"rows in the {encoder} ANN segments for {expected} embeddings", got))
             for seg in segs:
-                for key in ("vectors", "ids", "index", "ivf"):
+                for key in ANN_FILE_KEYS:
                     if key in seg and not (lake / seg[key]).exists():
                         damage.append(FileDamage(seg[key], ds, "ann", "missing"))
     return violations, damage

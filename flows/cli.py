@@ -591,7 +591,17 @@ def cmd_search(args) -> int:
 
         qdrant = (QdrantStore(qdrant_target(args.root, url, path)), collection_name(args.encoder))
     params = SearchParams(
-        args.k, args.m, args.n, args.mode, camera, args.choice, args.weighted, args.router, args.key, args.state_weight
+        args.k,
+        args.m,
+        args.n,
+        args.mode,
+        camera,
+        args.choice,
+        args.weighted,
+        args.router,
+        args.key,
+        args.state_weight,
+        args.min_confidence,
     )
     result = search_vector(memory, records, vector, params, qdrant, state)
     result["timing_ms"] = {"model_load": round(load_ms, 3), "embed": round(embed_ms, 3), **result["timing_ms"]}
@@ -600,6 +610,16 @@ def cmd_search(args) -> int:
     ]
     text = _table_text(rows) + "\nsnippet:\n" + "\n".join("  " + " ".join(f"{x:+.4f}" for x in a) for a in result["snippet"])
     text += "\ntiming (ms): " + ", ".join(f"{k} {v:.1f}" for k, v in result["timing_ms"].items())
+    conf = result["confidence"]
+    calibrated = (
+        f"margin {conf['margin']:.2f} (p-value {conf['p_value']:.3f})"
+        if conf["margin"] is not None
+        else "no calibration (a single episode, or indexed before calibration: `rtcache index`)"
+    )
+    text += (
+        f"\nconfidence: best score {conf['score']:.4f} in {conf['dataset']}/{conf['camera']}, {calibrated}"
+        f" vs --min-confidence {conf['min_confidence']}: {'close' if conf['above'] else 'NOT close'}"
+    )
     _emit(args, result, text)
     return 0
 
@@ -867,6 +887,8 @@ def _eval_config(args, **over):
         key=args.key,
         state_weight=args.state_weight,
         server=getattr(args, "server", None),
+        fallback=args.fallback,
+        min_confidence=args.min_confidence,
     )
 
 
@@ -905,6 +927,7 @@ def cmd_sim(args) -> int:
     cfg = _eval_config(
         args, views=[args.view], objects=[args.object], controllers=[args.controller], horizons=[args.horizon], trials=1
     )
+    cfg.check()
     spec = cfg.controller_spec(args.controller, args.view, args.horizon)
     if args.server:  # the memory and the encoder are the server's
         from serve.client import RemoteController, ServeClient
@@ -916,6 +939,14 @@ def cmd_sim(args) -> int:
         cfg.model_dir = eval_model_dir(args.root, cfg.encoder, cfg.model_dir)
         memory, records, encoder = load_runtime(args.root, cfg, args.version)
         memory.check_camera(args.view)
+        if args.controller == "br":  # trained on this memory's demos once, then loaded from ROOT
+            from dataclasses import replace
+
+            from flows.evaluation.behavior import br_policy
+            from flows.evaluation.memory import ZERO_SHOT_EXCLUDED
+
+            policy, _ = br_policy(args.root, memory.version.id, cfg.encoder, args.view, ZERO_SHOT_EXCLUDED)
+            spec = replace(spec, policy=policy)
         ctrl, version = make_controller(spec, memory, records, encoder), memory.version.id
     scene = PandaScene(args.image_size)
     frames: list = []
@@ -997,9 +1028,14 @@ def cmd_eval(args) -> int:
             **{k: r[k] for k in ("controller", "horizon", "view", "trials", "success_rate")},
             "ci95": f"[{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]",
             "median_time_s": r["median_time_s"],
+            "abstained": r["outcomes"]["abstained"],
         }
         for r in doc["rows"]
         if r["object"] == "all"
+    ]
+    budget = [
+        {k: b[k] for k in ("controller", "gradient_updates", "train_wall_s", "parameters", "bytes_on_disk", "decision_ms")}
+        for b in doc.get("budget", [])
     ]
     ceiling = ", ".join(
         f"{r['view']} {r['success_rate']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]"
@@ -1011,6 +1047,7 @@ def cmd_eval(args) -> int:
         doc,
         _table_text(rows)
         + (f"\nnearest-demo replay ceiling: {ceiling}" if ceiling else "")
+        + ("\ncompute and storage budget:\n" + _table_text(budget) if budget else "")
         + (f"\nreport: {doc['report']['report']}" if doc.get("report") else ""),
     )
     return 0
@@ -1060,6 +1097,13 @@ def add_search_options(parser: argparse.ArgumentParser, k: int) -> None:
         type=float,
         default=defaults.STATE_WEIGHT,
         help=f"{defaults.HELP['state_weight']} (default {defaults.STATE_WEIGHT})",
+    )
+    parser.add_argument(
+        "--min-confidence",
+        type=float,
+        default=defaults.MIN_CONFIDENCE,
+        help="confidence threshold, in the calibrated margin of the best score over held-out in-domain frames' best scores "
+        f"(0: as low as the worst of them, 1: typical; default {defaults.MIN_CONFIDENCE})",
     )
 
 
@@ -1250,6 +1294,13 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.add_argument(
         "--vinn-k", type=int, default=defaults.VINN_K, help=f"neighbours the VINN baseline averages (default {defaults.VINN_K})"
     )
+    ctl.add_argument(
+        "--fallback",
+        choices=defaults.FALLBACKS,
+        default="none",
+        help="RT-Cache below the confidence threshold (--min-confidence): hold (one zero action) or stop (none), both handing over "
+        "(outcome 'abstained'), vinn (the VINN baseline decides), none (always act; the default)",
+    )
     ctl.add_argument("--seed", type=int, default=0)
     ctl.add_argument("--image-size", type=int, default=128)
 
@@ -1279,7 +1330,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     eval_cmd.add_argument("--objects", default="bottle,mug,bowl")
     eval_cmd.add_argument("--trials", type=int, default=3)
-    eval_cmd.add_argument("--controllers", default="rtcache,vinn")
+    eval_cmd.add_argument(
+        "--controllers",
+        default="rtcache,vinn",
+        help="any of rtcache, vinn, br (Behavior Retrieval: trained once, cached under ROOT)",
+    )
     eval_cmd.add_argument("--horizons", default="1,3,5")
     eval_cmd.add_argument("--out", default=None, help="report directory (plots, report.md, eval.json)")
     eval_cmd.add_argument(

@@ -44,6 +44,8 @@ def evaluate_flow(
     key: str = defaults.DEFAULT_KEY,
     state_weight: float = defaults.STATE_WEIGHT,
     server: Optional[str] = None,
+    fallback: str = "none",
+    min_confidence: float = defaults.MIN_CONFIDENCE,
 ) -> dict[str, Any]:
     """RT-Cache vs VINN on the simulated Panda: the JSON document of `rtcache eval --json`."""
     cfg = EvalConfig(
@@ -66,6 +68,8 @@ def evaluate_flow(
         key=key,
         state_weight=state_weight,
         server=server,
+        fallback=fallback,
+        min_confidence=min_confidence,
     )
     doc = evaluate_task(root, cfg, out)
     table = [{name: (str(v) if isinstance(v, (dict, list)) else v) for name, v in r.items()} for r in doc["rows"]]

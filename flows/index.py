@@ -52,7 +52,10 @@ def index_up_to_date(version: Version, params: IndexParams) -> bool:
     if idx is None or params.encoder not in version.artifacts.ann:  # no ANN: built before the segments existed
         return False
     same = idx.same_params(params.sample_size, params.sampling, params.seed, params.clusters)
-    same = same and AnnParams.from_record(version.artifacts.ann[params.encoder].params) == AnnParams(kind=params.ann_kind)
+    ann = version.artifacts.ann[params.encoder]
+    same = same and AnnParams.from_record(ann.params) == AnnParams(kind=params.ann_kind)
+    # segments written before confidence calibration existed have no `.calib.npy`: rebuild them
+    same = same and all("calibration" in seg for ds in ann.datasets for seg in ann.segments(ds))
     return same and sorted(idx.built_from) == sorted(_embeddings_outputs(version, params.encoder))
 
 

@@ -34,7 +34,7 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Optional, Sequence
 
 import numpy as np
 
@@ -43,13 +43,15 @@ from schemas.names import check_name, inside
 SUBCENTROIDS = 32  # routing centres per block (k-means on its sample)
 # A segment's files as staged FileEntry rows (the index pipeline's output); after the commit they are
 # named by the version's artifacts ("ann"), not listed among its tables.
-ANN_TABLES = ("ann_vectors", "ann_ids", "ann_index", "ann_ivf")
+ANN_TABLES = ("ann_vectors", "ann_ids", "ann_index", "ann_ivf", "ann_calibration")
 SUFFIXES = {
     "ann_vectors": (".f16.npy", "vectors"),
     "ann_ids": (".ids.parquet", "ids"),
     "ann_index": (".usearch", "index"),
     "ann_ivf": (".ivf", "ivf"),
+    "ann_calibration": (".calib.npy", "calibration"),
 }
+FILE_KEYS = tuple(key for _, key in SUFFIXES.values())  # the keys of a segment record that name files
 INDEX_KEYS = ("index", "ivf")  # a segment record's compact index, by kind
 KINDS = ("ivf-rabitq", "hnsw")
 
@@ -71,7 +73,8 @@ class AnnParams:
     probe_candidates: int = 10  # its best codes, rescored: the probe's bound is their best exact score
     rescore: int = 300  # candidates rescored from the float16 vectors (>= k)
     query_bits: int = 8  # RaBitQ: the query quantized to 8 bits (faster scan, same recall)
-    seed: int = 0  # k-means of the IVF lists
+    seed: int = 0  # k-means of the IVF lists and the calibration's draw of held-out frames
+    calibration_queries: int = 256  # held-out frames whose best other-episode score calibrates confidence
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -145,6 +148,34 @@ def subcentroids(vectors: np.ndarray, seed: int, k: int = SUBCENTROIDS) -> np.nd
     return (centres / np.maximum(np.linalg.norm(centres, axis=1, keepdims=True), 1e-12)).astype(np.float32)
 
 
+def calibration_scores(vectors: np.ndarray, episode_ids: Sequence[str], queries: int, seed: int) -> np.ndarray:
+    """How close a new episode of this (dataset, camera) comes to the stored ones: for up to `queries`
+    seeded frames, the best cosine to a frame of *another* episode (leave one episode out), sorted.
+    A query's best score below most of these says it is unlike this memory's own data
+    (runtime/confidence.py). Exact, float32, in chunks of rows: measured 7.2 s for 474k x 2176
+    float16 rows and 256 queries on 2 cores, most of it numpy's float16 conversion (usearch's
+    float16 exact scan of the same: 13.9 s). Empty with fewer than two episodes."""
+    codes = np.unique(np.asarray(episode_ids, dtype=object), return_inverse=True)[1].reshape(-1)
+    if len(vectors) == 0 or codes.max() == 0:
+        return np.zeros(0, np.float32)
+    picked = np.sort(np.random.default_rng(seed).choice(len(vectors), size=min(queries, len(vectors)), replace=False))
+    q = _unit_rows(vectors[picked])
+    best = np.full(len(picked), -np.inf, np.float32)
+    for start in range(0, len(vectors), CALIBRATION_CHUNK):
+        scores = q @ _unit_rows(vectors[start : start + CALIBRATION_CHUNK]).T
+        scores[codes[picked][:, None] == codes[start : start + CALIBRATION_CHUNK][None, :]] = -np.inf
+        best = np.maximum(best, scores.max(axis=1))
+    return np.sort(best).astype(np.float32)
+
+
+def _unit_rows(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, np.float32)
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+
+
+CALIBRATION_CHUNK = 16384
+
+
 def segment_base(encoder: str, dataset: str, camera: str, key: str) -> str:
     tag = hashlib.sha1(key.encode()).hexdigest()[:12]
     return (
@@ -182,6 +213,10 @@ def write_segment(
         pq.write_table(ids, out)
     sums[f"{base}.ids.parquet"] = (out.size, out.digest)
     info: dict[str, Any] = {"vectors": f"{base}.f16.npy", "ids": f"{base}.ids.parquet", "rows": int(len(v16))}
+    with HashingFile(out_dir / f"{base}.calib.npy") as out:
+        np.save(out, calibration_scores(v16, episode_ids, params.calibration_queries, params.seed))
+    sums[f"{base}.calib.npy"] = (out.size, out.digest)
+    info["calibration"] = f"{base}.calib.npy"
     if len(v16) >= params.min_rows and params.kind == "hnsw":
         path = out_dir / f"{base}.usearch"
         build_hnsw(v16, params).save(str(path))
@@ -324,11 +359,14 @@ class Segment:
         ids: Optional[tuple[list[str], np.ndarray]] = None,
         index_path: Optional[Path] = None,
         index: Any = None,
+        calibration_path: Optional[Path] = None,
+        calibration: Optional[np.ndarray] = None,
     ):
         self.vectors = vectors
         self.params = params
         self._ids_path, self._ids = ids_path, ids
         self._index_path, self._index = index_path, index
+        self._calibration_path, self._calibration = calibration_path, calibration
         self._f32: Optional[np.ndarray] = None
 
     @classmethod
@@ -340,6 +378,7 @@ class Segment:
             replace(params, kind="hnsw") if key == "index" else params,
             ids_path=lake / record["ids"],
             index_path=lake / record[key] if key else None,
+            calibration_path=lake / record["calibration"] if "calibration" in record else None,
         )
 
     @classmethod
@@ -370,6 +409,16 @@ class Segment:
 
                 self._index = faiss.read_index(str(self._index_path))
         return self._index
+
+    @property
+    def calibration(self) -> Optional[np.ndarray]:
+        """Sorted leave-one-episode-out best scores (`calibration_scores`): a published segment's
+        file, or computed on first use for one in memory; None for a file written before they existed."""
+        if self._calibration is None and self._calibration_path is not None:
+            self._calibration = np.load(self._calibration_path)
+        elif self._calibration is None and self._ids_path is None and self._ids is not None:
+            self._calibration = calibration_scores(self.vectors, self._ids[0], self.params.calibration_queries, self.params.seed)
+        return self._calibration
 
     def ids(self) -> tuple[Any, np.ndarray]:
         """(episode ids, step ids) by row: a published segment's episode ids dictionary-encoded

@@ -8,6 +8,7 @@ from typing import Optional
 
 import numpy as np
 
+from runtime.confidence import check_fallback
 from runtime.decisions import Decision, Replayed
 from runtime.memory import Memory
 from runtime.records import RecordStore
@@ -37,14 +38,30 @@ class RTCacheController:
 
     name = "rtcache"
 
-    def __init__(self, memory: Memory, records: RecordStore, encoder, params: SearchParams, state_dataset: Optional[str] = None):
+    def __init__(
+        self,
+        memory: Memory,
+        records: RecordStore,
+        encoder,
+        params: SearchParams,
+        state_dataset: Optional[str] = None,
+        fallback: str = "none",
+        fallback_controller=None,
+    ):
         """`params.n` is the horizon (actions replayed per decision), `params.camera` the view;
-        `state_dataset`: the dataset whose frame the robot's end-effector positions are in (image+state)."""
+        `state_dataset`: the dataset whose frame the robot's end-effector positions are in (image+state).
+        `fallback` (runtime/confidence.py FALLBACKS): below the confidence threshold `params.min_confidence`,
+        `hold` answers one zero action and `stop` none (both marked abstained: hand over), `vinn`
+        the `fallback_controller`'s decision on the same embedding; `none` always acts."""
         memory.check_camera(params.camera)
+        check_fallback(fallback, params.min_confidence)
+        if fallback == "vinn" and fallback_controller is None:
+            raise RTCacheError("--fallback vinn needs the VINN controller's demo dataset")
         self.memory, self.records, self.encoder = memory, records, encoder
         self.params = params
         self.horizon = params.n
         self.state_dataset = state_dataset
+        self.fallback, self.fallback_controller = fallback, fallback_controller
 
     def decide(self, image: np.ndarray, state: Optional[np.ndarray] = None) -> Decision:
         """`state`: the end-effector position now (used by the image+state key, ignored otherwise)."""
@@ -63,11 +80,24 @@ class RTCacheController:
             Replayed(n["dataset"], n["episode_id"], n["step_id"], n["camera"], n["score"], n.get("state_distance_m"))
             for n in result["neighbours"][:1]
         ]
-        return Decision(
+        decision = Decision(
             np.asarray(result["snippet"], np.float64)[:, :3],
             {"embed": embed_ms, "retrieve": retrieve, "fetch_snippet": timing.get("snippets", 0.0)},
             nbs,
+            result["confidence"],
         )
+        if self.fallback == "none" or result["confidence"]["above"]:
+            return decision
+        return self._fall_back(decision, vec)
+
+    def _fall_back(self, decision: Decision, vec: np.ndarray) -> Decision:
+        """Below the threshold: the fallback's answer, with this retrieval's timing and confidence."""
+        if self.fallback == "vinn":
+            other = self.fallback_controller.act(vec)
+            timing = {k: decision.timing_ms[k] + other.timing_ms.get(k, 0.0) for k in decision.timing_ms}
+            return Decision(other.actions[: self.horizon], timing, other.neighbours, decision.confidence, fell_back=True)
+        hold = np.zeros((1 if self.fallback == "hold" else 0, 3))
+        return Decision(hold, decision.timing_ms, decision.neighbours, decision.confidence, abstained=True)
 
 
 class VINNController:
@@ -105,6 +135,12 @@ class VINNController:
         started = time.perf_counter()
         query = self.encoder.embed([image])[0]
         embed_ms = (time.perf_counter() - started) * 1e3
+        decision = self.act(query)
+        decision.timing_ms["embed"] = embed_ms
+        return decision
+
+    def act(self, query: np.ndarray) -> Decision:
+        """The decision for an embedding already computed (RT-Cache's `--fallback vinn` reuses its own)."""
         started = time.perf_counter()
         query = query / max(np.linalg.norm(query), 1e-12)
         distances = np.sqrt(np.maximum(2.0 - 2.0 * (self.vectors @ query), 0.0))
@@ -115,4 +151,4 @@ class VINNController:
         retrieve_ms = (time.perf_counter() - started) * 1e3
         best = self.ids[top[0]]
         replayed = Replayed(*best, float(1.0 - distances[top[0]] ** 2 / 2.0))
-        return Decision(action, {"embed": embed_ms, "retrieve": retrieve_ms, "fetch_snippet": 0.0}, [replayed])
+        return Decision(action, {"embed": 0.0, "retrieve": retrieve_ms, "fetch_snippet": 0.0}, [replayed])

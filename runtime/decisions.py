@@ -15,6 +15,9 @@ class Decision:
     actions: np.ndarray  # [n, 3] translations to replay
     timing_ms: dict[str, float]
     neighbours: list[Replayed] = field(default_factory=list)  # the neighbour whose actions were replayed
+    confidence: Optional[dict] = None  # runtime/confidence.py Confidence.to_json(), for retrieval decisions
+    abstained: bool = False  # below the confidence threshold: `actions` are the fallback's hold (or none: stop)
+    fell_back: bool = False  # below the threshold and the actions came from the fallback controller (VINN)
 
 
 @dataclass(frozen=True)

@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Optional
 
+from runtime.behavior import BCPolicy, BRController
 from runtime.control import RTCacheController, VINNController
 from runtime.memory import Memory
 from runtime.records import LakeRecordStore, MongoRecordStore, RecordStore
@@ -14,7 +15,7 @@ from schemas import defaults
 from schemas.errors import check_choice
 from warehouse.mongo import DEFAULT_COLLECTION, DEFAULT_DB
 
-CONTROLLERS = ("rtcache", "vinn")
+CONTROLLERS = ("rtcache", "vinn", "br")  # br: Behavior Retrieval, a BC policy trained on demos + retrieved prior data
 
 
 @dataclass(frozen=True)
@@ -29,14 +30,25 @@ class ControllerSpec:
     vinn_k: int = defaults.VINN_K
     demo_dataset: Optional[str] = None
     state_dataset: Optional[str] = None  # image+state: the dataset whose frame the robot's positions are in
+    fallback: str = "none"  # RT-Cache below the confidence threshold (search.min_confidence): none|hold|vinn|stop
+    policy: Optional[str] = None  # br: the trained policy file (flows/evaluation/behavior.py writes it under ROOT)
 
 
 def make_controller(spec: ControllerSpec, memory: Memory, records: RecordStore, encoder):
-    """An RT-Cache or VINN controller over this memory; `encoder` is the loaded model (embed())."""
+    """An RT-Cache, VINN or BR controller over this memory; `encoder` is the loaded model (embed())."""
     check_choice("controller", spec.kind, CONTROLLERS)
     if spec.kind == "rtcache":
         params = replace(spec.search, n=spec.horizon, camera=spec.view)
-        return RTCacheController(memory, records, encoder, params, spec.state_dataset)
+        vinn = None
+        if spec.fallback == "vinn":
+            if spec.demo_dataset is None:
+                raise ValueError("--fallback vinn needs the VINN controller's demo_dataset")
+            vinn = VINNController(memory, encoder, spec.view, spec.demo_dataset, spec.vinn_k)
+        return RTCacheController(memory, records, encoder, params, spec.state_dataset, spec.fallback, vinn)
+    if spec.kind == "br":
+        if spec.policy is None:
+            raise ValueError("a BR controller needs its trained policy file")
+        return BRController(BCPolicy.load(spec.policy), encoder, spec.horizon)
     if spec.demo_dataset is None:
         raise ValueError("a VINN controller needs its in-domain demo_dataset")
     return VINNController(memory, encoder, spec.view, spec.demo_dataset, spec.vinn_k)

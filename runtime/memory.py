@@ -371,6 +371,26 @@ class Memory:
             parts.append((scores, rows, ds, cam, lambda r, seg=seg: (seg.ids()[0][r], int(seg.ids()[1][r]))))
         return _pool(parts, k)
 
+    def calibration(self, ds: str, cam: str) -> Optional[np.ndarray]:
+        """The partition's sorted calibration scores over all its segments (None when one lacks them)."""
+        segs = self._all_segments().get((ds, cam), [])
+        parts = [seg.calibration for seg in segs]
+        if not segs or any(p is None for p in parts):
+            return None
+        return np.sort(np.concatenate(parts))
+
+    def partition_best(self, vector: np.ndarray, ds: str, cam: str) -> float:
+        """The best score of `vector` among all frames of (ds, cam): a small segment scanned exactly,
+        a large one by its probe (a lower bound, close to the best)."""
+        q = _unit(np.asarray(vector, np.float32).reshape(-1))
+        best = float("-inf")
+        for seg in self._all_segments().get((ds, cam), []):
+            if len(seg) == 0:
+                continue
+            probe = seg.best_score(q)
+            best = max(best, float(seg.exact(q, 1)[0].max()) if probe == float("inf") else probe)
+        return best
+
     def search(
         self,
         vector: np.ndarray,

@@ -15,6 +15,7 @@ from typing import Any, Optional
 
 import numpy as np
 
+from runtime.confidence import MIN_CONFIDENCE, Confidence, agreement, margin, p_value
 from runtime.memory import Memory, Neighbour
 from runtime.records import RecordStore, choose_actions, snippet
 from schemas import defaults
@@ -35,6 +36,7 @@ class SearchParams:
     router: str = defaults.DEFAULT_ROUTER
     key: str = defaults.DEFAULT_KEY
     state_weight: float = defaults.STATE_WEIGHT
+    min_confidence: float = MIN_CONFIDENCE  # below this calibrated margin a controller may fall back (runtime/confidence.py)
 
 
 @dataclass(frozen=True)
@@ -108,6 +110,11 @@ def search_vector(
     scores = np.asarray([r.key_score for r in ranked])
     chosen = choose_actions(snips, scores, params.n, params.choice, params.weighted)
     timing["snippets"] = (time.perf_counter() - started) * 1e3
+    started = time.perf_counter()
+    confidence = decision_confidence(
+        memory, vector, ranked[0].neighbour, [s.actions for s in snips], chosen, params.min_confidence
+    )
+    timing["confidence"] = (time.perf_counter() - started) * 1e3
     return {
         "neighbours": [
             {
@@ -127,4 +134,21 @@ def search_vector(
         "version": memory.version.id,
         "mode": params.mode,
         "key": params.key,
+        "confidence": confidence.to_json(),
     }
+
+
+def decision_confidence(memory: Memory, vector: np.ndarray, top: Neighbour, snips, chosen, min_confidence: float) -> Confidence:
+    """The calibrated confidence of acting on this retrieval (runtime/confidence.py)."""
+    score = float(memory.partition_best(vector, top.dataset, top.camera))
+    calibration = memory.calibration(top.dataset, top.camera)
+    found = margin(calibration, score)
+    return Confidence(
+        round(score, 6),
+        None if found is None else round(found, 4),
+        p_value(calibration, score),
+        round(agreement(snips, chosen), 6),
+        min_confidence,
+        top.dataset,
+        top.camera,
+    )

@@ -38,3 +38,8 @@ HELP = {
     "router": "subcentroid: best match among each dataset's k-means sub-centroids; calibrated: a z-score against "
     "each dataset's spread; centroid: one mean per dataset (the paper's eq. 3)",
 }
+
+# The confidence-aware fallback (runtime/confidence.py): below the threshold, what RT-Cache does
+FALLBACKS = ("none", "hold", "vinn", "stop")  # none: act on every retrieval (as before)
+MIN_CONFIDENCE = -1.0  # the calibrated margin below which RT-Cache falls back (runtime/confidence.py; README)
+BR_HORIZON = 5  # translations the Behavior Retrieval baseline's BC policy predicts per decision

@@ -113,4 +113,11 @@ class RemoteController:
         reply = self.client.request("decide", **fields)
         timing = dict(reply["timing_ms"])
         timing["round_trip"] = (time.perf_counter() - started) * 1e3
-        return Decision(np.asarray(reply["actions"], np.float64), timing, [Replayed(**n) for n in reply["neighbours"]])
+        return Decision(
+            np.asarray(reply["actions"], np.float64).reshape(-1, 3),
+            timing,
+            [Replayed(**n) for n in reply["neighbours"]],
+            reply.get("confidence"),
+            bool(reply.get("abstained", False)),
+            bool(reply.get("fell_back", False)),
+        )

@@ -220,6 +220,8 @@ class MemoryService:
         spec_doc = dict(req.get("controller") or {})
         search = _params(SearchParams, spec_doc.pop("search", None) or {})
         spec = _params(ControllerSpec, spec_doc, search=_bounded(search))
+        if spec.kind == "br":  # its policy is a file of the evaluation's ROOT, not a request's to name
+            raise RTCacheError("the br baseline runs in-process (rtcache eval without --server)")
         if not 1 <= spec.horizon <= REQUEST_BOUNDS["n"]:
             raise RTCacheError(f"horizon must be 1 to {REQUEST_BOUNDS['n']}")
         if self.encoder is None:
@@ -236,6 +238,9 @@ class MemoryService:
             "neighbours": [asdict(n) for n in decision.neighbours],
             "horizon": ctrl.horizon,
             "version": opened.memory.version.id,
+            "confidence": decision.confidence,
+            "abstained": decision.abstained,
+            "fell_back": decision.fell_back,
         }
 
     def info(self) -> dict:

@@ -34,6 +34,8 @@ class Episode:
     timing_ms: dict[str, float] = field(default_factory=dict)
     strip: list[tuple] = field(default_factory=list)
     decisions_to_success: Optional[int] = None  # decisions made up to the first step inside the region
+    confidences: list[dict] = field(default_factory=list)  # each retrieval decision's confidence (runtime/confidence.py)
+    fallbacks: int = 0  # decisions taken by the fallback controller (`--fallback vinn`)
 
 
 def expert_path(scene: PandaScene, cond: Conditions) -> np.ndarray:
@@ -67,6 +69,9 @@ class Rollout:
     timing_ms: dict[str, float]
     strip: list
     first_hit: Optional[tuple[int, float, int]]  # (steps, compute ms, decisions) when `hit` first held
+    abstained: bool = False  # the controller handed over (below its confidence threshold)
+    confidences: list = field(default_factory=list)
+    fallbacks: int = 0
 
 
 def rollout(
@@ -90,6 +95,12 @@ def rollout(
                 result.compute_ms += dec.timing_ms[k]
             if len(result.strip) < keep_strip:
                 result.strip.append((img, dec.neighbours))
+            if dec.confidence is not None:
+                result.confidences.append(dict(dec.confidence))
+            result.fallbacks += int(dec.fell_back)
+            if dec.abstained:  # hold or stop: the sim has nobody to hand over to, so the episode ends here
+                result.abstained = True
+                break
             if len(dec.actions) == 0 or np.all(np.linalg.norm(dec.actions, axis=1) < 1e-3):
                 break
             for action in dec.actions[: MAX_ACTIONS - result.steps]:
@@ -117,6 +128,8 @@ def run_episode(
     radius = OBJECT_SPECS[cond.obj].radius
     result = rollout(scene, controller, view, lambda ee: np.linalg.norm(ee - goal) <= radius, keep_strip, frames_out)
     outcome = classify(np.asarray(result.path[-1]), goal, radius, result.stopped)
+    if result.abstained and outcome != "success":
+        outcome = "abstained"
     path_array = np.asarray(result.path)
     ref = reference if reference is not None else expert_path(scene, cond)
     length, dev = path_metrics(path_array, ref)
@@ -141,4 +154,6 @@ def run_episode(
         result.timing_ms,
         result.strip,
         result.first_hit[2] if sim_t is not None else None,
+        result.confidences,
+        result.fallbacks,
     )

@@ -30,6 +30,8 @@ BENCHES = {
     "control": (["--encoder", "pixels", "--trials", "1", "--horizon", "1"], "rtcache_decisions_per_episode"),
     "sim_routing": (["--trials", "1"], None),
     "sim_key": (["--trials", "1", "--views", "wrist", "--protocols", "few-shot", "--weights", "1", "--keys", "image"], None),
+    "sim_br": (["--trials", "1", "--views", "wrist", "--protocols", "few-shot", "--variants", "default,latent=2"], "rows"),
+    "sim_fallback": (["--trials", "1", "--views", "wrist", "--thresholds", "-1"], "separation"),
 }
 
 

@@ -6,9 +6,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
+from runtime.confidence import MIN_CONFIDENCE, check_fallback
 from runtime.factory import CONTROLLERS, ControllerSpec
 from runtime.search import SearchParams
 from schemas import defaults
+from schemas.defaults import BR_HORIZON
 from schemas.errors import RTCacheError, check_choice
 from sim.demos import DEMO_DATASET
 from sim.scene import HAND_VIEWS, OBJECTS, VIEWS
@@ -18,7 +20,7 @@ from sim.scene import HAND_VIEWS, OBJECTS, VIEWS
 # zero-shot: uniform placements with every sim-recorded dataset excluded from retrieval
 PROTOCOLS = ("few-shot", "paper", "zero-shot")
 PLACEMENTS = {"few-shot": "uniform", "paper": "demo_spots", "zero-shot": "uniform"}
-OUTCOMES = ("success", "near_miss", "wrong_turn", "out_of_workspace")
+OUTCOMES = ("success", "near_miss", "wrong_turn", "out_of_workspace", "abstained")
 
 
 @dataclass
@@ -42,6 +44,8 @@ class EvalConfig:
     key: str = defaults.DEFAULT_KEY
     state_weight: float = defaults.STATE_WEIGHT
     server: Optional[str] = None  # decide through `rtcache serve` at this URL (the memory is the server's)
+    fallback: str = "none"  # RT-Cache below the confidence threshold: none|hold|vinn|stop (runtime/confidence.py)
+    min_confidence: float = MIN_CONFIDENCE
 
     @property
     def placement(self) -> str:
@@ -62,8 +66,11 @@ class EvalConfig:
             router=self.router,
             key=self.key,
             state_weight=self.state_weight,
+            min_confidence=self.min_confidence,
         )
-        return ControllerSpec(kind, view, horizon, search, self.vinn_k, DEMO_DATASET, state_dataset=DEMO_DATASET)
+        return ControllerSpec(
+            kind, view, horizon, search, self.vinn_k, DEMO_DATASET, state_dataset=DEMO_DATASET, fallback=self.fallback
+        )
 
     def check(self) -> None:
         check_choice("protocol", self.protocol, PROTOCOLS)
@@ -83,5 +90,14 @@ class EvalConfig:
         check_choice("key", self.key, defaults.KEYS)
         if self.state_weight < 0:
             raise RTCacheError("--state-weight must be at least 0")
+        check_fallback(self.fallback, self.min_confidence)
+        if self.protocol == "zero-shot" and "br" in self.controllers and len(self.controllers) == 1:
+            raise RTCacheError("--protocol zero-shot hides the demos that BR clones: nothing to run")
+        if self.server and "br" in self.controllers:
+            raise RTCacheError("--controllers br runs in-process: its policy is trained and kept under ROOT (drop --server)")
+        if "br" in self.controllers and any(h > BR_HORIZON for h in self.horizons):
+            raise RTCacheError(f"the BR policy predicts {BR_HORIZON} translations a decision: horizons 1 to {BR_HORIZON}")
+        if self.protocol == "zero-shot" and self.fallback == "vinn":
+            raise RTCacheError("--protocol zero-shot hides the demos that --fallback vinn would average: use hold or stop")
         if self.trials < 1 or any(h < 1 for h in self.horizons):
             raise RTCacheError("--trials and every horizon must be at least 1")

@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import statistics
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
 
+from flows.evaluation.behavior import BR_PARAMS, br_policy
 from flows.evaluation.config import OUTCOMES, EvalConfig
 from flows.evaluation.memory import ZERO_SHOT_EXCLUDED, eval_model_dir, load_runtime, prepare_memory
 from flows.evaluation.report import write_report
@@ -24,6 +25,7 @@ from runtime.factory import make_controller
 from sim.conditions import ends_at_a_demo_goal, nearest_demo_replay, trial_conditions
 from sim.rollout import Episode, expert_path, run_episode
 from sim.scene import OBJECTS, VIEWS, PandaScene
+from transforms.behavior import BRParams
 
 
 def nearest_demo_rows(cfg: EvalConfig) -> list[dict[str, Any]]:
@@ -57,20 +59,35 @@ def _controllers(root: str, cfg: EvalConfig, version: Optional[str]):
     return (lambda spec: make_controller(spec, memory, records, encoder)), memory.check_camera, memory.version.id
 
 
-def run_grid(root: str, cfg: EvalConfig, version: Optional[str] = None) -> tuple[list[Episode], dict[str, Any]]:
+def _specs(cfg: EvalConfig, view: str, policy: Optional[str]) -> list:
+    """The grid's controllers for one view: RT-Cache and BR at every horizon, VINN at 1; VINN and BR
+    only where the demos are retrievable (zero-shot has none to average or to clone)."""
+    specs = []
+    for kind in cfg.controllers:
+        if kind != "rtcache" and not cfg.with_demos:
+            continue
+        for horizon in cfg.horizons if kind != "vinn" else [1]:
+            spec = cfg.controller_spec(kind, view, horizon)
+            specs.append(replace(spec, policy=policy) if kind == "br" else spec)
+    return specs
+
+
+def run_grid(
+    root: str, cfg: EvalConfig, version: Optional[str] = None, br_params: BRParams = BR_PARAMS
+) -> tuple[list[Episode], dict[str, Any]]:
+    """Every controller of `cfg` over its views x objects x trials (`br_params`: the BR baseline's,
+    varied only by its tuning bench)."""
     make, check_camera, decided_on = _controllers(root, cfg, version)
     scene = PandaScene(cfg.image_size)
     episodes: list[Episode] = []
+    trained: dict[str, dict[str, Any]] = {}
     try:
         for view in cfg.views:
             check_camera(view)
-            specs = [
-                cfg.controller_spec(kind, view, horizon)
-                for kind in cfg.controllers
-                for horizon in (cfg.horizons if kind == "rtcache" else [1])
-                if kind == "rtcache" or cfg.with_demos
-            ]  # VINN has no demos to average in zero-shot
-            ctrls = [make(spec) for spec in specs]
+            policy = None
+            if "br" in cfg.controllers and cfg.with_demos:
+                policy, trained[view] = br_policy(root, decided_on, cfg.encoder, view, ZERO_SHOT_EXCLUDED, br_params)
+            ctrls = [make(spec) for spec in _specs(cfg, view, policy)]
             for obj in cfg.objects:
                 for trial in range(cfg.trials):
                     cond = trial_conditions(cfg.seed, view, obj, trial, cfg.placement)
@@ -81,7 +98,7 @@ def run_grid(root: str, cfg: EvalConfig, version: Optional[str] = None) -> tuple
                         episodes.append(episode)
     finally:
         scene.close()
-    return episodes, {"version": decided_on}
+    return episodes, {"version": decided_on, "br": trained}
 
 
 def _row(eps: list[Episode], controller: str, horizon: int, view: str, obj: str) -> dict[str, Any]:
@@ -120,30 +137,91 @@ def summarise(episodes: list[Episode]) -> list[dict[str, Any]]:
     return rows
 
 
+def _best(rows: list[dict[str, Any]], controller: str) -> Optional[dict[str, Any]]:
+    """A controller's best horizon (ties: the shorter one)."""
+    mine = [r for r in rows if r["controller"] == controller]
+    return max(mine, key=lambda r: (r["success_rate"], -r["horizon"])) if mine else None
+
+
 def comparisons(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per view (and overall): the best RT-Cache horizon against VINN, and whether their 95%
-    intervals overlap (when they do, this many trials does not separate the two)."""
+    """Per view (and overall): the best RT-Cache horizon against VINN and against BR's best horizon,
+    and whether their 95% intervals overlap (when they do, this many trials does not separate them)."""
     out = []
-    for view in [r["view"] for r in rows if r["controller"] == "vinn" and r["object"] == "all"]:
+    views = [r["view"] for r in rows if r["controller"] == "rtcache" and r["object"] == "all"]
+    for view in dict.fromkeys(views):
         mine = [r for r in rows if r["view"] == view and r["object"] == "all"]
-        vinn = next(r for r in mine if r["controller"] == "vinn")
-        ours = [r for r in mine if r["controller"] == "rtcache"]
-        if not ours:
+        best, vinn, br = _best(mine, "rtcache"), _best(mine, "vinn"), _best(mine, "br")
+        if vinn is None and br is None:
             continue
-        best = max(ours, key=lambda r: (r["success_rate"], -r["horizon"]))
-        out.append(
-            {
-                "view": view,
-                "rtcache_horizon": best["horizon"],
-                "rtcache": best["success_rate"],
-                "rtcache_ci95": best["ci95"],
-                "vinn": vinn["success_rate"],
-                "vinn_ci95": vinn["ci95"],
-                "trials": best["trials"],
-                "intervals_overlap": overlap(best["ci95"], vinn["ci95"]),
-            }
-        )
+        row: dict[str, Any] = {
+            "view": view,
+            "rtcache_horizon": best["horizon"],
+            "rtcache": best["success_rate"],
+            "rtcache_ci95": best["ci95"],
+            "trials": best["trials"],
+        }
+        if vinn is not None:
+            row.update(vinn=vinn["success_rate"], vinn_ci95=vinn["ci95"], intervals_overlap=overlap(best["ci95"], vinn["ci95"]))
+        if br is not None:
+            row.update(
+                br_horizon=br["horizon"],
+                br=br["success_rate"],
+                br_ci95=br["ci95"],
+                br_intervals_overlap=overlap(best["ci95"], br["ci95"]),
+            )
+        out.append(row)
     return out
+
+
+def _decision_ms(episodes: list[Episode], controller: str) -> Optional[float]:
+    mine = [e for e in episodes if e.controller == controller]
+    decisions = sum(e.decisions for e in mine)
+    return round(sum(e.compute_ms for e in mine) / decisions, 3) if decisions else None
+
+
+def budget(episodes: list[Episode], info: dict[str, Any], storage: dict[str, int], cfg: EvalConfig) -> list[dict[str, Any]]:
+    """The paper's compute and storage table, measured: per controller, gradient updates, training
+    wall time, learned parameters, bytes it needs on disk at deployment, and decision compute (ms a
+    decision: embedding + retrieval or policy). The frozen image encoder is shared by all three."""
+    out = []
+    for kind in cfg.controllers:
+        row = {
+            "controller": kind,
+            "gradient_updates": 0,
+            "train_wall_s": 0.0,
+            "parameters": 0,
+            "bytes_on_disk": storage.get(kind),
+        }
+        if kind == "br" and info.get("br"):
+            trained = list(info["br"].values())  # one policy per view
+            row.update(
+                gradient_updates=sum(t["gradient_updates"] for t in trained),
+                train_wall_s=round(sum(t["train_wall_s"] for t in trained), 2),
+                parameters=sum(t["policy_parameters"] + t["vae_parameters"] for t in trained),
+                bytes_on_disk=sum(t["policy_bytes"] for t in trained),
+                policies=len(trained),
+                cached=all(t.get("cached") for t in trained),
+            )
+        row["decision_ms"] = _decision_ms(episodes, kind)
+        out.append(row)
+    return out
+
+
+def storage_bytes(root: str, version: str, encoder: str) -> dict[str, int]:
+    """Bytes each controller reads at deployment: RT-Cache the memory's embeddings and index files
+    for this encoder, VINN the demos' embeddings files (BR: its policy files, from the budget)."""
+    from catalog.versions import get_version
+    from sim.demos import DEMO_DATASET
+
+    found = get_version(root, version)
+    art = found.artifacts.embeddings.get(encoder)
+    outputs = set(art.outputs) if art else set()
+    embeddings = [e for e in found.files("embeddings") if e.path in outputs]
+    artifacts = [e for e in found.artifact_files if f"/{encoder}/" in e.path]
+    return {
+        "rtcache": sum(e.bytes for e in embeddings) + sum(e.bytes for e in artifacts),
+        "vinn": sum(e.bytes for e in embeddings if e.dataset == DEMO_DATASET),
+    }
 
 
 def evaluate(root: str, cfg: EvalConfig, out_dir: Optional[str] = None) -> dict[str, Any]:
@@ -168,6 +246,7 @@ def evaluate(root: str, cfg: EvalConfig, out_dir: Optional[str] = None) -> dict[
         "config": {k: v for k, v in asdict(cfg).items() if k not in ("protocol", "seed", "encoder", "model_dir")},
     }
     doc["comparisons"] = comparisons(rows)
+    doc["budget"] = budget(episodes, info, storage_bytes(root, info["version"], cfg.encoder), cfg) if not cfg.server else []
     if cfg.with_demos:
         doc["nearest_demo_replay"] = nearest_demo_rows(cfg)
     if out_dir:

@@ -24,7 +24,7 @@ def _rate(row: dict) -> str:
 
 
 def _label(controller: str, horizon: int) -> str:
-    return f"RT-Cache N={horizon}" if controller == "rtcache" else "VINN"
+    return {"rtcache": f"RT-Cache N={horizon}", "br": f"BR N={horizon}"}.get(controller, "VINN")
 
 
 def outcome_matrix(path: Path, rows: list[dict]) -> None:
@@ -162,6 +162,53 @@ def retrieved_strip(path: Path, episode, root: str, version: str) -> None:
         con.close()
 
 
+def _verdict(overlaps: bool) -> str:
+    return "overlap: not separated by these trials" if overlaps else "do not overlap"
+
+
+def _comparison_table(comparisons: list[dict]) -> list[str]:
+    """RT-Cache's best horizon against each baseline that ran, per view, with the intervals' verdict."""
+    baselines = [(b, label) for b, label in (("vinn", "VINN"), ("br", "BR")) if any(b in c for c in comparisons)]
+    head = " | ".join(f"{label} | intervals" for _, label in baselines)
+    lines = ["", "RT-Cache (its best horizon) against the baselines, per view:", "", f"| view | RT-Cache | {head} |"]
+    lines.append("|---|---|" + "---|---|" * len(baselines))
+    for c in comparisons:
+        cells = [
+            f"{c['view']}",
+            f"N {c['rtcache_horizon']}: {c['rtcache']:.2f} [{c['rtcache_ci95'][0]:.2f}, {c['rtcache_ci95'][1]:.2f}]",
+        ]
+        for b, _ in baselines:
+            if b not in c:
+                cells += ["-", "-"]
+                continue
+            horizon = f"N {c['br_horizon']}: " if b == "br" else ""
+            low, high = c[f"{b}_ci95"]
+            cells += [
+                f"{horizon}{c[b]:.2f} [{low:.2f}, {high:.2f}]",
+                _verdict(c["intervals_overlap" if b == "vinn" else "br_intervals_overlap"]),
+            ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def _budget_table(budget: list[dict]) -> list[str]:
+    """The paper's compute and storage budget, measured (flows/evaluation/grid.py `budget`)."""
+    lines = [
+        "",
+        "Compute and storage budget (measured; the frozen image encoder is shared by every controller):",
+        "",
+        "| controller | gradient updates | training wall time (s) | learned parameters | bytes on disk | decision compute (ms) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for b in budget:
+        cached = " (cached)" if b.get("cached") else ""
+        lines.append(
+            f"| {b['controller']} | {b['gradient_updates']} | {b['train_wall_s']}{cached} | {b['parameters']} | "
+            f"{b['bytes_on_disk']} | {b['decision_ms']} |"
+        )
+    return lines
+
+
 def write_report(out_dir: str, doc: dict[str, Any], episodes, root: str, cfg) -> dict[str, str]:
     from sim.conditions import trial_conditions
     from sim.rollout import expert_path
@@ -201,8 +248,8 @@ def write_report(out_dir: str, doc: dict[str, Any], episodes, root: str, cfg) ->
         + (" Tiny random encoder weights: a weak key." if doc.get("tiny_random_weights") else ""),
         "Success rates carry their 95% Wilson interval.",
         "",
-        "| controller | N | view | objects | trials | success [95% CI] | median time (s) | near miss | wrong turn | out of ws | deviation (m) | ended at a demo's goal |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| controller | N | view | objects | trials | success [95% CI] | median time (s) | near miss | wrong turn | out of ws | abstained | deviation (m) | ended at a demo's goal |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     objects = ", ".join(sorted({row["object"] for row in doc["rows"] if row["object"] != "all"})) or "all"
     for row in doc["rows"]:
@@ -211,7 +258,7 @@ def write_report(out_dir: str, doc: dict[str, Any], episodes, root: str, cfg) ->
             markdown.append(
                 f"| {row['controller']} | {row['horizon']} | {row['view']} | {objects} | {row['trials']} | {_rate(row)} | "
                 f"{row['median_time_s'] if row['median_time_s'] is not None else '-'} | {outcomes['near_miss']} | {outcomes['wrong_turn']} | "
-                f"{outcomes['out_of_workspace']} | {row['mean_deviation_m']} | {row['ended_at_a_demo_goal']} |"
+                f"{outcomes['out_of_workspace']} | {outcomes['abstained']} | {row['mean_deviation_m']} | {row['ended_at_a_demo_goal']} |"
             )
     if doc.get("nearest_demo_replay"):
         markdown += [
@@ -227,19 +274,9 @@ def write_report(out_dir: str, doc: dict[str, Any], episodes, root: str, cfg) ->
             f"| {row['view']} | {row['trials']} | {_rate(row)} |" for row in doc["nearest_demo_replay"] if row["object"] == "all"
         ]
     if doc.get("comparisons"):
-        markdown += [
-            "",
-            "RT-Cache (its best horizon) against VINN, per view:",
-            "",
-            "| view | RT-Cache | VINN | intervals |",
-            "|---|---|---|---|",
-        ]
-        for c in doc["comparisons"]:
-            verdict = "overlap: not separated by these trials" if c["intervals_overlap"] else "do not overlap"
-            markdown.append(
-                f"| {c['view']} | N {c['rtcache_horizon']}: {c['rtcache']:.2f} [{c['rtcache_ci95'][0]:.2f}, "
-                f"{c['rtcache_ci95'][1]:.2f}] | {c['vinn']:.2f} [{c['vinn_ci95'][0]:.2f}, {c['vinn_ci95'][1]:.2f}] | {verdict} |"
-            )
+        markdown += _comparison_table(doc["comparisons"])
+    if doc.get("budget"):
+        markdown += _budget_table(doc["budget"])
     markdown += [
         "",
         "![success rates](success_rates.png)",

@@ -85,7 +85,10 @@ def test_the_model_directory_is_remembered_by_the_root(fixtures_dir, tmp_path, p
     assert code == 0, err
     code, out, err = run_cli(["search", "--image", str(tmp_path / "f.png"), "--root", str(root), "--json"])
     assert code == 0, err
-    assert json.loads(out)["neighbours"][0]["score"] > 0.999
+    found = json.loads(out)
+    assert found["neighbours"][0]["score"] > 0.999
+    # a stored frame is as close as the memory gets: above every held-out frame's calibrated best score
+    assert found["confidence"]["above"] and found["confidence"]["margin"] >= 1.0, found["confidence"]
     lab = builder(fixtures_dir, "bridge")
     assert run_cli(["append", "--source", str(lab), "--root", str(root), "--no-publish"])[0] == 0
     # a root that remembers nothing: the error names every place looked in, the HF cache's path too

@@ -113,3 +113,37 @@ def test_the_hnsw_kind_stays_an_option_and_a_default_index_replaces_it(indexed):
     code, out, err = run_cli(["index", "--root", str(root), "--encoder", ENCODER, "--sample-size", "300", "--json"])
     assert code == 0 and json.loads(out)["created"], err  # another kind: not up to date, rebuilt
     assert "ivf" in current_version(root).artifacts.ann[ENCODER].datasets["big"]["front"][0]
+
+
+def test_every_segment_carries_its_confidence_calibration_and_an_index_without_it_is_rebuilt(indexed):
+    """The index stage writes each segment's held-out best scores (`.calib.npy`, checksummed); a
+    version indexed before they existed is not up to date, so `rtcache index` rebuilds it."""
+    from dataclasses import replace
+
+    import pyarrow.parquet as pq
+
+    from bench._lake import ENCODER
+    from catalog.versions import current_version
+    from flows.index import index_up_to_date
+    from lake.ann import AnnParams, calibration_scores
+    from transforms.tasks import IndexParams
+
+    root, _, _ = indexed
+    version = current_version(root)
+    ann = version.artifacts.ann[ENCODER]
+    listed = {e.path: e for e in version.artifact_files}
+    for ds in ("big", "small"):
+        seg = ann.datasets[ds]["front"][0]
+        stored = np.load(root / "lake" / seg["calibration"])
+        assert listed[seg["calibration"]].sha256 and len(stored) == min(AnnParams().calibration_queries, seg["rows"])
+        ids = pq.read_table(root / "lake" / seg["ids"]).column("episode_id").to_pylist()
+        vectors = np.load(root / "lake" / seg["vectors"])
+        np.testing.assert_array_equal(stored, calibration_scores(vectors, ids, AnnParams().calibration_queries, 0))
+    params = IndexParams(encoder=ENCODER, sample_size=300, sampling="random", seed=0)
+    assert index_up_to_date(version, params)
+    old = {
+        ds: {cam: [{k: v for k, v in s.items() if k != "calibration"} for s in segs] for cam, segs in cams.items()}
+        for ds, cams in ann.datasets.items()
+    }
+    stale = replace(version, artifacts=version.artifacts.with_ann(ENCODER, replace(ann, datasets=old)))
+    assert not index_up_to_date(stale, params)

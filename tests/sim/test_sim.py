@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -252,7 +253,7 @@ def test_tiny_protocol_runs_and_its_json_has_every_key(sim_root, tmp_path, capsy
     assert {"protocol", "seed", "encoder", "rows"} <= set(doc) and doc["protocol"] == "few-shot"
     keys = {"controller", "horizon", "view", "object", "trials", "success_rate", "median_time_s", "outcomes"}
     for r in doc["rows"]:
-        assert keys <= set(r) and set(r["outcomes"]) == {"success", "near_miss", "wrong_turn", "out_of_workspace"}
+        assert keys <= set(r) and set(r["outcomes"]) == {"success", "near_miss", "wrong_turn", "out_of_workspace", "abstained"}
         assert sum(r["outcomes"].values()) == r["trials"]
         ended = r["ended_at_a_demo_goal"] * r["trials"]  # a share of whole episodes
         assert 0.0 <= r["ended_at_a_demo_goal"] <= 1.0 and abs(ended - round(ended)) < 1e-3 * r["trials"]
@@ -282,6 +283,71 @@ def test_tiny_protocol_runs_and_its_json_has_every_key(sim_root, tmp_path, capsy
     assert [c["view"] for c in doc["comparisons"]] == ["front", "all"]
     assert all(isinstance(c["intervals_overlap"], bool) for c in doc["comparisons"])
     assert (out / "success_rates.png").stat().st_size > 0 and "[95% CI]" in (out / "report.md").read_text()
+
+
+def test_behavior_retrieval_trains_once_per_memory_version_and_joins_the_comparison(sim_root, tmp_path, capsys):
+    from flows.cli import main as rtcache
+    from flows.evaluation.config import EvalConfig
+
+    root, _ = sim_root
+    out = tmp_path / "report"
+    argv = ["eval", "--root", root, "--encoder", "pixels", "--views", "front", "--objects", "mug", "--trials", "2"]
+    argv += ["--horizons", "1,3", "--image-size", "64", "--controllers", "rtcache,vinn,br", "--out", str(out), "--json"]
+    assert rtcache(argv) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert {(r["controller"], r["horizon"]) for r in doc["rows"]} == {
+        ("rtcache", 1),
+        ("rtcache", 3),
+        ("vinn", 1),
+        ("br", 1),
+        ("br", 3),
+    }
+    budget = {b["controller"]: b for b in doc["budget"]}
+    assert budget["rtcache"]["gradient_updates"] == budget["vinn"]["gradient_updates"] == 0
+    br = budget["br"]
+    assert br["gradient_updates"] > 0 and br["parameters"] > 0 and br["train_wall_s"] > 0 and not br["cached"]
+    policy = next(Path(root, "sim", "br", doc["memory_version"], "pixels").glob("front-*/policy.npz"))
+    assert (
+        br["bytes_on_disk"] == policy.stat().st_size and budget["rtcache"]["bytes_on_disk"] > budget["vinn"]["bytes_on_disk"] > 0
+    )
+    assert all(b["decision_ms"] > 0 for b in doc["budget"])
+    assert {"br", "br_ci95", "br_horizon", "br_intervals_overlap"} <= set(doc["comparisons"][0])
+    report = (out / "report.md").read_text()
+    assert "| BR |" in report and "gradient updates" in report
+    # a rerun on the same memory loads the cached policy: same figures, no training
+    assert rtcache(argv) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert {b["controller"]: b for b in again["budget"]}["br"]["cached"]
+
+    def paths(rows):  # what the controllers did (timings differ from run to run)
+        return [(r["controller"], r["horizon"], r["outcomes"], r["mean_path_length_m"], r["mean_deviation_m"]) for r in rows]
+
+    assert paths(again["rows"]) == paths(doc["rows"])
+    with pytest.raises(RTCacheError, match="horizons 1 to 5"):
+        EvalConfig(controllers=["br"], horizons=[8]).check()
+
+
+def test_the_fallback_abstains_where_the_memory_holds_nothing_close(sim_root, capsys):
+    """Zero-shot (the sim's datasets hidden) with --fallback stop: every episode hands over at its
+    first decision, the arm unmoved; few-shot (the demos retrievable) acts as without it."""
+    from flows.cli import main as rtcache
+    from flows.evaluation.config import EvalConfig
+
+    root, _ = sim_root
+    argv = ["eval", "--root", root, "--encoder", "pixels", "--views", "front", "--objects", "mug,bowl", "--trials", "2"]
+    argv += ["--horizons", "3", "--image-size", "64", "--controllers", "rtcache", "--json"]
+    assert rtcache([*argv, "--protocol", "zero-shot", "--fallback", "stop"]) == 0
+    zero = json.loads(capsys.readouterr().out)
+    total = next(r for r in zero["rows"] if r["view"] == "all" and r["object"] == "all")
+    assert total["outcomes"]["abstained"] == total["trials"] == 4 and total["mean_decisions"] == 1.0
+    assert total["mean_path_length_m"] == 0.0
+    assert rtcache([*argv, "--protocol", "few-shot"]) == 0
+    plain = json.loads(capsys.readouterr().out)["rows"]
+    assert rtcache([*argv, "--protocol", "few-shot", "--fallback", "stop"]) == 0
+    fell = json.loads(capsys.readouterr().out)["rows"]
+    assert [(r["outcomes"], r["mean_path_length_m"]) for r in fell] == [(r["outcomes"], r["mean_path_length_m"]) for r in plain]
+    with pytest.raises(RTCacheError, match="zero-shot hides the demos"):
+        EvalConfig(protocol="zero-shot", views=["wrist"], fallback="vinn").check()
 
 
 def test_paper_protocol_and_the_image_state_key_run_end_to_end(sim_root, tmp_path, capsys):
