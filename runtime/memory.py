@@ -80,6 +80,7 @@ class Memory:
         self._ann: Optional[AnnArtifact] = self.version.artifacts.ann.get(encoder)
         self.ann_params = AnnParams.from_record(self._ann.params) if self._ann else AnnParams()
         self._segments: dict[tuple[str, str], list[Segment]] = {}
+        self._calibrations: dict[tuple[str, str], Optional[np.ndarray]] = {}
         self._all_loaded = False
         self._local: dict[tuple[str, str], Block] = {}
         self._route: dict[tuple[str, Optional[str]], tuple[float, float]] = {}
@@ -108,7 +109,7 @@ class Memory:
         self._index, self._index_stats, self._synthetic, self._outputs = None, {}, True, ()
         self._ann = None
         self.ann_params = params or AnnParams()
-        self._segments = {}
+        self._segments, self._calibrations = {}, {}
         for block in full:
             self._segments[(block.dataset, block.camera)] = [
                 Segment.in_memory(_unit(block.vectors), block.episodes, np.asarray(block.steps), self.ann_params if ann else None)
@@ -372,12 +373,13 @@ class Memory:
         return _pool(parts, k)
 
     def calibration(self, ds: str, cam: str) -> Optional[np.ndarray]:
-        """The partition's sorted calibration scores over all its segments (None when one lacks them)."""
-        segs = self._all_segments().get((ds, cam), [])
-        parts = [seg.calibration for seg in segs]
-        if not segs or any(p is None for p in parts):
-            return None
-        return np.sort(np.concatenate(parts))
+        """The partition's sorted calibration scores over all its segments (None when one lacks
+        them), read once and kept: a few KB a partition."""
+        if (ds, cam) not in self._calibrations:
+            segs = self._all_segments().get((ds, cam), [])
+            parts = [seg.calibration for seg in segs]
+            self._calibrations[(ds, cam)] = None if not segs or any(p is None for p in parts) else np.sort(np.concatenate(parts))
+        return self._calibrations[(ds, cam)]
 
     def partition_best(self, vector: np.ndarray, ds: str, cam: str) -> float:
         """The best score of `vector` among all frames of (ds, cam): a small segment scanned exactly,

@@ -111,9 +111,7 @@ def search_vector(
     chosen = choose_actions(snips, scores, params.n, params.choice, params.weighted)
     timing["snippets"] = (time.perf_counter() - started) * 1e3
     started = time.perf_counter()
-    confidence = decision_confidence(
-        memory, vector, ranked[0].neighbour, [s.actions for s in snips], chosen, params.min_confidence
-    )
+    confidence = decision_confidence(memory, vector, neighbours, ranked[0].neighbour, [s.actions for s in snips], chosen, params)
     timing["confidence"] = (time.perf_counter() - started) * 1e3
     return {
         "neighbours": [
@@ -138,9 +136,17 @@ def search_vector(
     }
 
 
-def decision_confidence(memory: Memory, vector: np.ndarray, top: Neighbour, snips, chosen, min_confidence: float) -> Confidence:
-    """The calibrated confidence of acting on this retrieval (runtime/confidence.py)."""
-    score = float(memory.partition_best(vector, top.dataset, top.camera))
+def decision_confidence(
+    memory: Memory, vector: np.ndarray, neighbours: list[Neighbour], top: Neighbour, snips, chosen, params: SearchParams
+) -> Confidence:
+    """The calibrated confidence of acting on this retrieval (runtime/confidence.py). The best score
+    in the top match's partition: a filtered, exact or Qdrant search already ranked all its frames,
+    so it is the best of the neighbours found there; a hierarchical one ranked a sample, so the
+    partition is probed (all frames, as the calibration saw them)."""
+    if params.mode == "hierarchical":
+        score = float(memory.partition_best(vector, top.dataset, top.camera))
+    else:
+        score = max(float(n.score) for n in neighbours if (n.dataset, n.camera) == (top.dataset, top.camera))
     calibration = memory.calibration(top.dataset, top.camera)
     found = margin(calibration, score)
     return Confidence(
@@ -148,7 +154,7 @@ def decision_confidence(memory: Memory, vector: np.ndarray, top: Neighbour, snip
         None if found is None else round(found, 4),
         p_value(calibration, score),
         round(agreement(snips, chosen), 6),
-        min_confidence,
+        params.min_confidence,
         top.dataset,
         top.camera,
     )
