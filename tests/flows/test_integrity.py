@@ -183,13 +183,24 @@ def test_a_full_disk_during_an_ingest_exits_4_naming_the_file(fixtures_dir, tmp_
 @pytest.mark.parametrize("point", ["ingest:unify", "ingest:staged"])
 def test_ctrl_c_exits_130_saying_interrupted_wherever_it_lands(fixtures_dir, tmp_path, prefect_harness, point):
     import os
+    import signal
     import subprocess
     import sys
 
     root = tmp_path / "root"
     env = {**os.environ, "PREFECT_API_URL": prefect_harness, "RTCACHE_KILL_AT": point, "RTCACHE_KILL_SIGNAL": "INT"}
     cmd = [sys.executable, "-m", "flows.cli", "ingest", "--source", str(builder(fixtures_dir, A)), "--root", str(root)]
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    # a suite started in the background of a shell without job control inherits SIGINT ignored, and a
+    # Python started with SIGINT ignored installs no KeyboardInterrupt handler: give the child the
+    # default disposition a terminal's Ctrl-C finds
+    done = subprocess.run(
+        cmd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     lines = [line for line in done.stderr.splitlines() if line.startswith("rtcache")]
     assert done.returncode == 130 and lines == ["rtcache: interrupted"], (done.returncode, done.stderr[-800:])
     assert not list_versions(root)
