@@ -10,10 +10,8 @@ paired comparison with the default's. Report the chosen one on other seeds (benc
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
-import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -24,6 +22,7 @@ os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("PREFECT_LOGGING_LEVEL", "ERROR")
 
 from bench._report import print_result
+from bench._sim import prepared_memory, sim_parser
 
 VARIANTS = (
     "default,beta=0.1,beta=2,latent=4,latent=16,retrieved_fraction=0,retrieved_fraction=0.1,retrieved_fraction=0.5,"
@@ -43,29 +42,14 @@ def variant(spec: str, base):
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--root", default=None)
-    parser.add_argument("--encoder", default="pixels")
-    parser.add_argument("--model-dir", default=None)
-    parser.add_argument("--seed", type=int, default=100)
-    parser.add_argument("--trials", type=int, default=4, help="trials per view and object")
-    parser.add_argument("--horizon", type=int, default=3)
-    parser.add_argument("--protocols", default="few-shot,paper")
-    parser.add_argument("--views", default="wrist,side,front")
+    parser = sim_parser(__doc__, protocols="few-shot,paper")
     parser.add_argument("--variants", default=VARIANTS)
-    parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
-    from prefect.testing.utilities import prefect_test_harness
-
     from flows.evaluation.behavior import BR_PARAMS
     from flows.evaluation.config import EvalConfig
     from flows.evaluation.grid import run_grid, summarise
-    from flows.evaluation.memory import eval_model_dir, prepare_memory
 
-    root = args.root or tempfile.mkdtemp(prefix="rtcache-bench-sim-br-")
-    model_dir = eval_model_dir(root, args.encoder, args.model_dir)
-    with prefect_test_harness(server_startup_timeout=120):
-        prepare_memory(root, args.encoder, model_dir)
+    root, model_dir = prepared_memory(args, "rtcache-bench-sim-br-")
     rows = []
     for spec in args.variants.split(","):
         params = variant(spec, BR_PARAMS)

@@ -19,10 +19,8 @@ Pick the threshold on a tuning seed (100), report it on others. The memory is th
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -32,6 +30,7 @@ os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("PREFECT_LOGGING_LEVEL", "ERROR")
 
 from bench._report import print_result
+from bench._sim import prepared_memory, sim_parser
 
 MEASURES = ("margin", "p_value", "score", "agreement")
 
@@ -93,28 +92,12 @@ def below(episodes, threshold) -> dict:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--root", default=None)
-    parser.add_argument("--encoder", default="pixels")
-    parser.add_argument("--model-dir", default=None)
-    parser.add_argument("--seed", type=int, default=100)
-    parser.add_argument("--trials", type=int, default=4, help="trials per view and object")
-    parser.add_argument("--horizon", type=int, default=3)
+    parser = sim_parser(__doc__, protocols="few-shot,paper,zero-shot")
     parser.add_argument("--key", default="image")
     parser.add_argument("--thresholds", default="0,-1,-2", help="--min-confidence values to try")
     parser.add_argument("--fallback", default="stop", help="the fallback of part 2 (hold or stop: both abstain)")
-    parser.add_argument("--protocols", default="few-shot,paper,zero-shot", help="part 2's protocols")
-    parser.add_argument("--views", default="wrist,side,front")
-    parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
-    from prefect.testing.utilities import prefect_test_harness
-
-    from flows.evaluation.memory import eval_model_dir, prepare_memory
-
-    root = args.root or tempfile.mkdtemp(prefix="rtcache-bench-sim-fallback-")
-    model_dir = eval_model_dir(root, args.encoder, args.model_dir)
-    with prefect_test_harness(server_startup_timeout=120):
-        prepare_memory(root, args.encoder, model_dir)
+    root, model_dir = prepared_memory(args, "rtcache-bench-sim-fallback-")
     thresholds = [float(a) for a in args.thresholds.split(",")]
     base = {p: _grid(root, args, model_dir, p) for p in args.protocols.split(",")}
     result = {"encoder": args.encoder, "seed": args.seed, "key": args.key, "trials_per_view": 3 * args.trials}

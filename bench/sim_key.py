@@ -13,10 +13,8 @@ the weight, then report with other seeds.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -26,34 +24,20 @@ os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("PREFECT_LOGGING_LEVEL", "ERROR")
 
 from bench._report import print_result
+from bench._sim import prepared_memory, sim_parser
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--root", default=None)
-    parser.add_argument("--encoder", default="pixels")
-    parser.add_argument("--model-dir", default=None)
-    parser.add_argument("--seed", type=int, default=100)
-    parser.add_argument("--trials", type=int, default=4, help="trials per view and object")
-    parser.add_argument("--horizon", type=int, default=3)
+    parser = sim_parser(__doc__, protocols="few-shot,paper")
     parser.add_argument("--weights", default="0.5,1,2,4", help="state weights to try with the image+state key")
-    parser.add_argument("--protocols", default="few-shot,paper")
     parser.add_argument("--choices", default="best", help="action choices to try: best, mean (paper eq. 5)")
     parser.add_argument("--keys", default="image,image+state", help="keys to try (image+state with every weight)")
     parser.add_argument("--controllers", default="rtcache,vinn")
-    parser.add_argument("--views", default="wrist,side,front")
-    parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
-    from prefect.testing.utilities import prefect_test_harness
-
     from flows.evaluation.config import EvalConfig
     from flows.evaluation.grid import nearest_demo_rows, run_grid, summarise
-    from flows.evaluation.memory import eval_model_dir, prepare_memory
 
-    root = args.root or tempfile.mkdtemp(prefix="rtcache-bench-sim-key-")
-    model_dir = eval_model_dir(root, args.encoder, args.model_dir)
-    with prefect_test_harness(server_startup_timeout=120):
-        prepare_memory(root, args.encoder, model_dir)
+    root, model_dir = prepared_memory(args, "rtcache-bench-sim-key-")
     weights = [float(w) for w in args.weights.split(",")]
     keys = [(key, weight) for key in args.keys.split(",") for weight in ([0.0] if key == "image" else weights)]
     configs = [(key, weight, choice) for key, weight in keys for choice in args.choices.split(",")]
