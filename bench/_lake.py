@@ -78,7 +78,7 @@ def commit_synthetic_lake(root: str, blocks: Iterable[tuple[str, np.ndarray]], s
     from catalog.artifacts import Artifacts, DatasetRecord, EmbeddingsArtifact
     from catalog.drafts import config_hash
     from catalog.versions import VersionDraft, commit_version
-    from lake.files import FileEntry, lake_dir, write_parquet
+    from lake.files import FileEntry, lake_dir, write_table_file
     from schemas.lake import EMBEDDINGS
 
     lake = lake_dir(root)
@@ -90,7 +90,7 @@ def commit_synthetic_lake(root: str, blocks: Iterable[tuple[str, np.ndarray]], s
     def write(table, ds, name, arrow):
         rel = f"data/{table}/dataset={ds}/part-{name}.parquet"
         (lake / rel).parent.mkdir(parents=True, exist_ok=True)
-        size, digest = write_parquet(lake / rel, arrow, compression="none" if table == "embeddings" else "zstd")
+        size, digest = write_table_file(lake / rel, table, arrow)
         files.append(FileEntry(table, ds, rel, arrow.num_rows, size, digest))
 
     total = 0

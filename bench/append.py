@@ -52,7 +52,7 @@ def add_synthetic_background(root: str, frames: int, datasets: int, seed: int = 
     from catalog.artifacts import DatasetRecord
     from catalog.versions import VersionDraft, commit_version
     from lake.ann import AnnParams, write_dataset_segments
-    from lake.files import FileEntry, lake_dir, write_parquet
+    from lake.files import FileEntry, lake_dir, write_table_file
     from schemas.lake import CENTROIDS, EMBEDDINGS, LOCAL_INDEX
     from transforms.sampling import priority, write_mmap_sidecars
     from transforms.tasks import IndexParams
@@ -66,7 +66,7 @@ def add_synthetic_background(root: str, frames: int, datasets: int, seed: int = 
     def write(table, ds, name, arrow):
         rel = f"data/{table}/dataset={ds}/part-{name}.parquet"
         (lake / rel).parent.mkdir(parents=True, exist_ok=True)
-        size, digest = write_parquet(lake / rel, arrow, compression="none" if table != "centroids" else "zstd")
+        size, digest = write_table_file(lake / rel, table, arrow)
         e = FileEntry(table, ds, rel, arrow.num_rows, size, digest)
         files.append(e)
         return e

@@ -1,13 +1,15 @@
 """Retrieval on the lake's real path: a synthetic lake shaped like the real memory (datasets of very
 unequal sizes, tight and diverse, each a mixture of clusters, episodes of 30 temporally correlated
 frames, 2176-d float16 unit vectors, the real schemas with steps and episodes rows), indexed by the
-real index stage (`index_flow`: centroids, samples, sub-centroids, one usearch HNSW per block), then
+real index stage (`index_flow`: centroids, samples, sub-centroids, one ANN segment per block), then
 opened by a fresh process that measures what a controller that restarts waits for.
 
     .venv/bin/python bench/retrieval.py [--sizes 100000,1000000,3000000] [--datasets 20] [--queries 200]
                                         [--recall-queries 50] [--sample-size 5000] [--m 3] [--keep DIR] [--json]
 
-Printed per size, all measured in one run: build (lake write, index stage) and disk; in the fresh
+Printed per size, all measured in one run: build (lake write, index stage) and disk (in all, the
+embeddings, the ANN files, the samples: the local index and its sidecars, a fixed cost per dataset
+and camera, and bytes a frame with and without them); in the fresh
 process: open time, open + first filtered query, p50/p99 of the filtered index query (first pass:
 each query's pages mapped on first touch; warm: the same queries again; unprobed: warm again
 with every routed segment searched in full, so `probe_gain_warm` is the skip's gain) and of a whole
@@ -107,6 +109,34 @@ def frames(rng, clusters, count: int, episode_len: int = 30, spectrum: Spectrum 
     return out
 
 
+class LazyFrames:
+    """A dataset's `frames`, drawn as the lake writer slices them (in order, a file at a time), so a
+    10M-frame lake never holds a dataset's float32 frames at once (its biggest ~2M: 17 GB). The
+    same draws in the same order as `frames`, and the rotation and normalisation are row-wise: the
+    same vectors."""
+
+    def __init__(self, rng, clusters, count: int, spectrum: Spectrum, episode_len: int = 30):
+        self.shape = (int(count), DIM)
+        self._rng, self._clusters, self._spectrum, self._len = rng, clusters, spectrum, episode_len
+        self._drawn, self._served, self._pending = 0, 0, np.zeros((0, DIM), np.float32)
+
+    def __getitem__(self, key: slice) -> np.ndarray:
+        start, stop = key.start or 0, min(key.stop, self.shape[0])
+        if start != self._served:
+            raise ValueError("LazyFrames are read in order")
+        episodes = [self._pending]
+        while self._drawn < stop:
+            n = min(self._len, self.shape[0] - self._drawn)
+            c = self._clusters[self._rng.integers(len(self._clusters))]
+            walk = np.cumsum(0.08 * self._spectrum.draw(self._rng, (n, DIM)), axis=0)
+            episodes.append(c + 0.3 * self._spectrum.draw(self._rng, DIM) + walk)
+            self._drawn += n
+        rows = np.concatenate(episodes)
+        out, self._pending, self._served = rows[: stop - start], rows[stop - start :], stop
+        out = self._spectrum.turn(out)
+        return (out / np.linalg.norm(out, axis=1, keepdims=True)).astype(np.float32)
+
+
 def proc_status_gb() -> dict[str, float]:
     """This process's memory fields of /proc/self/status (the kB ones), in GB; empty off Linux."""
     try:
@@ -169,7 +199,7 @@ def build_lake(root: Path, n: int, datasets: int, seed: int, sample_size: int, s
         spec, rng = synth(n, datasets, seed, shape)
         t = time.perf_counter()
         commit_synthetic_lake(
-            str(root), ((name, frames(rng, clusters, size, spectrum=shape)) for name, size, clusters in spec), seed
+            str(root), ((name, LazyFrames(rng, clusters, size, shape)) for name, size, clusters in spec), seed
         )
         write_s = round(time.perf_counter() - t, 1)
     ensure_api()
@@ -177,14 +207,20 @@ def build_lake(root: Path, n: int, datasets: int, seed: int, sample_size: int, s
     index_flow(root=str(root), encoder=ENCODER, sample_size=sample_size, seed=seed, version=kept)
     index_s = time.perf_counter() - t
     frames_n = sum(r.steps for r in current_version(root).datasets.values())
-    ann = disk_bytes(root / "lake" / "data" / "ann")
+    data = root / "lake" / "data"
+    ann, total = disk_bytes(data / "ann"), disk_bytes(root)
+    samples = disk_bytes(data / "local_index") + disk_bytes(data / "index_mmap")  # fixed per dataset, not per frame
     return {
         "frames": frames_n,
         "write_lake_s": write_s,
         "index_stage_s": round(index_s, 1),
         "index_frames_per_s": round(frames_n / index_s),
-        "disk_gb": round(disk_bytes(root) / 1e9, 2),
+        "disk_gb": round(total / 1e9, 2),
         "ann_disk_gb": round(ann / 1e9, 2),
+        "embeddings_disk_gb": round(disk_bytes(data / "embeddings") / 1e9, 2),
+        "sample_disk_gb": round(samples / 1e9, 2),
+        "disk_bytes_per_frame": round(total / frames_n),
+        "disk_bytes_per_frame_without_samples": round((total - samples) / frames_n),
     }
 
 

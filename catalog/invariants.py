@@ -22,6 +22,7 @@ from typing import Iterable, Optional
 
 from catalog.sql import sql_string_list
 from lake.ann import FILE_KEYS as ANN_FILE_KEYS
+from lake.vectors import read_runs
 from schemas.lake import LAKE_TABLES
 
 TABLE_FILES = set(LAKE_TABLES)  # Parquet files whose footer row count the manifest records
@@ -231,7 +232,21 @@ def ann_problems(lake: Path, tables: dict, artifacts, datasets: Iterable[str]) -
                 for key in ANN_FILE_KEYS:
                     if key in seg and not (lake / seg[key]).exists():
                         damage.append(FileDamage(seg[key], ds, "ann", "missing"))
+            outside = sum(_runs_outside(lake, seg, listed) for seg in segs if "runs" in seg and (lake / seg["runs"]).exists())
+            if outside:
+                violations.append(Violation("ann", ds, f"{encoder} ANN runs naming bytes outside the version's embeddings", outside))
     return violations, damage
+
+
+def _runs_outside(lake: Path, seg: dict, listed: dict) -> int:
+    """How many of a segment's runs (lake/vectors.py) name a file that is not one of the version's
+    embeddings files, or bytes past its recorded size, or a run whose rows do not add up to the segment's."""
+    try:
+        runs, dim = read_runs(lake / seg["runs"])
+    except (ValueError, KeyError, TypeError):
+        return 1
+    bad = sum(1 for r in runs if r.path not in listed or r.offset < 0 or r.offset + r.rows * dim * 2 > listed[r.path].bytes)
+    return bad + int(sum(r.rows for r in runs) != int(seg["rows"]))
 
 
 def verify_lake(lake: Path, version, quick: bool = False) -> dict:

@@ -4,9 +4,14 @@ opened by the runtime (vectors memory-mapped, the compact index read into RAM).
 
 A segment's files, beside each other under data/ann/<encoder>/dataset=<name>/:
 
-    <camera>-<tag>.f16.npy      float16 [rows, dim] unit vectors, (episode, step) order: exact scan
-                                and rescoring (read in place, never copied into the heap)
+    <camera>-<tag>.runs.json    where the segment's float16 rows lie in the embeddings files: runs
+                                of (file, byte offset, rows) of their vector pages (lake/vectors.py),
+                                mapped in place for the exact scan and rescoring; the lake stores
+                                each vector once
+    <camera>-<tag>.f16.npy      instead of the runs, for embeddings files not laid out in place (an
+                                older lake): a float16 [rows, dim] copy, (episode, step) order
     <camera>-<tag>.ids.parquet  episode_id, step_id of each row (same order)
+    <camera>-<tag>.calib.npy    the confidence calibration (`calibration_scores`)
     <camera>-<tag>.ivf          kind "ivf-rabitq" (the default): a faiss IVF over 1-bit RaBitQ codes
                                 of the full vectors (~290 B a row in RAM); a query scans `nprobe`
                                 lists with an 8-bit query, and the best `rescore` rows are rescored
@@ -38,14 +43,16 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from lake.vectors import MappedRows, Run, file_runs, map_runs, read_runs, runs_json
 from schemas.names import check_name, inside
 
 SUBCENTROIDS = 32  # routing centres per block (k-means on its sample)
 # A segment's files as staged FileEntry rows (the index pipeline's output); after the commit they are
 # named by the version's artifacts ("ann"), not listed among its tables.
-ANN_TABLES = ("ann_vectors", "ann_ids", "ann_index", "ann_ivf", "ann_calibration")
+ANN_TABLES = ("ann_vectors", "ann_runs", "ann_ids", "ann_index", "ann_ivf", "ann_calibration")
 SUFFIXES = {
     "ann_vectors": (".f16.npy", "vectors"),
+    "ann_runs": (".runs.json", "runs"),
     "ann_ids": (".ids.parquet", "ids"),
     "ann_index": (".usearch", "index"),
     "ann_ivf": (".ivf", "ivf"),
@@ -107,7 +114,7 @@ def build_hnsw(vectors: np.ndarray, params: AnnParams) -> Any:
         expansion_add=params.expansion_add,
         expansion_search=params.expansion_search,
     )
-    index.add(np.arange(len(vectors), dtype=np.uint64), np.ascontiguousarray(vectors, np.float16), threads=0)
+    index.add(np.arange(len(vectors), dtype=np.uint64), _aligned(np.asarray(vectors, np.float16)), threads=0)
     return index
 
 
@@ -168,6 +175,33 @@ def calibration_scores(vectors: np.ndarray, episode_ids: Sequence[str], queries:
     return np.sort(best).astype(np.float32)
 
 
+def _scan(vectors, q16: np.ndarray, k: int) -> np.ndarray:
+    """Rows of the k best by usearch's SIMD float16 brute force over the mapped rows (each part of
+    rows read in place, merged)."""
+    from usearch.index import MetricKind, search
+
+    parts = vectors.parts if isinstance(vectors, MappedRows) else [vectors]
+    starts = vectors.starts if isinstance(vectors, MappedRows) else [0]
+    keys, dists = [], []
+    for start, part in zip(starts, parts):
+        step = len(part) if part.flags["ALIGNED"] else SCAN_CHUNK
+        for lo in range(0, len(part), step):
+            rows = _aligned(part[lo : lo + step])  # a Parquet page's values may start at an odd byte
+            m = search(rows, q16, min(k, len(rows)), MetricKind.IP, exact=True, threads=0)
+            keys.append(np.asarray(m.keys, np.int64).reshape(-1) + int(start) + lo)
+            dists.append(np.asarray(m.distances, np.float32).reshape(-1))
+    keys, dists = np.concatenate(keys), np.concatenate(dists)
+    return keys[np.argsort(dists, kind="stable")[:k]]
+
+
+SCAN_CHUNK = 8192  # rows copied to an aligned buffer at a time for usearch (~17 MB at 2176-d)
+
+
+def _aligned(x) -> np.ndarray:
+    """float16 rows usearch accepts: C-contiguous and 2-byte aligned (copied only when not)."""
+    return np.require(x, np.float16, ["C_CONTIGUOUS", "ALIGNED"])
+
+
 def _unit_rows(x: np.ndarray) -> np.ndarray:
     x = np.asarray(x, np.float32)
     return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
@@ -191,9 +225,12 @@ def write_segment(
     step_ids: np.ndarray,
     params: AnnParams,
     checksums: Optional[dict[str, tuple[int, str]]] = None,
+    runs: Optional[Sequence[Run]] = None,
 ) -> dict[str, Any]:
     """Write one segment's files at out_dir/base.* (out_dir: the lake, or a staging folder in it);
     returns its artifact record, paths relative to out_dir (the lake-relative paths once published).
+    With `runs` (where `vectors` lie in the embeddings files, lake/vectors.py) the segment names
+    them (.runs.json) and stores no copy; else its rows are written as a .f16.npy.
     `checksums` (when given) receives each file's (bytes, sha256), taken as it is written (the
     usearch file, which usearch writes itself, is hashed right after, from the page cache)."""
     import pyarrow as pa
@@ -203,16 +240,20 @@ def write_segment(
 
     out_dir = Path(out_dir)
     inside(out_dir, base).parent.mkdir(parents=True, exist_ok=True)
-    v16 = np.ascontiguousarray(vectors, np.float16)
+    v16 = vectors if runs is not None else np.ascontiguousarray(vectors, np.float16)
     sums = checksums if checksums is not None else {}
-    with HashingFile(out_dir / f"{base}.f16.npy") as out:
-        np.save(out, v16)
-    sums[f"{base}.f16.npy"] = (out.size, out.digest)
+    stored = ("runs", ".runs.json") if runs is not None else ("vectors", ".f16.npy")
+    with HashingFile(out_dir / f"{base}{stored[1]}") as out:
+        if runs is not None:
+            out.write(runs_json(runs, v16.shape[1]))
+        else:
+            np.save(out, v16)
+    sums[f"{base}{stored[1]}"] = (out.size, out.digest)
     ids = pa.table({"episode_id": pa.array(episode_ids, pa.string()), "step_id": pa.array(np.asarray(step_ids), pa.int32())})
     with HashingFile(out_dir / f"{base}.ids.parquet") as out:
         pq.write_table(ids, out)
     sums[f"{base}.ids.parquet"] = (out.size, out.digest)
-    info: dict[str, Any] = {"vectors": f"{base}.f16.npy", "ids": f"{base}.ids.parquet", "rows": int(len(v16))}
+    info: dict[str, Any] = {stored[0]: f"{base}{stored[1]}", "ids": f"{base}.ids.parquet", "rows": int(len(v16))}
     with HashingFile(out_dir / f"{base}.calib.npy") as out:
         np.save(out, calibration_scores(v16, episode_ids, params.calibration_queries, params.seed))
     sums[f"{base}.calib.npy"] = (out.size, out.digest)
@@ -277,7 +318,10 @@ def write_dataset_segments(
     import pyarrow.parquet as pq
 
     lake = Path(lake)
-    table = pa.concat_tables([pq.read_table(lake / p, columns=["episode_id", "step_id", "camera", "vector"]) for p in paths])
+    blocks = mapped_blocks(lake, sorted(paths))
+    if blocks is None:  # embeddings not laid out in place (an older lake): the segment keeps a copy
+        table = pa.concat_tables([pq.read_table(lake / p, columns=["episode_id", "step_id", "camera", "vector"]) for p in paths])
+        blocks = {cam: (vec, eps, steps, None) for cam, (vec, eps, steps) in block_rows(table).items()}
     out_dir = lake / out_prefix if out_prefix else lake
     return {
         cam: [
@@ -289,10 +333,50 @@ def write_dataset_segments(
                 steps,
                 params,
                 checksums,
+                runs,
             )
         ]
-        for cam, (vec, eps, steps) in block_rows(table).items()
+        for cam, (vec, eps, steps, runs) in blocks.items()
     }
+
+
+def mapped_blocks(lake: Path, paths: Sequence[str]) -> Optional[dict[str, tuple[Any, list[str], np.ndarray, list[Run]]]]:
+    """Per camera, (rows read in place, episode ids, step ids, runs) over the embeddings files in
+    `paths` order, each file's rows of a camera in the file's order; None unless every file is laid
+    out in place (lake/vectors.py) with each camera's rows contiguous, as the embed stage writes them."""
+    import pyarrow.parquet as pq
+
+    per_cam: dict[str, tuple[list, list, list]] = {}
+    dim = None
+    for rel in paths:
+        found = file_runs(lake / rel, rel)
+        if found is None or (dim is not None and found[1] and found[0] != dim):
+            return None
+        dim = found[0] if found[1] else dim
+        keys = pq.read_table(lake / rel, columns=["episode_id", "step_id", "camera"])
+        cams = np.asarray(keys.column("camera").to_pylist(), dtype=object)
+        for cam in sorted(set(cams.tolist())):
+            where = np.flatnonzero(cams == cam)
+            if where[-1] - where[0] + 1 != len(where):
+                return None  # interleaved cameras
+            eps, steps, runs = per_cam.setdefault(cam, ([], [], []))
+            part = keys.slice(int(where[0]), len(where))
+            eps.extend(part.column("episode_id").to_pylist())
+            steps.append(np.asarray(part.column("step_id").to_numpy(), np.int32))
+            runs.extend(_clip(found[1], int(where[0]), int(where[-1]) + 1, dim))
+    return {
+        cam: (map_runs(lake, runs, dim), eps, np.concatenate(steps), runs) for cam, (eps, steps, runs) in sorted(per_cam.items())
+    }
+
+
+def _clip(runs: Sequence[tuple[int, Run]], start: int, stop: int, dim: int) -> list[Run]:
+    """The parts of a file's row-group runs that hold its rows [start, stop)."""
+    out = []
+    for first, run in runs:
+        lo, hi = max(start, first), min(stop, first + run.rows)
+        if lo < hi:
+            out.append(Run(run.path, run.offset + (lo - first) * dim * 2, hi - lo))
+    return out
 
 
 def staged_entries(
@@ -327,6 +411,14 @@ def segments_from_entries(entries) -> dict[str, dict[str, list[dict[str, Any]]]]
         camera = base.rsplit("/", 1)[1].rsplit("-", 1)[0]
         out.setdefault(ds, {}).setdefault(camera, []).append(rec)
     return out
+
+
+def segment_rows(lake: Path, record: dict[str, Any]):
+    """A published segment's float16 rows, read in place: the embeddings files' pages its runs name,
+    or (an older segment) its own .f16.npy, memory-mapped."""
+    if "runs" in record:
+        return map_runs(lake, *read_runs(Path(lake) / record["runs"]))
+    return np.load(Path(lake) / record["vectors"], mmap_mode="r")
 
 
 # --- the runtime's side ------------------------------------------------------------------------------
@@ -371,10 +463,11 @@ class Segment:
 
     @classmethod
     def open(cls, lake: Path, record: dict[str, Any], params: AnnParams) -> "Segment":
-        """A published segment: its record's files under `lake` (nothing but the vectors' map opened now)."""
+        """A published segment: its record's files under `lake` (nothing but the vectors' map opened
+        now: the embeddings files' pages its runs name, or its own .f16.npy)."""
         key = next((k for k in INDEX_KEYS if k in record), None)
         return cls(
-            np.load(lake / record["vectors"], mmap_mode="r"),
+            segment_rows(lake, record),
             replace(params, kind="hnsw") if key == "index" else params,
             ids_path=lake / record["ids"],
             index_path=lake / record[key] if key else None,
@@ -452,10 +545,7 @@ class Segment:
             scores = self._small() @ np.asarray(q, np.float32)
             rows = np.argpartition(-scores, k - 1)[:k] if len(scores) > k else np.arange(len(scores))
             return scores[rows], rows
-        from usearch.index import MetricKind, search
-
-        m = search(self.vectors, np.asarray(q, np.float16), k, MetricKind.IP, exact=True, threads=0)
-        return self._rescore(q, m.keys)
+        return self._rescore(q, _scan(self.vectors, np.asarray(q, np.float16), k))
 
     def search(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """(scores, rows): through the index when the segment has one, else exact. An HNSW's scores

@@ -16,6 +16,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from lake.checksums import HashingFile, file_sha256
+from lake.vectors import LAYOUT as VECTOR_LAYOUT
+from lake.vectors import check_written
 from schemas.lake import LAKE_TABLES
 from schemas.names import check_name, inside
 
@@ -52,6 +54,7 @@ def entry_of(lake: str | Path, table: str, dataset: str, rel: str, rows: int) ->
 
 
 INCOMPRESSIBLE = {"jpeg", "vector"}
+IN_PLACE = {"embeddings", "local_index"}  # tables whose float16 vectors are read in place
 
 
 def lake_dir(root: str | Path) -> Path:
@@ -77,20 +80,33 @@ def write_partition_file(
     path = inside(lake, rel)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp{os.getpid()}")
-    # JPEG bytes and float16 vectors neither compress nor repeat, and their min/max say nothing:
-    # spend no CPU on compression, dictionaries or statistics for them; zstd for everything else
-    compression = {f.name: ("none" if f.name in INCOMPRESSIBLE else "zstd") for f in schema}
-    plain = [f.name for f in schema if f.name not in INCOMPRESSIBLE]
-    size, digest = write_parquet(
-        tmp,
-        arrow,
-        compression=compression,
-        use_dictionary=plain,
-        write_statistics=plain,
-        row_group_size=4096 if table == "frames" else 65536,
-    )
+    size, digest = write_table_file(tmp, table, arrow)
     os.replace(tmp, path)
     return FileEntry(table, dataset, rel, arrow.num_rows, size, digest)
+
+
+def table_options(table: str, schema: pa.Schema) -> dict:
+    """How a lake table's Parquet is written. JPEG bytes and float16 vectors neither compress nor
+    repeat, and their min/max say nothing: no compression, dictionaries or statistics for them; zstd
+    for everything else. Embeddings and local-index samples: one page a row group, so their vectors
+    read in place (lake/vectors.py) and the ANN segments and sample sidecars need no copy of them."""
+    plain = [f.name for f in schema if f.name not in INCOMPRESSIBLE]
+    options = {
+        "compression": {f.name: ("none" if f.name in INCOMPRESSIBLE else "zstd") for f in schema},
+        "use_dictionary": plain,
+        "write_statistics": plain,
+        "row_group_size": 4096 if table == "frames" else 65536,
+    }
+    return {**options, **VECTOR_LAYOUT} if table in IN_PLACE else options
+
+
+def write_table_file(path: str | Path, table: str, arrow: pa.Table) -> tuple[int, str]:
+    """Write `arrow` as a file of lake table `table` (its options above); an embeddings or local-index
+    file is read back through its map and compared (lake/vectors.py `check_written`). Returns (bytes, sha256)."""
+    out = write_parquet(path, arrow, **table_options(table, arrow.schema))
+    if table in IN_PLACE:
+        check_written(Path(path), arrow.column("vector"))
+    return out
 
 
 def write_parquet(path: str | Path, arrow: pa.Table, **options) -> tuple[int, str]:

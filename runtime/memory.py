@@ -29,6 +29,7 @@ import numpy as np
 
 from catalog.artifacts import AnnArtifact, IndexArtifact
 from lake.ann import AnnParams, Segment, subcentroids
+from lake.vectors import Run, map_runs
 from schemas.defaults import DEFAULT_ROUTER, MODES, ROUTERS, SEARCH_K, SEARCH_M, SEARCH_MODE
 from schemas.errors import RTCacheError
 
@@ -211,9 +212,13 @@ class Memory:
 
         if (ds, cam) not in self._local:
             info = self._index_stats.get(ds, {}).get(cam)
-            if not info or "vectors" not in info:
+            if not info or not ({"vectors", "runs"} & set(info)):
                 return None
-            vec = np.load(self._lake() / info["vectors"], mmap_mode="r")
+            vec = (
+                map_runs(self._lake(), [Run(*r) for r in info["runs"]], int(info["dim"]))
+                if "runs" in info
+                else np.load(self._lake() / info["vectors"], mmap_mode="r")
+            )  # the sample's rows in the local-index file itself, or an older sidecar's copy
             ids = pq.read_table(self._lake() / info["ids"])
             self._local[(ds, cam)] = Block(
                 ds, cam, ids.column("episode_id").to_pylist(), np.asarray(ids.column("step_id").to_pylist()), _unit(vec)

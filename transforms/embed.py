@@ -143,7 +143,9 @@ class ToEmbeddingRowsFn(beam.DoFn):
     def process(self, item):
         key, result = item
         group = f"{self._group}|{key.frames_file}"
-        sort_key = f"{key.episode_id}|{key.step_id:08d}|{key.camera}"
+        # camera first: each camera's rows are contiguous in the file, so its ANN segment reads
+        # them in place (lake/vectors.py) instead of keeping a copy
+        sort_key = f"{key.camera}|{key.episode_id}|{key.step_id:08d}"
         if result.inference is None:
             reason = result.example.reason if isinstance(result.example, DecodeFailure) else "no embedding produced"
             yield TableRows(

@@ -41,6 +41,27 @@ def routing_stats(sample: np.ndarray, centroid: np.ndarray) -> dict[str, float]:
     }
 
 
+def _sample_runs(lake: Path, paths: Sequence[str], camera: str, sample) -> Optional[list[list]]:
+    """[[path, byte offset, rows]] of the one local-index file holding `camera`'s sample rows in the
+    sidecar's order, contiguous and laid out in place (lake/vectors.py), so the runtime maps them
+    there; None when no file is (the sidecar then keeps its own .npy)."""
+    import pyarrow.parquet as pq
+
+    from lake.ann import mapped_blocks
+
+    for rel in paths:
+        cams = pq.read_table(lake / rel, columns=["camera"]).column("camera").to_pylist()
+        if camera not in cams:
+            continue
+        blocks = mapped_blocks(lake, [rel]) if set(cams) == {camera} else None
+        if blocks is None or len(cams) != sample.num_rows:
+            return None
+        _, eps, steps, runs = blocks[camera]
+        same = eps == sample.column("episode_id").to_pylist() and np.array_equal(steps, sample.column("step_id").to_numpy())
+        return [[r.path, r.offset, r.rows] for r in runs] if same else None
+    return None
+
+
 def write_mmap_sidecars(lake: str | Path, version_files: Sequence[FileEntry], params: IndexParams) -> dict[str, Any]:
     """Per (dataset, camera) sample: a float16 .npy of vectors (memory-mappable by the runtime) and its
     ids beside it, ordered by priority, plus the routing statistics of the sample against the
@@ -80,11 +101,13 @@ def write_mmap_sidecars(lake: str | Path, version_files: Sequence[FileEntry], pa
             arr = vec.values.to_numpy(zero_copy_only=False).reshape(-1, dim).astype(np.float16)
             base = f"data/index_mmap/{check_name('encoder', params.encoder)}/dataset={check_name('dataset', ds)}/{check_name('camera', cam)}-{tag}"
             inside(lake, base).parent.mkdir(parents=True, exist_ok=True)
-            np.save(lake / f"{base}.npy", arr)
+            runs = _sample_runs(lake, [e.path for e in files if e.dataset == ds], cam, sub)
+            if runs is None:  # the sample's file is not laid out in place (an older lake, a fold): a copy
+                np.save(lake / f"{base}.npy", arr)
             pq.write_table(sub.select(["episode_id", "step_id"]), lake / f"{base}.ids.parquet")
             np.save(lake / f"{base}.centres.npy", subcentroids(arr, params.seed))
             info = {
-                "vectors": f"{base}.npy",
+                **({"runs": runs} if runs is not None else {"vectors": f"{base}.npy"}),
                 "ids": f"{base}.ids.parquet",
                 "centres": f"{base}.centres.npy",
                 "rows": int(arr.shape[0]),

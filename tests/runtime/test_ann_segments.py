@@ -125,7 +125,7 @@ def test_every_segment_carries_its_confidence_calibration_and_an_index_without_i
     from bench._lake import ENCODER
     from catalog.versions import current_version
     from flows.index import index_up_to_date
-    from lake.ann import AnnParams, calibration_scores
+    from lake.ann import AnnParams, calibration_scores, segment_rows
     from transforms.tasks import IndexParams
 
     root, _, _ = indexed
@@ -137,7 +137,7 @@ def test_every_segment_carries_its_confidence_calibration_and_an_index_without_i
         stored = np.load(root / "lake" / seg["calibration"])
         assert listed[seg["calibration"]].sha256 and len(stored) == min(AnnParams().calibration_queries, seg["rows"])
         ids = pq.read_table(root / "lake" / seg["ids"]).column("episode_id").to_pylist()
-        vectors = np.load(root / "lake" / seg["vectors"])
+        vectors = np.asarray(segment_rows(root / "lake", seg))
         np.testing.assert_array_equal(stored, calibration_scores(vectors, ids, AnnParams().calibration_queries, 0))
     params = IndexParams(encoder=ENCODER, sample_size=300, sampling="random", seed=0)
     assert index_up_to_date(version, params)

@@ -126,6 +126,7 @@ def test_index_writes_ann_segments_that_open_memory_mapped_and_cover_every_frame
     import pyarrow.parquet as pq
 
     from catalog.versions import current_version
+    from lake.ann import segment_rows
     from runtime.memory import Memory
 
     v = current_version(memory_root)
@@ -140,14 +141,31 @@ def test_index_writes_ann_segments_that_open_memory_mapped_and_cover_every_frame
             for seg in segs:
                 t = pq.read_table(memory_root / "lake" / seg["ids"])
                 seen += [(ds, cam, e, s) for e, s in zip(t.column("episode_id").to_pylist(), t.column("step_id").to_pylist())]
-                assert np.load(memory_root / "lake" / seg["vectors"], mmap_mode="r").shape == (
+                assert "vectors" not in seg and segment_rows(memory_root / "lake", seg).shape == (
                     seg["rows"],
                     v.artifacts.embeddings["pixels"].dim,
-                )
+                )  # read in place from the embeddings files: the lake holds one copy of each vector
     assert len(seen) == len(set(seen)) and set(seen) == frames
+    copies = [p for p in (memory_root / "lake").rglob("*.npy") if not p.name.endswith((".centres.npy", ".calib.npy"))]
+    assert not copies  # neither the ANN segments nor the sample sidecars keep a copy of a vector
+    assert all(
+        "runs" in info for cams in v.artifacts.index["pixels"].datasets.values() for info in cams.values() if "ids" in info
+    )
     mem = Memory(str(memory_root), "pixels")
     segs = mem._all_segments()
-    assert all(isinstance(s.vectors, np.memmap) for ss in segs.values() for s in ss)  # mapped, not copied
+    parts = [p for ss in segs.values() for s in ss for p in getattr(s.vectors, "parts", [s.vectors])]
+    assert all(isinstance(p, np.memmap) for p in parts)  # mapped, not copied
+    for (ds, cam), ss in segs.items():  # the mapped rows are the embeddings' vectors, row for row
+        want = query(
+            memory_root,
+            f"SELECT episode_id, step_id, vector FROM embeddings WHERE dataset = '{ds}' AND camera = '{cam}'",
+        ).to_pylist()
+        by_key = {(r["episode_id"], r["step_id"]): r["vector"] for r in want}
+        for s in ss:
+            eps, steps = s.ids()
+            got = np.asarray(s.vectors, np.float32)
+            expect = np.asarray([by_key[(eps[i], int(steps[i]))] for i in range(len(s))], np.float32)
+            np.testing.assert_array_equal(got, expect)
 
 
 def test_verify_lake_names_a_missing_ann_file(memory_root, tmp_path):
@@ -161,9 +179,9 @@ def test_verify_lake_names_a_missing_ann_file(memory_root, tmp_path):
     shutil.copytree(memory_root, copy)
     assert run_cli(["verify", "--lake", "--root", str(copy), "--json"])[0] == 0
     seg = next(iter(next(iter(current_version(copy).artifacts.ann["pixels"].datasets.values())).values()))[0]
-    (copy / "lake" / seg["vectors"]).unlink()
+    (copy / "lake" / seg["runs"]).unlink()
     code, out, _ = run_cli(["verify", "--lake", "--root", str(copy), "--json"])
-    assert code == 1 and [d["path"] for d in json.loads(out)["damaged_files"]] == [str(copy / "lake" / seg["vectors"])]
+    assert code == 1 and [d["path"] for d in json.loads(out)["damaged_files"]] == [str(copy / "lake" / seg["runs"])]
 
 
 def test_exact_and_filtered_modes_and_camera_filter(memory_root):

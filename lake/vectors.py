@@ -1,0 +1,175 @@
+"""Vectors stored once: the embeddings Parquet, written so that its vector column can be read in place
+as fixed-stride float16 rows, is also the rows the ANN segments rescore and scan (no second copy).
+
+The layout (`LAYOUT`, and the embeddings writers use it): every row group's vector column chunk is
+one uncompressed PLAIN data page without a dictionary. Such a page is a header, the list's levels and
+then the values, rows x dim float16 back to back, so a row group's rows are the last rows*dim*2
+bytes of its column chunk, at offsets the footer gives. `file_runs` checks that a file is laid out so
+(the footer's encodings and sizes, and the page header, parsed, saying that one page fills the
+chunk) and returns its runs; a file that is not (an older lake's, whose pages are 1 MB) is read the
+ordinary way and its segment keeps a copy of its rows. `check_written` reads a just-written file
+back through the map and compares every row, so a writer whose layout changed fails loudly.
+
+Why Parquet and not a side .npy: the embeddings file stays one file with one checksum that DuckDB,
+pyarrow and every reader of the lake read as before (the schema is unchanged); only the page size
+changes. A row group of 16,384 rows (71 MB at 2176-d) is one page that readers decode at once."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+VECTOR_COLUMN = "vector"
+ROW_GROUP_ROWS = 16384
+LAYOUT = {"row_group_size": ROW_GROUP_ROWS, "data_page_size": 1 << 30}  # one page a row group
+MAX_HEADER = 1 << 16  # a page header and the levels before the values: far less than this
+
+
+@dataclass(frozen=True)
+class Run:
+    """`rows` consecutive float16 rows of `dim`, starting `offset` bytes into the lake file `path`."""
+
+    path: str
+    offset: int
+    rows: int
+
+
+def _varint(buf: bytes, pos: int) -> tuple[int, int]:
+    value = shift = 0
+    while True:
+        byte = buf[pos]
+        pos += 1
+        value |= (byte & 0x7F) << shift
+        shift += 7
+        if not byte & 0x80:
+            return value, pos
+
+
+def _page_sizes(buf: bytes) -> Optional[tuple[int, int]]:
+    """(page type, compressed page size) from the first three fields of a Thrift-compact PageHeader
+    (three i32 fields with ids 1, 2, 3: type, uncompressed size, compressed size), None otherwise."""
+    pos, values = 0, []
+    for _ in range(3):
+        if pos >= len(buf) or buf[pos] != 0x15:  # field-id delta 1, type i32
+            return None
+        raw, pos = _varint(buf, pos + 1)
+        values.append((raw >> 1) ^ -(raw & 1))  # zigzag
+    return values[0], values[2]
+
+
+def file_runs(path: Path, rel: str) -> Optional[tuple[int, list[tuple[int, Run]]]]:
+    """(dim, [(first row, Run) per row group]) when the file's vector column is laid out in place,
+    else None."""
+    import pyarrow.parquet as pq
+
+    meta = pq.ParquetFile(path).metadata
+    names = [meta.schema.column(i).path for i in range(meta.num_columns)]
+    col = next((i for i, n in enumerate(names) if n.split(".")[0] == VECTOR_COLUMN), None)
+    if col is None or meta.schema.column(col).physical_type != "FIXED_LEN_BYTE_ARRAY":
+        return None
+    dim, first, out = None, 0, []
+    with open(path, "rb") as handle:
+        for g in range(meta.num_row_groups):
+            rows, chunk = meta.row_group(g).num_rows, meta.row_group(g).column(col)
+            if rows == 0:
+                continue
+            if chunk.compression != "UNCOMPRESSED" or chunk.has_dictionary_page or set(chunk.encodings) - {"PLAIN", "RLE"}:
+                return None
+            if chunk.num_values % rows or (dim is not None and chunk.num_values // rows != dim):
+                return None
+            dim = chunk.num_values // rows
+            handle.seek(chunk.data_page_offset)
+            sizes = _page_sizes(handle.read(64))
+            values = rows * dim * 2
+            header = chunk.total_compressed_size - (sizes[1] if sizes else 0)
+            if sizes is None or sizes[0] != 0 or sizes[1] < values or not 0 < header < MAX_HEADER:
+                return None  # not one V1 data page holding the whole chunk
+            end = chunk.data_page_offset + chunk.total_compressed_size
+            out.append((first, Run(rel, end - values, rows)))
+            first += rows
+    return (dim or 0), out
+
+
+class MappedRows:
+    """A segment's float16 rows as runs of files mapped read-only: row i is row i - starts[j] of
+    part j. Supports what the segment does with an array: len, shape, slices, gathers by row
+    number, and np.asarray (a copy)."""
+
+    def __init__(self, parts: Sequence[np.ndarray], dim: int):
+        self.parts = list(parts)
+        self.starts = np.cumsum([0] + [len(p) for p in self.parts]).astype(np.int64)
+        self.shape = (int(self.starts[-1]), int(dim))
+        self.dtype = np.dtype(np.float16)
+        self.ndim = 2
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, key):
+        if isinstance(key, slice):
+            start, stop, step = key.indices(len(self))
+            return self[np.arange(start, stop, step)] if step != 1 else self._range(start, stop)
+        rows = np.asarray(key, np.int64).reshape(-1)
+        out = np.empty((len(rows), self.shape[1]), np.float16)
+        part = np.searchsorted(self.starts, rows, side="right") - 1
+        for j in np.unique(part):
+            mask = part == j
+            out[mask] = self.parts[j][rows[mask] - self.starts[j]]
+        return out
+
+    def _range(self, start: int, stop: int) -> np.ndarray:
+        pieces = []
+        for j, part in enumerate(self.parts):
+            lo, hi = max(start, self.starts[j]), min(stop, self.starts[j + 1])
+            if lo < hi:
+                pieces.append(part[lo - self.starts[j] : hi - self.starts[j]])
+        return np.concatenate(pieces) if pieces else np.zeros((0, self.shape[1]), np.float16)
+
+    def __array__(self, dtype=None, copy=None):
+        out = self._range(0, len(self))
+        return out if dtype is None else out.astype(dtype)
+
+
+def map_runs(lake: Path, runs: Sequence[Run], dim: int):
+    """The runs' rows read in place: one array when they are one run, else a MappedRows."""
+    maps: dict[str, np.memmap] = {}
+    parts = []
+    for run in runs:
+        if run.path not in maps:
+            maps[run.path] = np.memmap(Path(lake) / run.path, dtype=np.uint8, mode="r")
+        view = maps[run.path][run.offset : run.offset + run.rows * dim * 2]
+        if len(view) != run.rows * dim * 2:
+            raise ValueError(f"{run.path}: shorter than its ANN runs say")
+        parts.append(view.view(np.float16).reshape(run.rows, dim))
+    return parts[0] if len(parts) == 1 else MappedRows(parts, dim)
+
+
+def runs_json(runs: Sequence[Run], dim: int) -> bytes:
+    return json.dumps({"dim": int(dim), "dtype": "float16", "runs": [[r.path, r.offset, r.rows] for r in runs]}).encode()
+
+
+def read_runs(path: Path) -> tuple[list[Run], int]:
+    doc = json.loads(Path(path).read_text())
+    return [Run(str(p), int(o), int(n)) for p, o, n in doc["runs"]], int(doc["dim"])
+
+
+def check_written(path: Path, vectors) -> None:
+    """Raise unless the file just written reads back through its runs as `vectors` (an Arrow list
+    column): the writers' promise that the lake stores each vector once, readable in place."""
+    found = file_runs(Path(path), "")
+    flat = vectors.combine_chunks().flatten().to_numpy(zero_copy_only=False) if len(vectors) else np.zeros(0, np.float16)
+    if found is None:
+        raise RuntimeError(f"{path}: the vector column was not written as one page a row group (pyarrow changed?)")
+    dim, runs = found
+    expect = np.asarray(flat, np.float16).reshape(len(vectors), -1) if len(vectors) else flat.reshape(0, max(dim, 1))
+    got = (
+        np.asarray(map_runs(Path(path).parent, [Run(Path(path).name, r.offset, r.rows) for _, r in runs], dim))
+        if runs
+        else expect[:0]
+    )
+    if got.shape != expect.shape or not np.array_equal(got.view(np.uint16), expect.view(np.uint16)):
+        raise RuntimeError(f"{path}: the vector pages do not read back as the rows written")
