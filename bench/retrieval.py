@@ -198,9 +198,7 @@ def build_lake(root: Path, n: int, datasets: int, seed: int, sample_size: int, s
         shape = Spectrum(spectrum, seed)
         spec, rng = synth(n, datasets, seed, shape)
         t = time.perf_counter()
-        commit_synthetic_lake(
-            str(root), ((name, LazyFrames(rng, clusters, size, shape)) for name, size, clusters in spec), seed
-        )
+        commit_synthetic_lake(str(root), ((name, LazyFrames(rng, clusters, size, shape)) for name, size, clusters in spec), seed)
         write_s = round(time.perf_counter() - t, 1)
     ensure_api()
     t = time.perf_counter()

@@ -234,7 +234,9 @@ def ann_problems(lake: Path, tables: dict, artifacts, datasets: Iterable[str]) -
                         damage.append(FileDamage(seg[key], ds, "ann", "missing"))
             outside = sum(_runs_outside(lake, seg, listed) for seg in segs if "runs" in seg and (lake / seg["runs"]).exists())
             if outside:
-                violations.append(Violation("ann", ds, f"{encoder} ANN runs naming bytes outside the version's embeddings", outside))
+                violations.append(
+                    Violation("ann", ds, f"{encoder} ANN runs naming bytes outside the version's embeddings", outside)
+                )
     return violations, damage
 
 
