@@ -75,7 +75,7 @@ def test_a_flipped_byte_in_a_table_file_is_named_refused_as_a_parent_and_repaire
 
 def test_a_damaged_ann_file_is_named_and_rebuilt_by_repair_then_build(built, fixtures_dir):
     version = current_version(built)
-    ann = next(e for e in version.artifact_files if e.table == "ann" and e.path.endswith(".f16.npy"))
+    ann = next(e for e in version.artifact_files if e.table == "ann" and e.path.endswith(".runs.json"))
     _flip_middle(built / "lake" / ann.path)
     code, report = _verify(built)
     assert code == 1 and report["damaged_files"][0]["path"] == str(built / "lake" / ann.path)
