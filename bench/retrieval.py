@@ -186,7 +186,9 @@ def evict(root: Path) -> int:
     return total
 
 
-def build_lake(root: Path, n: int, datasets: int, seed: int, sample_size: int, spectrum: str = "clusters") -> dict:
+def build_lake(
+    root: Path, n: int, datasets: int, seed: int, sample_size: int, spectrum: str = "clusters", reindex: bool = True
+) -> dict:
     from bench._lake import ENCODER, commit_synthetic_lake, disk_bytes
     from catalog.versions import current_version
     from flows.index import index_flow
@@ -200,10 +202,12 @@ def build_lake(root: Path, n: int, datasets: int, seed: int, sample_size: int, s
         t = time.perf_counter()
         commit_synthetic_lake(str(root), ((name, LazyFrames(rng, clusters, size, shape)) for name, size, clusters in spec), seed)
         write_s = round(time.perf_counter() - t, 1)
-    ensure_api()
-    t = time.perf_counter()
-    index_flow(root=str(root), encoder=ENCODER, sample_size=sample_size, seed=seed, version=kept)
-    index_s = time.perf_counter() - t
+    index_s = None
+    if reindex or kept is None or ENCODER not in current_version(root).artifacts.ann:
+        ensure_api()
+        t = time.perf_counter()
+        index_flow(root=str(root), encoder=ENCODER, sample_size=sample_size, seed=seed, version=kept)
+        index_s = time.perf_counter() - t
     frames_n = sum(r.steps for r in current_version(root).datasets.values())
     data = root / "lake" / "data"
     ann, total = disk_bytes(data / "ann"), disk_bytes(root)
@@ -211,8 +215,8 @@ def build_lake(root: Path, n: int, datasets: int, seed: int, sample_size: int, s
     return {
         "frames": frames_n,
         "write_lake_s": write_s,
-        "index_stage_s": round(index_s, 1),
-        "index_frames_per_s": round(frames_n / index_s),
+        "index_stage_s": round(index_s, 1) if index_s else None,
+        "index_frames_per_s": round(frames_n / index_s) if index_s else None,
         "disk_gb": round(total / 1e9, 2),
         "ann_disk_gb": round(ann / 1e9, 2),
         "embeddings_disk_gb": round(disk_bytes(data / "embeddings") / 1e9, 2),
@@ -351,6 +355,7 @@ def main(argv=None) -> int:
     p.add_argument("--spectrum", default="clusters", choices=SPECTRA, help="what the synthetic vectors assume (Spectrum)")
     p.add_argument("--evict", action="store_true", help="drop the lake's pages from the page cache before serving")
     p.add_argument("--keep", default=None, help="keep each size's lake under DIR/<size>")
+    p.add_argument("--no-reindex", action="store_true", help="serve a lake kept by an earlier --keep run with its index as it is")
     p.add_argument("--serve", default=None, help=argparse.SUPPRESS)  # the fresh process
     p.add_argument("--n", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--json", action="store_true")
@@ -363,7 +368,11 @@ def main(argv=None) -> int:
     for size in (int(x) for x in a.sizes.split(",")):
         work = Path(a.keep) / str(size) if a.keep else Path(tempfile.mkdtemp(prefix=f"rtcache-retrieval-{size}-"))
         try:
-            row = {"n": size, "spectrum": a.spectrum, **build_lake(work, size, a.datasets, a.seed, a.sample_size, a.spectrum)}
+            row = {
+                "n": size,
+                "spectrum": a.spectrum,
+                **build_lake(work, size, a.datasets, a.seed, a.sample_size, a.spectrum, not a.no_reindex),
+            }
             if a.evict:
                 row["evicted_gb"] = round(evict(work) / 1e9, 2)
             child = subprocess.run(

@@ -43,7 +43,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from lake.vectors import MappedRows, Run, file_runs, map_runs, read_runs, runs_json
+from lake.vectors import MappedRows, Run, file_runs, map_runs, random_access, read_runs, runs_json, will_need
 from schemas.names import check_name, inside
 
 SUBCENTROIDS = 32  # routing centres per block (k-means on its sample)
@@ -184,8 +184,9 @@ def _scan(vectors, q16: np.ndarray, k: int) -> np.ndarray:
     starts = vectors.starts if isinstance(vectors, MappedRows) else [0]
     keys, dists = [], []
     for start, part in zip(starts, parts):
-        step = len(part) if part.flags["ALIGNED"] else SCAN_CHUNK
+        step = SCAN_CHUNK
         for lo in range(0, len(part), step):
+            will_need(part[lo : lo + step])  # read ahead: the map is advised random for rescoring
             rows = _aligned(part[lo : lo + step])  # a Parquet page's values may start at an odd byte
             m = search(rows, q16, min(k, len(rows)), MetricKind.IP, exact=True, threads=0)
             keys.append(np.asarray(m.keys, np.int64).reshape(-1) + int(start) + lo)
@@ -418,7 +419,9 @@ def segment_rows(lake: Path, record: dict[str, Any]):
     or (an older segment) its own .f16.npy, memory-mapped."""
     if "runs" in record:
         return map_runs(lake, *read_runs(Path(lake) / record["runs"]))
-    return np.load(Path(lake) / record["vectors"], mmap_mode="r")
+    rows = np.load(Path(lake) / record["vectors"], mmap_mode="r")
+    random_access(rows)
+    return rows
 
 
 # --- the runtime's side ------------------------------------------------------------------------------

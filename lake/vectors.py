@@ -17,6 +17,7 @@ changes. A row group of 16,384 rows (71 MB at 2176-d) is one page that readers d
 from __future__ import annotations
 
 import json
+import mmap
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence
@@ -134,18 +135,44 @@ class MappedRows:
         return out if dtype is None else out.astype(dtype)
 
 
-def map_runs(lake: Path, runs: Sequence[Run], dim: int):
-    """The runs' rows read in place: one array when they are one run, else a MappedRows."""
+def map_runs(lake: Path, runs: Sequence[Run], dim: int, random: bool = True):
+    """The runs' rows read in place: one array when they are one run, else a MappedRows. `random`
+    (a segment's rows, gathered a few hundred at a time): the maps are advised MADV_RANDOM."""
     maps: dict[str, np.memmap] = {}
     parts = []
     for run in runs:
         if run.path not in maps:
             maps[run.path] = np.memmap(Path(lake) / run.path, dtype=np.uint8, mode="r")
+            if random:
+                random_access(maps[run.path])
         view = maps[run.path][run.offset : run.offset + run.rows * dim * 2]
         if len(view) != run.rows * dim * 2:
             raise ValueError(f"{run.path}: shorter than its ANN runs say")
         parts.append(view.view(np.float16).reshape(run.rows, dim))
     return parts[0] if len(parts) == 1 else MappedRows(parts, dim)
+
+
+def random_access(array) -> None:
+    """madvise(MADV_RANDOM) on the file map behind `array` (a np.memmap or a view of one): a page
+    fault then reads that page, not the kernel's readahead window around it. Rescoring gathers ~300
+    scattered rows a query; with readahead each fault read up to hundreds of KB, and at 10M frames
+    (43.5 GB of vectors against 24 GB of RAM) those reads evicted the pages the next query needed:
+    the same query answered in 5 ms run twice in a row but in 70-400 ms in the bench's passes."""
+    mm = getattr(array, "_mmap", None)
+    if mm is not None and hasattr(mm, "madvise"):
+        mm.madvise(mmap.MADV_RANDOM)
+
+
+def will_need(array) -> None:
+    """madvise(MADV_WILLNEED) on the pages under `array` (a view of a np.memmap): the kernel reads
+    them ahead, asynchronously, before a sequential scan of a map advised MADV_RANDOM."""
+    mm = getattr(array, "_mmap", None)
+    if mm is None or not hasattr(mm, "madvise") or array.size == 0:
+        return
+    base = np.frombuffer(mm, np.uint8).__array_interface__["data"][0]
+    start = array.__array_interface__["data"][0] - base
+    lo = start // mmap.PAGESIZE * mmap.PAGESIZE
+    mm.madvise(mmap.MADV_WILLNEED, lo, min(start + array.nbytes, len(mm)) - lo)
 
 
 def runs_json(runs: Sequence[Run], dim: int) -> bytes:

@@ -215,7 +215,7 @@ class Memory:
             if not info or not ({"vectors", "runs"} & set(info)):
                 return None
             vec = (
-                map_runs(self._lake(), [Run(*r) for r in info["runs"]], int(info["dim"]))
+                map_runs(self._lake(), [Run(*r) for r in info["runs"]], int(info["dim"]), random=False)
                 if "runs" in info
                 else np.load(self._lake() / info["vectors"], mmap_mode="r")
             )  # the sample's rows in the local-index file itself, or an older sidecar's copy

@@ -63,10 +63,11 @@ def _sample_runs(lake: Path, paths: Sequence[str], camera: str, sample) -> Optio
 
 
 def write_mmap_sidecars(lake: str | Path, version_files: Sequence[FileEntry], params: IndexParams) -> dict[str, Any]:
-    """Per (dataset, camera) sample: a float16 .npy of vectors (memory-mappable by the runtime) and its
-    ids beside it, ordered by priority, plus the routing statistics of the sample against the
+    """Per (dataset, camera) sample: where its vectors lie in the local-index file (`runs`, mapped in
+    place by the runtime; a float16 .npy copy when that file is not laid out so) and its ids beside
+    it, ordered by priority, plus the routing statistics of the sample against the
     centroid when the files hold it, and the sample's k-means centres (the sub-centroid router's).
-    Returns {dataset: {camera: {vectors, ids, rows, dim, route_*}}};
+    Returns {dataset: {camera: {runs or vectors, ids, centres, rows, dim, route_*}}};
     the dataset-wide routing statistics (all cameras' samples against the dataset centroid) are
     under the key "_dataset"."""
     import pyarrow as pa
