@@ -43,7 +43,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from lake.vectors import MappedRows, Run, file_runs, map_runs, random_access, read_runs, runs_json, will_need
+from lake.vectors import MappedRows, Run, file_runs, map_runs, random_access, read_runs, runs_json, sequential
 from schemas.names import check_name, inside
 
 SUBCENTROIDS = 32  # routing centres per block (k-means on its sample)
@@ -184,13 +184,12 @@ def _scan(vectors, q16: np.ndarray, k: int) -> np.ndarray:
     starts = vectors.starts if isinstance(vectors, MappedRows) else [0]
     keys, dists = [], []
     for start, part in zip(starts, parts):
-        step = SCAN_CHUNK
-        for lo in range(0, len(part), step):
-            will_need(part[lo : lo + step])  # read ahead: the map is advised random for rescoring
-            rows = _aligned(part[lo : lo + step])  # a Parquet page's values may start at an odd byte
-            m = search(rows, q16, min(k, len(rows)), MetricKind.IP, exact=True, threads=0)
-            keys.append(np.asarray(m.keys, np.int64).reshape(-1) + int(start) + lo)
-            dists.append(np.asarray(m.distances, np.float32).reshape(-1))
+        with sequential(part):  # readahead on while it is read in order (the map is random for rescoring)
+            for lo in range(0, len(part), SCAN_CHUNK):
+                rows = _aligned(part[lo : lo + SCAN_CHUNK])  # a Parquet page's values may start at an odd byte
+                m = search(rows, q16, min(k, len(rows)), MetricKind.IP, exact=True, threads=0)
+                keys.append(np.asarray(m.keys, np.int64).reshape(-1) + int(start) + lo)
+                dists.append(np.asarray(m.distances, np.float32).reshape(-1))
     keys, dists = np.concatenate(keys), np.concatenate(dists)
     return keys[np.argsort(dists, kind="stable")[:k]]
 

@@ -16,6 +16,7 @@ changes. A row group of 16,384 rows (71 MB at 2176-d) is one page that readers d
 
 from __future__ import annotations
 
+import contextlib
 import json
 import mmap
 from dataclasses import dataclass
@@ -163,16 +164,24 @@ def random_access(array) -> None:
         mm.madvise(mmap.MADV_RANDOM)
 
 
-def will_need(array) -> None:
-    """madvise(MADV_WILLNEED) on the pages under `array` (a view of a np.memmap): the kernel reads
-    them ahead, asynchronously, before a sequential scan of a map advised MADV_RANDOM."""
+@contextlib.contextmanager
+def sequential(array):
+    """The pages under `array` (a view of a np.memmap) advised MADV_SEQUENTIAL while a scan reads
+    them in order (readahead on), then MADV_RANDOM again (`random_access`). Measured at 10M: an exact
+    scan of a map left random read ~70 MB/s, page by page."""
     mm = getattr(array, "_mmap", None)
     if mm is None or not hasattr(mm, "madvise") or array.size == 0:
+        yield
         return
     base = np.frombuffer(mm, np.uint8).__array_interface__["data"][0]
     start = array.__array_interface__["data"][0] - base
     lo = start // mmap.PAGESIZE * mmap.PAGESIZE
-    mm.madvise(mmap.MADV_WILLNEED, lo, min(start + array.nbytes, len(mm)) - lo)
+    length = min(start + array.nbytes, len(mm)) - lo
+    mm.madvise(mmap.MADV_SEQUENTIAL, lo, length)
+    try:
+        yield
+    finally:
+        mm.madvise(mmap.MADV_RANDOM, lo, length)
 
 
 def runs_json(runs: Sequence[Run], dim: int) -> bytes:
