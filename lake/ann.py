@@ -15,7 +15,7 @@ A segment's files, beside each other under data/ann/<encoder>/dataset=<name>/:
     <camera>-<tag>.ivf          kind "ivf-rabitq" (the default): a faiss IVF over 1-bit RaBitQ codes
                                 of the full vectors (~290 B a row in RAM); a query scans `nprobe`
                                 lists with an 8-bit query, and the best `rescore` rows are rescored
-                                exactly from the .f16.npy
+                                exactly from the mapped float16 rows
     <camera>-<tag>.usearch      kind "hnsw": usearch HNSW in float16 (~9 KB a row with its own copy
                                 of the vectors; the earlier default, kept as an option)
 
@@ -413,14 +413,31 @@ def segments_from_entries(entries) -> dict[str, dict[str, list[dict[str, Any]]]]
     return out
 
 
-def segment_rows(lake: Path, record: dict[str, Any]):
+def segment_rows(lake: Path, record: dict[str, Any], random: bool = False):
     """A published segment's float16 rows, read in place: the embeddings files' pages its runs name,
-    or (an older segment) its own .f16.npy, memory-mapped."""
+    or (an older segment) its own .f16.npy, memory-mapped (advised MADV_RANDOM when `random`)."""
     if "runs" in record:
-        return map_runs(lake, *read_runs(Path(lake) / record["runs"]))
+        runs, dim = read_runs(Path(lake) / record["runs"])
+        return map_runs(lake, runs, dim, random)
     rows = np.load(Path(lake) / record["vectors"], mmap_mode="r")
-    random_access(rows)
+    if random:
+        random_access(rows)
     return rows
+
+
+def random_reads(vector_bytes: int) -> bool:
+    """Whether a memory's maps should be advised MADV_RANDOM: when its vectors exceed 3/4 of this
+    machine's RAM. Measured: at 10M frames (43.5 GB of vectors, 24 GiB of RAM) readahead around each
+    scattered rescoring fault evicted the next query's pages (warm p50 370 ms; advised random 12.2
+    ms); at 1M (4.4 GB, all cached) readahead helps, and advised random the first pass's p50 went
+    from 4.1 to 32 ms and the p99 after 100 queries from 6.9 to 56 ms."""
+    import os
+
+    try:
+        ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return False
+    return vector_bytes > 0.75 * ram
 
 
 # --- the runtime's side ------------------------------------------------------------------------------
@@ -464,12 +481,13 @@ class Segment:
         self._f32: Optional[np.ndarray] = None
 
     @classmethod
-    def open(cls, lake: Path, record: dict[str, Any], params: AnnParams) -> "Segment":
+    def open(cls, lake: Path, record: dict[str, Any], params: AnnParams, random: bool = False) -> "Segment":
         """A published segment: its record's files under `lake` (nothing but the vectors' map opened
-        now: the embeddings files' pages its runs name, or its own .f16.npy)."""
+        now: the embeddings files' pages its runs name, or its own .f16.npy). `random`: advise the
+        maps MADV_RANDOM (lake/vectors.py `random_access`; the memory decides, `random_reads`)."""
         key = next((k for k in INDEX_KEYS if k in record), None)
         return cls(
-            segment_rows(lake, record),
+            segment_rows(lake, record, random),
             replace(params, kind="hnsw") if key == "index" else params,
             ids_path=lake / record["ids"],
             index_path=lake / record[key] if key else None,

@@ -136,9 +136,9 @@ class MappedRows:
         return out if dtype is None else out.astype(dtype)
 
 
-def map_runs(lake: Path, runs: Sequence[Run], dim: int, random: bool = True):
+def map_runs(lake: Path, runs: Sequence[Run], dim: int, random: bool = False):
     """The runs' rows read in place: one array when they are one run, else a MappedRows. `random`
-    (a segment's rows, gathered a few hundred at a time): the maps are advised MADV_RANDOM."""
+    (a memory larger than RAM, lake/ann.py `random_reads`): the maps are advised MADV_RANDOM."""
     maps: dict[str, np.memmap] = {}
     parts = []
     for run in runs:

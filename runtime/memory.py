@@ -28,7 +28,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from catalog.artifacts import AnnArtifact, IndexArtifact
-from lake.ann import AnnParams, Segment, subcentroids
+from lake.ann import AnnParams, Segment, random_reads, subcentroids
 from lake.vectors import Run, map_runs
 from schemas.defaults import DEFAULT_ROUTER, MODES, ROUTERS, SEARCH_K, SEARCH_M, SEARCH_MODE
 from schemas.errors import RTCacheError
@@ -178,9 +178,10 @@ class Memory:
             return self._segments
         if self._ann:
             lake = self._lake()
+            random = random_reads(sum(f.bytes for f in self.version.files("embeddings")))
             for ds, cams in sorted(self._ann.datasets.items()):
                 for cam, recs in sorted(cams.items()):
-                    self._segments[(ds, cam)] = [Segment.open(lake, r, self.ann_params) for r in recs]
+                    self._segments[(ds, cam)] = [Segment.open(lake, r, self.ann_params, random) for r in recs]
         else:
             self._segments_from_embeddings()
         self._all_loaded = True
@@ -215,7 +216,7 @@ class Memory:
             if not info or not ({"vectors", "runs"} & set(info)):
                 return None
             vec = (
-                map_runs(self._lake(), [Run(*r) for r in info["runs"]], int(info["dim"]), random=False)
+                map_runs(self._lake(), [Run(*r) for r in info["runs"]], int(info["dim"]))
                 if "runs" in info
                 else np.load(self._lake() / info["vectors"], mmap_mode="r")
             )  # the sample's rows in the local-index file itself, or an older sidecar's copy

@@ -154,3 +154,17 @@ def test_verify_counts_runs_that_name_bytes_outside_the_versions_embeddings(tmp_
     assert _runs_outside(tmp_path, seg, {}) == 1  # the file is not the version's
     assert _runs_outside(tmp_path, seg, {"e.parquet": FileEntry("embeddings", "d", "e.parquet", 3000, 1000, "")}) == 1
     assert _runs_outside(tmp_path, {**seg, "rows": 2999}, {"e.parquet": entry}) == 1  # rows do not add up
+
+
+def test_maps_are_advised_random_only_for_a_memory_larger_than_ram(tmp_path):
+    from lake.ann import AnnParams, Segment, random_reads, write_dataset_segments
+    from lake.files import write_table_file
+
+    assert not random_reads(0) and random_reads(1 << 60)
+    table, vec = _embeddings(3000)
+    write_table_file(tmp_path / "e.parquet", "embeddings", table)
+    rec = write_dataset_segments(tmp_path, "x", "d", ["e.parquet"], "t", AnnParams(min_rows=1000))["front"][0]
+    q = vec[7].astype(np.float32) / np.linalg.norm(vec[7].astype(np.float32))
+    plain, advised = (Segment.open(tmp_path, rec, AnnParams(min_rows=1000), random=r) for r in (False, True))
+    np.testing.assert_array_equal(np.asarray(plain.vectors), np.asarray(advised.vectors))
+    assert plain.exact(q, 5)[1].tolist() == advised.exact(q, 5)[1].tolist() and 7 in advised.search(q, 5)[1]
