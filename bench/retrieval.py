@@ -279,10 +279,15 @@ def serve(
     out["index_ram_bytes_per_frame"] = round(index_bytes / n, 1)  # codes + lists + ids (the IVF file is read whole)
     records = LakeRecordStore(root)
     whole, hier_ms, hier = [], [], []
+    # each mode in a pass of its own, like the warm index pass: interleaved, each query's hierarchical
+    # search (float32 samples of every routed dataset) evicted from the CPU's caches what the next
+    # whole search reads, which measured the two modes' interference, not either (3M: 6.16 ms
+    # interleaved, 5.38 in its own pass)
     for q in qs:
         t = time.perf_counter()
         search_vector(mem, records, q, SearchParams(k=50, m=m, n=3, mode="filtered", camera="front"))
         whole.append((time.perf_counter() - t) * 1e3)
+    for q in qs:
         t = time.perf_counter()
         got, _ = mem.search(q, k=50, m=m, mode="hierarchical", camera="front")
         hier_ms.append((time.perf_counter() - t) * 1e3)

@@ -13,9 +13,10 @@ A segment's files, beside each other under data/ann/<encoder>/dataset=<name>/:
     <camera>-<tag>.ids.parquet  episode_id, step_id of each row (same order)
     <camera>-<tag>.calib.npy    the confidence calibration (`calibration_scores`)
     <camera>-<tag>.ivf          kind "ivf-rabitq" (the default): a faiss IVF over 1-bit RaBitQ codes
-                                of the full vectors (~290 B a row in RAM); a query scans `nprobe`
-                                lists with an 8-bit query, and the best `rescore` rows are rescored
-                                exactly from the mapped float16 rows
+                                of the full vectors (~290 B a row in RAM) in faiss's fast-scan
+                                layout; a query scans `nprobe` lists with an 8-bit query, and the
+                                best `rescore` rows are rescored exactly from the mapped float16
+                                rows. A file in the plain layout (an older index) is read as well
     <camera>-<tag>.usearch      kind "hnsw": usearch HNSW in float16 (~9 KB a row with its own copy
                                 of the vectors; the earlier default, kept as an option)
 
@@ -37,6 +38,7 @@ only (no Beam)."""
 from __future__ import annotations
 
 import hashlib
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Optional, Sequence
@@ -76,8 +78,8 @@ class AnnParams:
     lists_per_sqrt: float = 1.0  # IVF lists = sqrt(rows) (at most rows / 39: k-means wants 39 points a list)
     kmeans_iterations: int = 10
     nprobe: int = 32  # IVF lists scanned per query
-    probe_nprobe: int = 4  # lists of the probe that decides whether a segment is searched
-    probe_candidates: int = 10  # its best codes, rescored: the probe's bound is their best exact score
+    probe_nprobe: int = 1  # lists of the probe that decides whether a segment is searched
+    probe_candidates: int = 4  # its best codes, rescored: the probe's bound is their best exact score
     rescore: int = 300  # candidates rescored from the float16 vectors (>= k)
     query_bits: int = 8  # RaBitQ: the query quantized to 8 bits (faster scan, same recall)
     seed: int = 0  # k-means of the IVF lists and the calibration's draw of held-out frames
@@ -95,7 +97,7 @@ class AnnParams:
     def key(self) -> str:
         if self.kind == "hnsw":
             return f"usearch-hnsw-f16|M{self.connectivity}|efc{self.expansion_add}|min{self.min_rows}"
-        return f"faiss-ivf-rabitq1|lists{self.lists_per_sqrt:g}sqrt|it{self.kmeans_iterations}|seed{self.seed}|min{self.min_rows}"
+        return f"faiss-ivf-rabitq1-fastscan|lists{self.lists_per_sqrt:g}sqrt|it{self.kmeans_iterations}|seed{self.seed}|min{self.min_rows}"
 
     def lists(self, rows: int) -> int:
         return max(1, min(int(round(self.lists_per_sqrt * np.sqrt(rows))), rows // 39))
@@ -120,13 +122,16 @@ def build_hnsw(vectors: np.ndarray, params: AnnParams) -> Any:
 
 def build_ivf(vectors: np.ndarray, params: AnnParams) -> Any:
     """A faiss IVF over 1-bit RaBitQ codes of `vectors` (unit rows), inner product; row i has id i.
-    The lists are k-means centres of a seeded sample of 39 rows a list (all rows when fewer)."""
+    The lists are k-means centres of a seeded sample of 39 rows a list (all rows when fewer). The
+    codes are in faiss's fast-scan layout (blocks of 32 codes scanned by SIMD table lookups), which
+    answers the same candidates as the plain layout (README "Open-X scale")."""
     import faiss
 
     n, dim = vectors.shape
     nlist = params.lists(n)
-    index = faiss.IndexIVFRaBitQ(faiss.IndexFlatIP(dim), dim, nlist, faiss.METRIC_INNER_PRODUCT, True, 1)
+    index = faiss.IndexIVFRaBitQFastScan(faiss.IndexFlatIP(dim), dim, nlist, faiss.METRIC_INNER_PRODUCT, 32, True, 1)
     index.cp.seed, index.cp.niter = params.seed, params.kmeans_iterations
+    index.qb = params.query_bits
     take = min(n, 39 * nlist)  # faiss's floor of points a list; more costs k-means time, not recall
     rows = np.sort(np.random.default_rng(params.seed).choice(n, take, replace=False)) if take < n else slice(None)
     index.train(np.ascontiguousarray(vectors[rows], np.float32))
@@ -443,6 +448,19 @@ def random_reads(vector_bytes: int) -> bool:
 # --- the runtime's side ------------------------------------------------------------------------------
 
 
+@contextmanager
+def one_faiss_thread(faiss):
+    """faiss's OpenMP on one thread for this thread's calls (omp_set_num_threads is per thread),
+    restored after. One query's search gains nothing from a second thread and the fast-scan layout
+    lost 2.4x with two (4.1 -> 10.6 ms on a 474k-row segment, 2 cores: the threads contend)."""
+    before = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(1)
+    try:
+        yield
+    finally:
+        faiss.omp_set_num_threads(before)
+
+
 @dataclass(frozen=True)
 class EpisodeIds:
     """Row -> episode id through a dictionary: `names[codes[row]]`."""
@@ -583,16 +601,23 @@ class Segment:
         from usearch.index import MetricKind, search
 
         # ranked by usearch's SIMD float16 scan of the gathered rows (4x numpy's float32 conversion),
-        # the k kept scored in float32 like exact mode's
-        m = search(np.ascontiguousarray(self.vectors[rows]), np.asarray(q, np.float16), k, MetricKind.IP, exact=True, threads=1)
-        return self._rescore(q, rows[np.asarray(m.keys, np.int64)])
+        # the k kept scored in float32 like exact mode's (from the rows gathered, not read again)
+        block = np.ascontiguousarray(self.vectors[rows])
+        m = search(block, np.asarray(q, np.float16), k, MetricKind.IP, exact=True, threads=1)
+        kept = np.sort(np.asarray(m.keys, np.int64))
+        return _scores(block[kept], q), rows[kept]
 
     def _candidates(self, q: np.ndarray, n: int, nprobe: int) -> np.ndarray:
         import faiss
 
-        params = faiss.IVFRaBitQSearchParameters()
-        params.nprobe, params.qb = nprobe, self.params.query_bits
-        _, keys = self.index.search(np.asarray(q, np.float32).reshape(1, -1), min(n, len(self)), params=params)
+        if isinstance(self.index, faiss.IndexIVFFastScan):  # the query's bits are the index's own
+            params = faiss.IVFSearchParameters()
+            params.nprobe = nprobe
+        else:  # a plain IVF-RaBitQ file (an index built before the fast-scan layout)
+            params = faiss.IVFRaBitQSearchParameters()
+            params.nprobe, params.qb = nprobe, self.params.query_bits
+        with one_faiss_thread(faiss):
+            _, keys = self.index.search(np.asarray(q, np.float32).reshape(1, -1), min(n, len(self)), params=params)
         return keys[0][keys[0] >= 0]
 
     def best_score(self, q: np.ndarray) -> float:
@@ -618,6 +643,11 @@ class Segment:
         """Scores of the found rows in float32 (the stored float16 vectors, renormalised, against the
         float32 query): exact mode's scores equal a float32 scan's."""
         rows = np.sort(np.asarray(keys, np.int64))  # ascending: one forward pass over the mapped file
-        stored = np.asarray(self.vectors[rows], np.float32)
-        stored /= np.maximum(np.linalg.norm(stored, axis=1, keepdims=True), 1e-12)
-        return stored @ np.asarray(q, np.float32), rows
+        return _scores(self.vectors[rows], q), rows
+
+
+def _scores(stored16: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """float32 scores of float16 rows, renormalised, against the float32 query."""
+    stored = np.asarray(stored16, np.float32)
+    stored /= np.maximum(np.linalg.norm(stored, axis=1, keepdims=True), 1e-12)
+    return stored @ np.asarray(q, np.float32)

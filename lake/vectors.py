@@ -102,7 +102,9 @@ class MappedRows:
     number, and np.asarray (a copy)."""
 
     def __init__(self, parts: Sequence[np.ndarray], dim: int):
-        self.parts = list(parts)
+        self.parts = list(parts)  # the np.memmap views (lake/ann.py's scan advises their pages)
+        self._views = [np.asarray(p) for p in self.parts]  # the same memory as plain arrays: a gather
+        # through np.memmap's subclass hooks cost ~1 ms a query over a 474k-row segment's 29 parts
         self.starts = np.cumsum([0] + [len(p) for p in self.parts]).astype(np.int64)
         self.shape = (int(self.starts[-1]), int(dim))
         self.dtype = np.dtype(np.float16)
@@ -116,12 +118,20 @@ class MappedRows:
             start, stop, step = key.indices(len(self))
             return self[np.arange(start, stop, step)] if step != 1 else self._range(start, stop)
         rows = np.asarray(key, np.int64).reshape(-1)
+        order = np.argsort(rows, kind="stable") if np.any(rows[1:] < rows[:-1]) else None
+        ranked = rows if order is None else rows[order]
+        if len(ranked) and (ranked[0] < 0 or ranked[-1] >= len(self)):
+            raise IndexError(f"row {ranked[0] if ranked[0] < 0 else ranked[-1]} out of {len(self)}")
         out = np.empty((len(rows), self.shape[1]), np.float16)
-        part = np.searchsorted(self.starts, rows, side="right") - 1
-        for j in np.unique(part):
-            mask = part == j
-            out[mask] = self.parts[j][rows[mask] - self.starts[j]]
-        return out
+        cuts = np.searchsorted(ranked, self.starts)  # rows cuts[j]:cuts[j + 1] lie in part j
+        for j in np.flatnonzero(np.diff(cuts)):
+            lo, hi = cuts[j], cuts[j + 1]
+            out[lo:hi] = self._views[j][ranked[lo:hi] - self.starts[j]]  # (np.take is 100x slower on a map)
+        if order is None:
+            return out
+        back = np.empty_like(out)
+        back[order] = out
+        return back
 
     def _range(self, start: int, stop: int) -> np.ndarray:
         pieces = []

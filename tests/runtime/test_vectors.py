@@ -53,6 +53,12 @@ def test_an_embeddings_file_reads_in_place_row_for_row(tmp_path):
     np.testing.assert_array_equal(np.asarray(rows), vec)
     pick = np.array([0, 5, ROW_GROUP_ROWS - 1, ROW_GROUP_ROWS, 2 * ROW_GROUP_ROWS + 776, 3])  # across parts, any order
     np.testing.assert_array_equal(rows[pick], vec[pick])
+    again = np.array([ROW_GROUP_ROWS + 1, 2, ROW_GROUP_ROWS + 1, 2 * ROW_GROUP_ROWS])  # repeats, unsorted
+    np.testing.assert_array_equal(rows[again], vec[again])
+    assert rows[np.zeros(0, np.int64)].shape == (0, DIM)
+    for outside in (len(vec), -1):  # never a row of another part, never a silent short answer
+        with pytest.raises(IndexError):
+            rows[np.array([3, outside])]
     np.testing.assert_array_equal(rows[ROW_GROUP_ROWS - 10 : ROW_GROUP_ROWS + 10], vec[ROW_GROUP_ROWS - 10 : ROW_GROUP_ROWS + 10])
     assert pq.read_table(tmp_path / "e.parquet").equals(table)  # still an ordinary Parquet file to every reader
 
