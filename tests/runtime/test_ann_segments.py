@@ -147,3 +147,32 @@ def test_every_segment_carries_its_confidence_calibration_and_an_index_without_i
     }
     stale = replace(version, artifacts=version.artifacts.with_ann(ENCODER, replace(ann, datasets=old)))
     assert not index_up_to_date(stale, params)
+
+
+def test_segments_index_in_the_fast_scan_layout_and_a_plain_layout_index_still_searches():
+    import faiss
+
+    from lake.ann import AnnParams, Segment, one_faiss_thread
+
+    rng = np.random.default_rng(3)
+    centers = rng.normal(0, 1, (30, 96)).astype(np.float32)
+    rows = centers[rng.integers(0, 30, 5000)] + 0.4 * rng.normal(0, 1, (5000, 96)).astype(np.float32)
+    rows /= np.linalg.norm(rows, axis=1, keepdims=True)
+    ids = ([f"e{i // 25}" for i in range(5000)], np.arange(5000) % 25)
+    fast = Segment.in_memory(rows, *ids, params=AnnParams())
+    assert isinstance(fast.index, faiss.IndexIVFRaBitQFastScan)
+    plain_index = faiss.IndexIVFRaBitQ(faiss.IndexFlatIP(96), 96, AnnParams().lists(5000), faiss.METRIC_INNER_PRODUCT, True, 1)
+    plain_index.train(rows)
+    plain_index.add(rows)
+    plain = Segment(np.asarray(rows, np.float16), AnnParams(), ids=ids, index=plain_index)
+    queries = rows[rng.choice(5000, 20, replace=False)] + 0.05 * rng.normal(0, 1, (20, 96)).astype(np.float32)
+    for seg in (fast, plain):
+        recall = [
+            len(set(seg.search(q, 20)[1].tolist()) & set(seg.exact(q, 20)[1].tolist())) / 20
+            for q in queries / np.linalg.norm(queries, axis=1, keepdims=True)
+        ]
+        assert np.mean(recall) >= 0.9
+    before = faiss.omp_get_max_threads()
+    with one_faiss_thread(faiss):
+        assert faiss.omp_get_max_threads() == 1
+    assert faiss.omp_get_max_threads() == before
