@@ -451,8 +451,8 @@ def random_reads(vector_bytes: int) -> bool:
 @contextmanager
 def one_faiss_thread(faiss):
     """faiss's OpenMP on one thread for this thread's calls (omp_set_num_threads is per thread),
-    restored after. One query's search gains nothing from a second thread and the fast-scan layout
-    lost 2.4x with two (4.1 -> 10.6 ms on a 474k-row segment, 2 cores: the threads contend)."""
+    restored after. With faiss's default of two here, one query's fast-scan search was 2.4x slower
+    (4.1 -> 10.6 ms on a 474k-row segment, 2 cores)."""
     before = faiss.omp_get_max_threads()
     faiss.omp_set_num_threads(1)
     try:
