@@ -449,10 +449,12 @@ def random_reads(vector_bytes: int) -> bool:
 
 
 @contextmanager
-def one_faiss_thread(faiss):
+def one_faiss_thread():
     """faiss's OpenMP on one thread for this thread's calls (omp_set_num_threads is per thread),
     restored after. With faiss's default of two here, one query's fast-scan search was 2.4x slower
     (4.1 -> 10.6 ms on a 474k-row segment, 2 cores)."""
+    import faiss
+
     before = faiss.omp_get_max_threads()
     faiss.omp_set_num_threads(1)
     try:
@@ -616,7 +618,7 @@ class Segment:
         else:  # a plain IVF-RaBitQ file (an index built before the fast-scan layout)
             params = faiss.IVFRaBitQSearchParameters()
             params.nprobe, params.qb = nprobe, self.params.query_bits
-        with one_faiss_thread(faiss):
+        with one_faiss_thread():
             _, keys = self.index.search(np.asarray(q, np.float32).reshape(1, -1), min(n, len(self)), params=params)
         return keys[0][keys[0] >= 0]
 

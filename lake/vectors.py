@@ -169,9 +169,15 @@ def random_access(array) -> None:
     scattered rows a query; with readahead each fault read up to hundreds of KB, and at 10M frames
     (43.5 GB of vectors against 24 GB of RAM) those reads evicted the pages the next query needed:
     the same query answered in 5 ms run twice in a row but in 70-400 ms in the bench's passes."""
-    mm = getattr(array, "_mmap", None)
-    if mm is not None and hasattr(mm, "madvise"):
+    mm = _file_map(array)
+    if mm is not None:
         mm.madvise(mmap.MADV_RANDOM)
+
+
+def _file_map(array):
+    """The mmap object behind a np.memmap (or a view of one) when it can be advised, else None."""
+    mm = getattr(array, "_mmap", None)
+    return mm if mm is not None and hasattr(mm, "madvise") else None
 
 
 @contextlib.contextmanager
@@ -179,8 +185,8 @@ def sequential(array):
     """The pages under `array` (a view of a np.memmap) advised MADV_SEQUENTIAL while a scan reads
     them in order (readahead on), then MADV_RANDOM again (`random_access`). Measured at 10M: an exact
     scan of a map left random read ~70 MB/s, page by page."""
-    mm = getattr(array, "_mmap", None)
-    if mm is None or not hasattr(mm, "madvise") or array.size == 0:
+    mm = _file_map(array)
+    if mm is None or array.size == 0:
         yield
         return
     base = np.frombuffer(mm, np.uint8).__array_interface__["data"][0]

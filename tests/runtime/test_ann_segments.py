@@ -173,6 +173,6 @@ def test_segments_index_in_the_fast_scan_layout_and_a_plain_layout_index_still_s
         ]
         assert np.mean(recall) >= 0.9
     before = faiss.omp_get_max_threads()
-    with one_faiss_thread(faiss):
+    with one_faiss_thread():
         assert faiss.omp_get_max_threads() == 1
     assert faiss.omp_get_max_threads() == before
