@@ -35,7 +35,7 @@ from bench._report import print_result
 def full_size_embed_ms(frame, repeats: int = 3) -> float:
     """Median wall time (ms) to embed one frame with the full-size architectures, randomly initialised,
     timed inside the same one-BLAS-thread context as the decisions."""
-    from runtime.control import one_blas_thread
+    from lake.threads import one_blas_thread
     from transforms.encoders import load_encoder, resolve_encoder, write_full_size_random_models
 
     d = tempfile.mkdtemp(prefix="rtcache-full-size-")

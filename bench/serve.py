@@ -211,7 +211,7 @@ def image_phase(work: Path, queries: int) -> dict:
 
 
 def main() -> None:
-    from runtime.control import one_blas_thread
+    from lake.threads import one_blas_thread
 
     with one_blas_thread():  # as the server and the sim's rollout run: one BLAS thread
         _main()

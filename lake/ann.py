@@ -38,17 +38,22 @@ only (no Beam)."""
 from __future__ import annotations
 
 import hashlib
-from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from lake.threads import one_blas_thread
 from lake.vectors import MappedRows, Run, file_runs, map_runs, random_access, read_runs, runs_json, sequential
 from schemas.names import check_name, inside
 
 SUBCENTROIDS = 32  # routing centres per block (k-means on its sample)
+# faiss's fast-scan search that splits one query's probed lists over the OpenMP threads (one heap a
+# thread, merged). faiss's default picks a split over queries, which a one-query search cannot use.
+# Measured on the 3M bench's biggest segment alone (474k rows, 2 cores, one query repeated): 4.13 ->
+# 2.57 ms; inside the bench's query mix the warm p50 did not change (4.00 / 4.00 ms, A/B in one process).
+FASTSCAN_IMPLEM = 14
 # A segment's files as staged FileEntry rows (the index pipeline's output); after the commit they are
 # named by the version's artifacts ("ann"), not listed among its tables.
 ANN_TABLES = ("ann_vectors", "ann_runs", "ann_ids", "ann_index", "ann_ivf", "ann_calibration")
@@ -131,7 +136,7 @@ def build_ivf(vectors: np.ndarray, params: AnnParams) -> Any:
     nlist = params.lists(n)
     index = faiss.IndexIVFRaBitQFastScan(faiss.IndexFlatIP(dim), dim, nlist, faiss.METRIC_INNER_PRODUCT, 32, True, 1)
     index.cp.seed, index.cp.niter = params.seed, params.kmeans_iterations
-    index.qb = params.query_bits
+    index.qb, index.implem = params.query_bits, FASTSCAN_IMPLEM
     take = min(n, 39 * nlist)  # faiss's floor of points a list; more costs k-means time, not recall
     rows = np.sort(np.random.default_rng(params.seed).choice(n, take, replace=False)) if take < n else slice(None)
     index.train(np.ascontiguousarray(vectors[rows], np.float32))
@@ -448,21 +453,6 @@ def random_reads(vector_bytes: int) -> bool:
 # --- the runtime's side ------------------------------------------------------------------------------
 
 
-@contextmanager
-def one_faiss_thread():
-    """faiss's OpenMP on one thread for this thread's calls (omp_set_num_threads is per thread),
-    restored after. With faiss's default of two here, one query's fast-scan search was 2.4x slower
-    (4.1 -> 10.6 ms on a 474k-row segment, 2 cores)."""
-    import faiss
-
-    before = faiss.omp_get_max_threads()
-    faiss.omp_set_num_threads(1)
-    try:
-        yield
-    finally:
-        faiss.omp_set_num_threads(before)
-
-
 @dataclass(frozen=True)
 class EpisodeIds:
     """Row -> episode id through a dictionary: `names[codes[row]]`."""
@@ -499,6 +489,7 @@ class Segment:
         self._index_path, self._index = index_path, index
         self._calibration_path, self._calibration = calibration_path, calibration
         self._f32: Optional[np.ndarray] = None
+        self._coarse: Optional[Coarse] = None
 
     @classmethod
     def open(cls, lake: Path, record: dict[str, Any], params: AnnParams, random: bool = False) -> "Segment":
@@ -541,6 +532,8 @@ class Segment:
                 import faiss
 
                 self._index = faiss.read_index(str(self._index_path))
+                if isinstance(self._index, faiss.IndexIVFFastScan):
+                    self._index.implem = FASTSCAN_IMPLEM  # a search setting: not in the file
         return self._index
 
     @property
@@ -587,6 +580,7 @@ class Segment:
             return scores[rows], rows
         return self._rescore(q, _scan(self.vectors, np.asarray(q, np.float16), k))
 
+    @one_blas_thread()  # faiss's threads split the scan: no spinning BLAS workers beside them
     def search(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """(scores, rows): through the index when the segment has one, else exact. An HNSW's scores
         are its float16 distances; an IVF's candidates (the `rescore` best by their codes) are
@@ -618,10 +612,17 @@ class Segment:
         else:  # a plain IVF-RaBitQ file (an index built before the fast-scan layout)
             params = faiss.IVFRaBitQSearchParameters()
             params.nprobe, params.qb = nprobe, self.params.query_bits
-        with one_faiss_thread():
-            _, keys = self.index.search(np.asarray(q, np.float32).reshape(1, -1), min(n, len(self)), params=params)
-        return keys[0][keys[0] >= 0]
+        q32 = np.ascontiguousarray(np.asarray(q, np.float32).reshape(1, -1))
+        if self._coarse is None:
+            self._coarse = Coarse.of(self.index)
+        lists, dis = self._coarse.nearest(q32[0], nprobe)
+        params.nprobe, k = len(lists), min(n, len(self))
+        scores, keys = np.empty(k, np.float32), np.empty(k, np.int64)
+        ptr = faiss.swig_ptr  # the C call: faiss's Python wrapper of search_preassigned takes no params
+        self.index.search_preassigned_c(1, ptr(q32), k, ptr(lists), ptr(dis), ptr(scores), ptr(keys), False, params)
+        return keys[keys >= 0]
 
+    @one_blas_thread()
     def best_score(self, q: np.ndarray) -> float:
         """The segment's best score for q by a cheap probe (HNSW: one neighbour at ef
         `probe_expansion`, ef and not k setting a search's cost; IVF: the `probe_candidates` best codes
@@ -648,8 +649,68 @@ class Segment:
         return _scores(self.vectors[rows], q), rows
 
 
+LO_SCALE = 2048.0  # 2^11: exact to multiply by and divide by
+
+
 def _scores(stored16: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """float32 scores of float16 rows, renormalised, against the float32 query."""
-    stored = np.asarray(stored16, np.float32)
-    stored /= np.maximum(np.linalg.norm(stored, axis=1, keepdims=True), 1e-12)
-    return stored @ np.asarray(q, np.float32)
+    """float32 scores of float16 rows, renormalised, against the float32 query, by numkong's SIMD
+    float16 dot products: the query split into two float16 halves (q = hi + lo, ~22 bits kept), so
+    the scores stay within ~1e-7 of a float32 computation. numpy's float16 -> float32 conversion
+    made the old way 8x slower (50 rows x 2176: 0.25 -> 0.03 ms)."""
+    import numkong
+
+    stored16 = np.ascontiguousarray(stored16, np.float16)
+    if len(stored16) == 0:
+        return np.zeros(0, np.float32)
+    q32 = np.ascontiguousarray(q, np.float32).reshape(-1)
+    hi32 = (q32.view(np.uint32) & np.uint32(0xFFFFE000)).view(np.float32)  # 10 mantissa bits: a float16's
+    # the remainder scaled by 2^11 out of float16's subnormal range (numpy converts subnormals 30x slower)
+    hi, lo = hi32.astype(np.float16), ((q32 - hi32) * LO_SCALE).astype(np.float16)
+    dots = np.asarray(numkong.cdist(hi[None], stored16, "dot")) + np.asarray(numkong.cdist(lo[None], stored16, "dot")) / LO_SCALE
+    norms = np.sqrt(np.asarray(numkong.dot(stored16, stored16)))
+    return (dots.reshape(-1) / np.maximum(norms, 1e-12)).astype(np.float32)
+
+
+COARSE_SLACK = 8  # lists beyond nprobe whose int8 score is checked exactly
+
+
+@dataclass(frozen=True)
+class Coarse:
+    """An IVF's coarse step: which lists a query scans. faiss's flat quantizer reads every centre in
+    float32 for each query (688 x 2176 x 4 B = 6 MB in the 3M bench's biggest segment: 0.27 ms, most
+    of a probe's cost). Here the centres' int8 copy (a scale each) ranks them (numkong's SIMD int8
+    dot products: 0.05 ms), and the nprobe + COARSE_SLACK best are scored exactly in float32 against
+    the quantizer's own centres (read in place): the same lists and the same centre scores the IVF's
+    estimates add to its codes', unless the int8 ranking put a true top-nprobe list below the slack."""
+
+    centres: np.ndarray  # float32 [nlist, dim], a view of the quantizer's storage
+    codes: np.ndarray  # int8 [nlist, dim]
+    scales: np.ndarray  # float32 [nlist]: centre ~= codes * scale
+    owner: Any  # the index whose quantizer `centres` views (kept alive with it)
+
+    @classmethod
+    def of(cls, index) -> "Coarse":
+        import faiss
+
+        quantizer = faiss.downcast_index(index.quantizer)
+        nlist, dim = quantizer.ntotal, quantizer.d
+        centres = faiss.rev_swig_ptr(quantizer.get_xb(), nlist * dim).reshape(nlist, dim)
+        scales = np.maximum(np.abs(centres).max(axis=1), 1e-12) / 127.0
+        codes = np.round(centres / scales[:, None]).astype(np.int8)
+        return cls(centres, codes, scales.astype(np.float32), index)
+
+    def nearest(self, q: np.ndarray, nprobe: int) -> tuple[np.ndarray, np.ndarray]:
+        """(lists, inner products) of the `nprobe` centres nearest `q` (float32 [dim]), best first."""
+        import numkong
+
+        nlist = len(self.codes)
+        wide = min(nlist, nprobe + COARSE_SLACK)
+        if wide < nlist:
+            q8 = np.round(q * (127.0 / max(float(np.abs(q).max()), 1e-12))).astype(np.int8)
+            approx = np.asarray(numkong.cdist(q8[None], self.codes, "dot")).reshape(-1) * self.scales
+            shortlist = np.argpartition(-approx, wide - 1)[:wide]
+        else:
+            shortlist = np.arange(nlist)
+        exact = self.centres[shortlist] @ q
+        best = np.argsort(-exact, kind="stable")[: min(nprobe, nlist)]
+        return shortlist[best].astype(np.int64), exact[best].astype(np.float32)

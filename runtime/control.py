@@ -16,22 +16,6 @@ from runtime.search import SearchParams, StateQuery, search_vector
 from schemas.defaults import VINN_K
 from schemas.errors import RTCacheError
 
-_THREADPOOLS = None
-
-
-def one_blas_thread():
-    """A context in which numpy's BLAS (OpenBLAS) runs on one thread. Its worker threads spin for
-    ~0.1 s after every multi-threaded call, on the same cores as torch's OpenMP pool: in a decision
-    loop that alternates retrieval (numpy) and embedding (torch), that made the embedding after each
-    retrieval ~8x slower (12 -> 100 ms a tiny-model frame, 2 cores, measured). Mat-vec retrieval is
-    memory-bound, so one BLAS thread costs it nothing; torch's own pool is left as it is."""
-    global _THREADPOOLS
-    from threadpoolctl import ThreadpoolController
-
-    if _THREADPOOLS is None:
-        _THREADPOOLS = ThreadpoolController()
-    return _THREADPOOLS.limit(limits=1, user_api="blas")
-
 
 class RTCacheController:
     """Embed the active view's frame, retrieve (hierarchical by default), replay N actions."""

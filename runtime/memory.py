@@ -29,6 +29,7 @@ import numpy as np
 
 from catalog.artifacts import AnnArtifact, IndexArtifact
 from lake.ann import AnnParams, Segment, random_reads, subcentroids
+from lake.threads import one_blas_thread
 from lake.vectors import Run, map_runs
 from schemas.defaults import DEFAULT_ROUTER, MODES, ROUTERS, SEARCH_K, SEARCH_M, SEARCH_MODE
 from schemas.errors import RTCacheError
@@ -400,6 +401,7 @@ class Memory:
             best = max(best, float(seg.exact(q, 1)[0].max()) if probe == float("inf") else probe)
         return best
 
+    @one_blas_thread()  # lake/threads.py: spinning BLAS workers would take the cores faiss's scan splits over
     def search(
         self,
         vector: np.ndarray,

@@ -15,6 +15,7 @@ from typing import Any, Optional
 
 import numpy as np
 
+from lake.threads import one_blas_thread
 from runtime.confidence import MIN_CONFIDENCE, Confidence, agreement, margin, p_value
 from runtime.memory import Memory, Neighbour
 from runtime.records import RecordStore, choose_actions, snippet
@@ -80,6 +81,7 @@ def load_query_image(path: str) -> np.ndarray:
         raise RTCacheError(f"{path}: not a readable image ({str(exc).splitlines()[0]})") from None
 
 
+@one_blas_thread()  # the whole decision on one BLAS thread (lake/threads.py)
 def search_vector(
     memory: Memory,
     records: RecordStore,

@@ -433,7 +433,7 @@ def serve_root(
             flush=True,
         )
 
-    from runtime.control import one_blas_thread
+    from lake.threads import one_blas_thread
 
     with one_blas_thread():  # retrieval is memory-bound: OpenBLAS's spinning workers only take the cores from torch
         asyncio.run(server.run(host, port, ready))

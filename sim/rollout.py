@@ -10,7 +10,7 @@ from typing import Optional
 
 import numpy as np
 
-from runtime.control import one_blas_thread
+from lake.threads import one_blas_thread
 from sim.scene import HZ, MAX_ACTIONS, OBJECT_SPECS, Conditions, PandaScene, classify, expert_action
 
 

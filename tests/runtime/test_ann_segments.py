@@ -152,7 +152,7 @@ def test_every_segment_carries_its_confidence_calibration_and_an_index_without_i
 def test_segments_index_in_the_fast_scan_layout_and_a_plain_layout_index_still_searches():
     import faiss
 
-    from lake.ann import AnnParams, Segment, one_faiss_thread
+    from lake.ann import FASTSCAN_IMPLEM, AnnParams, Segment
 
     rng = np.random.default_rng(3)
     centers = rng.normal(0, 1, (30, 96)).astype(np.float32)
@@ -160,7 +160,7 @@ def test_segments_index_in_the_fast_scan_layout_and_a_plain_layout_index_still_s
     rows /= np.linalg.norm(rows, axis=1, keepdims=True)
     ids = ([f"e{i // 25}" for i in range(5000)], np.arange(5000) % 25)
     fast = Segment.in_memory(rows, *ids, params=AnnParams())
-    assert isinstance(fast.index, faiss.IndexIVFRaBitQFastScan)
+    assert isinstance(fast.index, faiss.IndexIVFRaBitQFastScan) and fast.index.implem == FASTSCAN_IMPLEM
     plain_index = faiss.IndexIVFRaBitQ(faiss.IndexFlatIP(96), 96, AnnParams().lists(5000), faiss.METRIC_INNER_PRODUCT, True, 1)
     plain_index.train(rows)
     plain_index.add(rows)
@@ -172,7 +172,72 @@ def test_segments_index_in_the_fast_scan_layout_and_a_plain_layout_index_still_s
             for q in queries / np.linalg.norm(queries, axis=1, keepdims=True)
         ]
         assert np.mean(recall) >= 0.9
-    before = faiss.omp_get_max_threads()
-    with one_faiss_thread():
-        assert faiss.omp_get_max_threads() == 1
-    assert faiss.omp_get_max_threads() == before
+
+
+def test_the_coarse_step_picks_the_lists_and_centre_scores_faiss_own_quantizer_picks():
+    """The int8 shortlist + exact float32 rescoring (lake/ann.py Coarse) against faiss's flat
+    quantizer: the same lists in the same order with the same inner products, so the candidates of
+    a search through it equal faiss's own search's."""
+    import faiss
+
+    from lake.ann import AnnParams, Coarse, Segment
+
+    rng = np.random.default_rng(5)
+    rows = _unit(rng.normal(0, 1, (40, 96))[rng.integers(0, 40, 6000)] + 0.5 * rng.normal(0, 1, (6000, 96)))
+    seg = Segment.in_memory(rows, [f"e{i // 50}" for i in range(6000)], np.arange(6000) % 50, params=AnnParams())
+    coarse = Coarse.of(seg.index)
+    for q in _unit(rng.normal(0, 1, (25, 96))):
+        for nprobe in (1, 4, 32, seg.index.nlist + 5):
+            lists, dis = coarse.nearest(q, nprobe)
+            want_d, want_l = seg.index.quantizer.search(q[None], min(nprobe, seg.index.nlist))
+            assert lists.tolist() == want_l[0].tolist()
+            np.testing.assert_allclose(dis, want_d[0], atol=1e-6)
+        params = faiss.IVFSearchParameters()
+        params.nprobe = 32
+        _, want = seg.index.search(q[None], 300, params=params)
+        assert set(seg._candidates(q, 300, 32).tolist()) == set(want[0][want[0] >= 0].tolist())
+
+
+def test_scores_match_float64_arithmetic_on_the_stored_float16_rows():
+    """_scores: numkong's float16 dot products with the query split in two halves (hi + lo scaled
+    out of float16's subnormals) stay as close to exact as a float32 computation."""
+    from lake.ann import _scores
+
+    rng = np.random.default_rng(8)
+    stored = _unit(rng.normal(0, 1, (300, 2176))).astype(np.float16)
+    q = _unit(rng.normal(0, 1, 2176) + 0.8 * stored[0].astype(np.float64))
+    q[:4] = [0.0, 1e-9, -3e-5, 1e-6]  # components below float16's normal range
+    exact = stored.astype(np.float64) @ q.astype(np.float64) / np.linalg.norm(stored.astype(np.float64), axis=1)
+    got = _scores(stored, q)
+    assert got.dtype == np.float32 and got.shape == (300,)
+    assert np.max(np.abs(got - exact)) < 1e-6
+    assert _scores(np.zeros((0, 2176), np.float16), q).shape == (0,)
+
+
+def test_numpy_blas_runs_on_one_thread_while_a_search_holds_it_and_nested_holders_do_not_restore_early():
+    from threadpoolctl import ThreadpoolController
+
+    from lake.ann import AnnParams, Segment
+    from lake.threads import one_blas_thread
+
+    def blas_threads():  # numpy's own OpenBLAS (loaded before the limit's controller, as it always is)
+        return [i["num_threads"] for i in ThreadpoolController().info() if i["user_api"] == "blas" and "numpy" in i["filepath"]]
+
+    before = blas_threads()
+    assert before
+    seen = []
+    rows = _unit(np.random.default_rng(2).normal(0, 1, (3000, 96)))
+    seg = Segment.in_memory(rows, [f"e{i // 30}" for i in range(3000)], np.arange(3000) % 30, params=AnnParams())
+    original = seg._candidates
+
+    def watched(*args):
+        seen.append(blas_threads())
+        return original(*args)
+
+    seg._candidates = watched
+    with one_blas_thread():
+        seg.search(rows[0], 10)  # a nested holder inside
+        assert set(blas_threads()) == {1}
+    seg.search(rows[1], 10)
+    assert seen and all(set(s) == {1} for s in seen)
+    assert blas_threads() == before

@@ -1,0 +1,41 @@
+"""The thread pools a search shares its cores with: numpy's BLAS (OpenBLAS) runs on one thread while a
+memory decides or searches, so that faiss's OpenMP threads (the fast-scan search splits one query's
+lists over them, lake/ann.py) and torch's pool have the cores to themselves.
+
+Why: OpenBLAS's worker threads spin for ~0.1 s after every multi-threaded call. Measured on 2 cores:
+beside torch's OpenMP pool they made the embedding after each retrieval ~8x slower (12 -> 100 ms a
+tiny-model frame); beside faiss's two search threads the 3M bench's warm filtered p50 went 4.1 ->
+7.8 ms (one BLAS thread: back to ~4 ms). The searches' mat-vecs (a few hundred rows) are
+memory-bound, so one BLAS thread costs them ~0.05 ms a query.
+
+threadpoolctl sets the limit; the outermost holder in a thread sets it and restores the count found
+when it leaves (nested holders, as a memory's search inside a decision, cost a counter). Measured
+here: a limit set in one thread is not seen by numpy's OpenBLAS in another, so each thread that
+searches holds its own."""
+
+from __future__ import annotations
+
+import threading
+from contextlib import contextmanager
+
+_CONTROLLER = []  # the ThreadpoolController, made on first use (it finds the loaded libraries: ~2 ms)
+_DEPTH = threading.local()
+
+
+@contextmanager
+def one_blas_thread():
+    """numpy's BLAS on one thread while this thread holds the context."""
+    depth = getattr(_DEPTH, "n", 0)
+    _DEPTH.n = depth + 1
+    try:
+        if depth:
+            yield
+            return
+        if not _CONTROLLER:
+            from threadpoolctl import ThreadpoolController
+
+            _CONTROLLER.append(ThreadpoolController())
+        with _CONTROLLER[0].limit(limits=1, user_api="blas"):
+            yield
+    finally:
+        _DEPTH.n = depth
