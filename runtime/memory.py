@@ -360,8 +360,8 @@ class Memory:
     def _knn_segments(self, keys: list[tuple[str, str]], q: np.ndarray, k: int, ann: bool) -> list[Neighbour]:
         """The k best over the segments of `keys` (the router's order). Through the graphs (`ann`),
         the first dataset's segments are searched in full; every other segment is probed first
-        (Segment.best_score: its nearest IVF list, 1.3 ms in a 474k-row segment whose nearest list is
-        a dense one, against 4 ms for its full search) and skipped when its best is below the k-th
+        (Segment.best_score: its nearest IVF list, ~0.2-0.4 ms in a 474k-row segment whose nearest list is
+        a dense one, against ~3 ms for its full search) and skipped when its best is below the k-th
         score already found: nothing it holds could enter the result, up to the
         probe's own error, which recall@k against exact measures (bench/retrieval.py). Routed
         datasets rarely all hold neighbours, so most queries make one full search instead of m."""
