@@ -70,9 +70,14 @@ INDEX_KEYS = ("index", "ivf")  # a segment record's compact index, by kind
 KINDS = ("ivf-rabitq", "hnsw")
 
 
+# AnnParams' fields that only a search reads (no file depends on them)
+SEARCH_FIELDS = ("expansion_search", "probe_expansion", "nprobe", "probe_nprobe", "probe_candidates", "rescore")
+
+
 @dataclass(frozen=True)
 class AnnParams:
-    """How segments are indexed and searched; recorded in the artifact (part of the index's key)."""
+    """How segments are indexed and searched; recorded in the artifact (the build fields are part of
+    the index's key; the search fields, SEARCH_FIELDS, are the code's at search time)."""
 
     kind: str = "ivf-rabitq"
     connectivity: int = 32  # HNSW M
@@ -85,7 +90,7 @@ class AnnParams:
     nprobe: int = 32  # IVF lists scanned per query
     probe_nprobe: int = 1  # lists of the probe that decides whether a segment is searched
     probe_candidates: int = 4  # its best codes, rescored: the probe's bound is their best exact score
-    rescore: int = 300  # candidates rescored from the float16 vectors (>= k)
+    rescore: int = 320  # candidates rescored from the float16 vectors (>= k); 300 held 3M recall@50 at 0.9496
     query_bits: int = 8  # RaBitQ: the query quantized to 8 bits (faster scan, same recall)
     seed: int = 0  # k-means of the IVF lists and the calibration's draw of held-out frames
     calibration_queries: int = 256  # held-out frames whose best other-episode score calibrates confidence
@@ -96,8 +101,11 @@ class AnnParams:
 
     @classmethod
     def from_record(cls, params: dict) -> "AnnParams":
-        """The params an artifact recorded; one written before `kind` existed is an HNSW's."""
-        return cls(**{"kind": "hnsw", **params})
+        """The params an artifact recorded (one written before `kind` existed is an HNSW's), with the
+        code's search fields (SEARCH_FIELDS): they change how a query reads the files, not the files,
+        so an index built before a search default changed is searched as a new one is, and is not
+        rebuilt for it (flows/index.py compares what this returns)."""
+        return cls(**{"kind": "hnsw", **{k: v for k, v in params.items() if k not in SEARCH_FIELDS}})
 
     def key(self) -> str:
         if self.kind == "hnsw":

@@ -241,3 +241,17 @@ def test_numpy_blas_runs_on_one_thread_while_a_search_holds_it_and_nested_holder
     seg.search(rows[1], 10)
     assert seen and all(set(s) == {1} for s in seen)
     assert blas_threads() == before
+
+
+def test_a_recorded_index_is_searched_with_the_codes_search_params_and_keeps_its_build_params():
+    """Search-only fields (nprobe, rescore, the probe's, ef) are the code's for any recorded index,
+    so a lake indexed before a search default changed is searched as a new one and not rebuilt for
+    it; a build field recorded differently still differs (and `rtcache index` rebuilds for it)."""
+    from dataclasses import asdict
+
+    from lake.ann import SEARCH_FIELDS, AnnParams
+
+    old_search = {**asdict(AnnParams()), "nprobe": 4, "probe_nprobe": 4, "probe_candidates": 10, "rescore": 100}
+    assert AnnParams.from_record(old_search) == AnnParams()
+    assert AnnParams.from_record({**asdict(AnnParams()), "lists_per_sqrt": 2.0}) != AnnParams()
+    assert set(SEARCH_FIELDS) <= set(asdict(AnnParams()))
