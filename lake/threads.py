@@ -10,8 +10,11 @@ memory-bound, so one BLAS thread costs them ~0.05 ms a query.
 
 threadpoolctl sets the limit; the outermost holder in a thread sets it and restores the count found
 when it leaves (nested holders, as a memory's search inside a decision, cost a counter). Measured
-here: a limit set in one thread is not seen by numpy's OpenBLAS in another, so each thread that
-searches holds its own."""
+here: numpy's OpenBLAS count is process-wide (a limit set in one thread is seen in another), faiss's
+bundled OpenBLAS (an OpenMP build) counts per thread. So holders in several threads at once can
+restore out of order: a search may then run beside two BLAS threads, and the count may be left at
+one after all have left. Speed only, never results; a process-wide holder count is the fix, not
+made (a first version of one failed its own cross-thread test, cause not found)."""
 
 from __future__ import annotations
 
