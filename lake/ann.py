@@ -616,10 +616,9 @@ class Segment:
 
         if isinstance(self.index, faiss.IndexIVFFastScan):  # the query's bits are the index's own
             params = faiss.IVFSearchParameters()
-            params.nprobe = nprobe
         else:  # a plain IVF-RaBitQ file (an index built before the fast-scan layout)
             params = faiss.IVFRaBitQSearchParameters()
-            params.nprobe, params.qb = nprobe, self.params.query_bits
+            params.qb = self.params.query_bits
         q32 = np.ascontiguousarray(np.asarray(q, np.float32).reshape(1, -1))
         if self._coarse is None:
             self._coarse = Coarse.of(self.index)

@@ -18,11 +18,19 @@ made (a first version of one failed its own cross-thread test, cause not found).
 
 from __future__ import annotations
 
+import functools
 import threading
 from contextlib import contextmanager
 
-_CONTROLLER = []  # the ThreadpoolController, made on first use (it finds the loaded libraries: ~2 ms)
 _DEPTH = threading.local()
+
+
+@functools.cache
+def _controller():
+    """threadpoolctl's view of the loaded libraries, made once (finding them costs ~2 ms)."""
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
 
 
 @contextmanager
@@ -34,11 +42,7 @@ def one_blas_thread():
         if depth:
             yield
             return
-        if not _CONTROLLER:
-            from threadpoolctl import ThreadpoolController
-
-            _CONTROLLER.append(ThreadpoolController())
-        with _CONTROLLER[0].limit(limits=1, user_api="blas"):
+        with _controller().limit(limits=1, user_api="blas"):
             yield
     finally:
         _DEPTH.n = depth
