@@ -19,15 +19,23 @@ made (a first version of one failed its own cross-thread test, cause not found).
 from __future__ import annotations
 
 import functools
+import sys
 import threading
 from contextlib import contextmanager
 
 _DEPTH = threading.local()
 
 
-@functools.cache
 def _controller():
-    """threadpoolctl's view of the loaded libraries, made once (finding them costs ~2 ms)."""
+    """threadpoolctl's view of the loaded libraries, made again only when a module was imported
+    since the last one (finding them costs ~2 ms): a BLAS loaded after the first search (faiss's
+    bundled OpenBLAS, imported with the first index) is then limited too. A view made once missed
+    it, and a test that counts every BLAS's threads failed when run after the ANN tests."""
+    return _controller_for(len(sys.modules))
+
+
+@functools.lru_cache(maxsize=1)
+def _controller_for(modules: int):
     from threadpoolctl import ThreadpoolController
 
     return ThreadpoolController()

@@ -64,6 +64,8 @@ def test_the_index_stage_writes_checksummed_ivf_segments_that_a_fresh_memory_sea
     assert np.mean(recalls) >= 0.95
     seg = mem._segments[("big", "front")][0]
     assert seg.params.kind == "ivf-rabitq" and seg.index.ntotal == 5000
+    fresh = Memory(str(root), ENCODER)._all_segments()[("big", "front")][0]
+    assert fresh._ids is None and fresh.index is not None and fresh._ids is not None  # read with the index
 
 
 def test_damage_to_an_ivf_file_is_found_by_verify(indexed):
