@@ -15,7 +15,7 @@ A segment's files, beside each other under data/ann/<encoder>/dataset=<name>/:
     <camera>-<tag>.ivf          kind "ivf-rabitq" (the default): a faiss IVF over 1-bit RaBitQ codes
                                 of the full vectors (~290 B a row in RAM) in faiss's fast-scan
                                 layout; a query scans `nprobe` lists with an 8-bit query, and the
-                                best `rescore` rows are rescored exactly from the mapped float16
+                                best `rescored` rows are rescored exactly from the mapped float16
                                 rows. A file in the plain layout (an older index) is read as well
     <camera>-<tag>.usearch      kind "hnsw": usearch HNSW in float16 (~9 KB a row with its own copy
                                 of the vectors; the earlier default, kept as an option)
@@ -71,7 +71,15 @@ KINDS = ("ivf-rabitq", "hnsw")
 
 
 # AnnParams' fields that only a search reads (no file depends on them)
-SEARCH_FIELDS = ("expansion_search", "probe_expansion", "nprobe", "probe_nprobe", "probe_candidates", "rescore")
+SEARCH_FIELDS = (
+    "expansion_search",
+    "probe_expansion",
+    "nprobe",
+    "probe_nprobe",
+    "probe_candidates",
+    "rescore",
+    "rescore_per_sqrt",
+)
 
 
 @dataclass(frozen=True)
@@ -91,6 +99,7 @@ class AnnParams:
     probe_nprobe: int = 1  # lists of the probe that decides whether a segment is searched
     probe_candidates: int = 4  # its best codes, rescored: the probe's bound is their best exact score
     rescore: int = 320  # candidates rescored from the float16 vectors (>= k); 300 held 3M recall@50 at 0.9496
+    rescore_per_sqrt: float = 0.5  # a large segment rescores more: `rescored` (the 10M bench's 1.58M-row segment)
     query_bits: int = 8  # RaBitQ: the query quantized to 8 bits (faster scan, same recall)
     seed: int = 0  # k-means of the IVF lists and the calibration's draw of held-out frames
     calibration_queries: int = 256  # held-out frames whose best other-episode score calibrates confidence
@@ -111,6 +120,14 @@ class AnnParams:
         if self.kind == "hnsw":
             return f"usearch-hnsw-f16|M{self.connectivity}|efc{self.expansion_add}|min{self.min_rows}"
         return f"faiss-ivf-rabitq1-fastscan|lists{self.lists_per_sqrt:g}sqrt|it{self.kmeans_iterations}|seed{self.seed}|min{self.min_rows}"
+
+    def rescored(self, rows: int, k: int) -> int:
+        """Candidates a segment of `rows` rescores for a top k: `rescore`, or rescore_per_sqrt x
+        sqrt(rows) in a segment of more than ~410k rows. 1-bit codes rank a bigger segment's
+        near-ties worse: recall@50 at 320 rescored was 0.954 at 3M (biggest segment 474k rows) and
+        0.872 at 10M (1.58M rows), where 640 gave 0.958 and 960 0.976 (10 queries; warm p50 6.1,
+        7.1, 8.2 ms). The square root is fitted to those two sizes, not derived."""
+        return max(k, self.rescore, int(round(self.rescore_per_sqrt * np.sqrt(rows))))
 
     def lists(self, rows: int) -> int:
         return max(1, min(int(round(self.lists_per_sqrt * np.sqrt(rows))), rows // 39))
@@ -595,7 +612,7 @@ class Segment:
     @one_blas_thread()  # faiss's threads split the scan: no spinning BLAS workers beside them
     def search(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """(scores, rows): through the index when the segment has one, else exact. An HNSW's scores
-        are its float16 distances; an IVF's candidates (the `rescore` best by their codes) are
+        are its float16 distances; an IVF's candidates (its `rescored` best by their codes) are
         rescored exactly and the k best kept."""
         index = self.index
         if index is None:
@@ -603,7 +620,7 @@ class Segment:
         if self.params.kind == "hnsw":
             m = index.search(np.asarray(q, np.float16), min(k, len(self)), threads=1)
             return 1.0 - np.asarray(m.distances, np.float32), np.asarray(m.keys, np.int64)
-        rows = np.sort(self._candidates(q, max(k, self.params.rescore), self.params.nprobe))
+        rows = np.sort(self._candidates(q, self.params.rescored(len(self), k), self.params.nprobe))
         if len(rows) <= k:
             return self._rescore(q, rows)
         from usearch.index import MetricKind, search

@@ -257,3 +257,22 @@ def test_a_recorded_index_is_searched_with_the_codes_search_params_and_keeps_its
     assert AnnParams.from_record(old_search) == AnnParams()
     assert AnnParams.from_record({**asdict(AnnParams()), "lists_per_sqrt": 2.0}) != AnnParams()
     assert set(SEARCH_FIELDS) <= set(asdict(AnnParams()))
+
+
+def test_a_large_segment_rescores_more_candidates_and_a_small_one_the_floor(monkeypatch):
+    """1-bit codes rank a bigger segment's near-ties worse (10M bench: recall@50 0.872 at 320
+    rescored in a 1.58M-row segment, 0.958 at 640), so the rescoring depth grows with sqrt(rows)
+    above the floor; the search asks the IVF for exactly that many."""
+    from lake.ann import AnnParams, Segment
+
+    p = AnnParams()
+    assert (p.rescored(5000, 50), p.rescored(474_000, 50), p.rescored(1_580_000, 50)) == (320, 344, 628)
+    assert p.rescored(5000, 500) == 500  # never fewer than k
+    rng = np.random.default_rng(0)
+    vecs = _unit(rng.normal(0, 1, (4096, DIM)))
+    seg = Segment.in_memory(vecs, ["e"] * 4096, np.arange(4096), AnnParams(min_rows=1000, rescore_per_sqrt=8.0))
+    asked = []
+    found = seg._candidates
+    monkeypatch.setattr(seg, "_candidates", lambda q, n, nprobe: asked.append(n) or found(q, n, nprobe))
+    scores, rows = seg.search(vecs[3], 10)
+    assert asked == [512] and rows[np.argmax(scores)] == 3  # 8 x sqrt(4096)
