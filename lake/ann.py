@@ -547,9 +547,9 @@ class Segment:
 
     @property
     def index(self):
-        """The compact index, read on first use together with the ids (the segment's part in RAM):
-        read lazily when a result first named one of its rows, the ids' Parquet cost a query late in
-        the 3M bench's cold pass ~15 ms of its ~120 (README "Open-X scale")."""
+        """The compact index, read on first use together with the ids (the segment's part in RAM).
+        Read instead when a result first named one of its rows, the ids' Parquet cost up to ~15 ms
+        of one query late in the 3M bench's cold pass (README "Open-X scale")."""
         if self._index is None and self._index_path is not None:
             self.ids()
             if self.params.kind == "hnsw":
