@@ -52,7 +52,8 @@ SUBCENTROIDS = 32  # routing centres per block (k-means on its sample)
 # faiss's fast-scan search that splits one query's probed lists over the OpenMP threads (one heap a
 # thread, merged). faiss's default picks a split over queries, which a one-query search cannot use.
 # Measured on the 3M bench's biggest segment alone (474k rows, 2 cores, one query repeated): 4.13 ->
-# 2.57 ms; inside the bench's query mix the warm p50 did not change (4.00 / 4.00 ms, A/B in one process).
+# 2.57 ms. Inside a memory's search it ran on one thread until the BLAS limit stopped setting the
+# OpenMP count (lake/threads.py): the bench's warm p50 3.1 -> 2.65 ms since.
 FASTSCAN_IMPLEM = 14
 # A segment's files as staged FileEntry rows (the index pipeline's output); after the commit they are
 # named by the version's artifacts ("ann"), not listed among its tables.

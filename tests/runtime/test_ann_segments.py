@@ -245,6 +245,32 @@ def test_numpy_blas_runs_on_one_thread_while_a_search_holds_it_and_nested_holder
     assert blas_threads() == before
 
 
+def test_a_search_leaves_faiss_its_openmp_threads_to_split_the_lists_over():
+    """faiss's bundled OpenBLAS is an OpenMP build: limiting it set the searching thread's OpenMP
+    count to one, so the fast-scan search never split a query's lists over the cores inside a
+    memory's search (the bench's warm p50 3.1 -> 2.65 ms once it did). The limit leaves it alone."""
+    import faiss
+
+    from lake.ann import AnnParams, Segment
+
+    rows = _unit(np.random.default_rng(3).normal(0, 1, (3000, 96)))
+    seg = Segment.in_memory(rows, [f"e{i // 30}" for i in range(3000)], np.arange(3000) % 30, params=AnnParams())
+    original, seen = seg._candidates, []
+
+    def watched(*args):
+        seen.append(faiss.omp_get_max_threads())
+        return original(*args)
+
+    seg._candidates = watched
+    before = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(2)
+    try:
+        seg.search(rows[0], 10)
+    finally:
+        faiss.omp_set_num_threads(before)
+    assert seen == [2]
+
+
 def test_a_recorded_index_is_searched_with_the_codes_search_params_and_keeps_its_build_params():
     """Search-only fields (nprobe, rescore, the probe's, ef) are the code's for any recorded index,
     so a lake indexed before a search default changed is searched as a new one and not rebuilt for

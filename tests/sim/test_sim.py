@@ -130,14 +130,17 @@ def test_out_of_workspace_command_is_stopped_not_executed(scene):
 
 def test_decisions_run_numpy_blas_on_one_thread(scene):
     """Spinning OpenBLAS workers beside torch's OpenMP pool slowed every embedding after a retrieval
-    ~8x; the rollout keeps numpy's BLAS to one thread while it decides, and restores it after."""
+    ~8x; the rollout keeps every BLAS with threads of its own (numpy's) to one thread while it
+    decides, and restores it after. One threaded by OpenMP (faiss's) keeps its count: limiting it
+    sets the thread's OpenMP count, which faiss's search splits a query's lists over."""
     from threadpoolctl import ThreadpoolController
 
     from runtime.control import Decision
     from sim.rollout import rollout
 
     def blas_threads():
-        return [i["num_threads"] for i in ThreadpoolController().info() if i["user_api"] == "blas"]
+        infos = [i for i in ThreadpoolController().info() if i["user_api"] == "blas"]
+        return [i["num_threads"] if i.get("threading_layer") == "openmp" else 1 for i in infos], [i["num_threads"] for i in infos]
 
     seen = []
 
@@ -147,11 +150,11 @@ def test_decisions_run_numpy_blas_on_one_thread(scene):
             actions = np.array([[0.01, 0.0, 0.0]]) if len(seen) < 3 else np.zeros((1, 3))
             return Decision(actions, {"embed": 0.0, "retrieve": 0.0, "fetch_snippet": 0.0})
 
-    before = blas_threads()
+    limited, before = blas_threads()
     scene.reset(Conditions("mug", (0.55, 0.0)))
     r = rollout(scene, Recorder(), "front")
-    assert r.decisions == 3 and seen and all(t == [1] * len(before) for t in seen)
-    assert blas_threads() == before
+    assert r.decisions == 3 and seen and all(actual == limited for _, actual in seen)
+    assert blas_threads()[1] == before
 
 
 def test_completion_time_is_sim_seconds_plus_the_compute_of_decisions_up_to_success(scene):
