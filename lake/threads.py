@@ -48,7 +48,7 @@ def _controller_for(modules: int):
 
     found = ThreadpoolController()
     layers = {getattr(lib, "threading_layer", None) for lib in found.lib_controllers if lib.user_api == "blas"}
-    return found.select(threading_layer=sorted((layer for layer in layers if layer != OPENMP), key=str))
+    return found.select(threading_layer=list(layers - {OPENMP}))
 
 
 @contextmanager

@@ -245,7 +245,7 @@ def test_numpy_blas_runs_on_one_thread_while_a_search_holds_it_and_nested_holder
     assert blas_threads() == before
 
 
-def test_a_search_leaves_faiss_its_openmp_threads_to_split_the_lists_over():
+def test_a_search_leaves_faiss_its_openmp_threads_to_split_the_lists_over(monkeypatch):
     """faiss's bundled OpenBLAS is an OpenMP build: limiting it set the searching thread's OpenMP
     count to one, so the fast-scan search never split a query's lists over the cores inside a
     memory's search (the bench's warm p50 3.1 -> 2.65 ms once it did). The limit leaves it alone."""
@@ -255,13 +255,8 @@ def test_a_search_leaves_faiss_its_openmp_threads_to_split_the_lists_over():
 
     rows = _unit(np.random.default_rng(3).normal(0, 1, (3000, 96)))
     seg = Segment.in_memory(rows, [f"e{i // 30}" for i in range(3000)], np.arange(3000) % 30, params=AnnParams())
-    original, seen = seg._candidates, []
-
-    def watched(*args):
-        seen.append(faiss.omp_get_max_threads())
-        return original(*args)
-
-    seg._candidates = watched
+    found, seen = seg._candidates, []
+    monkeypatch.setattr(seg, "_candidates", lambda *args: seen.append(faiss.omp_get_max_threads()) or found(*args))
     before = faiss.omp_get_max_threads()
     faiss.omp_set_num_threads(2)
     try:
