@@ -6,6 +6,7 @@ opened by a fresh process that measures what a controller that restarts waits fo
 
     .venv/bin/python bench/retrieval.py [--sizes 100000,1000000,3000000] [--datasets 20] [--queries 200]
                                         [--recall-queries 50] [--sample-size 5000] [--m 3] [--keep DIR] [--json]
+                                        [--evict] [--no-reindex] [--no-warm] [--spectrum clusters|powerlaw]
 
 Printed per size, all measured in one run: build (lake write, index stage) and disk (in all, the
 embeddings, the ANN files, the samples: the local index and its sidecars, a fixed cost per dataset
@@ -18,7 +19,9 @@ recall@10/@50 of filtered and hierarchical against exact (a float16 scan of ever
 accuracy (the query's own dataset in the top m) per router, and the process's peak RSS while
 serving (before exact mode; split into heap `rss_anon` and mapped file pages `rss_file`) and after
 exact mode (which maps every vector into the process). Queries are
-held-out frames drawn like the memory (a dataset chosen in proportion to its size)."""
+held-out frames drawn like the memory (a dataset chosen in proportion to its size). A memory that
+fits in RAM reads each segment it searches into the page cache in the background (lake/warm.py):
+`warmed_gb_first_pass` is what it had read by the end of the first pass; `--no-warm` serves without."""
 
 from __future__ import annotations
 
@@ -227,7 +230,15 @@ def build_lake(
 
 
 def serve(
-    root: str, n: int, datasets: int, seed: int, queries: int, recall_queries: int, m: int, spectrum: str = "clusters"
+    root: str,
+    n: int,
+    datasets: int,
+    seed: int,
+    queries: int,
+    recall_queries: int,
+    m: int,
+    spectrum: str = "clusters",
+    warm: bool = True,
 ) -> dict:
     """The fresh process: open, first query, then the per-query figures."""
     t0 = time.perf_counter()
@@ -237,6 +248,7 @@ def serve(
     from runtime.search import SearchParams, search_vector
 
     mem = Memory(root, ENCODER)
+    mem.warm_segments = warm
     open_s = time.perf_counter() - t0
     samples = [memory_split()]  # heap and mapped file pages at each phase's end: which one peaks
     shape = Spectrum(spectrum, seed)
@@ -255,6 +267,7 @@ def serve(
         index_ms.append(timing["knn"])
         filtered.append([(x.dataset, x.episode_id, x.step_id) for x in got])
     samples.append(memory_split())
+    out["warmed_gb_first_pass"] = round(mem.warmer.bytes_read / 1e9, 2) if mem.warmer else 0.0
     warm_ms = []
     for q in qs:  # again, every page these queries touch now mapped into the process
         warm_ms.append(mem.search(q, k=50, m=m, mode="filtered", camera="front")[1]["knn"])
@@ -361,12 +374,15 @@ def main(argv=None) -> int:
     p.add_argument("--evict", action="store_true", help="drop the lake's pages from the page cache before serving")
     p.add_argument("--keep", default=None, help="keep each size's lake under DIR/<size>")
     p.add_argument("--no-reindex", action="store_true", help="serve a lake kept by an earlier --keep run with its index as it is")
+    p.add_argument(
+        "--no-warm", action="store_true", help="serve without reading used segments into the page cache (lake/warm.py)"
+    )
     p.add_argument("--serve", default=None, help=argparse.SUPPRESS)  # the fresh process
     p.add_argument("--n", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     if a.serve:
-        print(json.dumps(serve(a.serve, a.n, a.datasets, a.seed, a.queries, a.recall_queries, a.m, a.spectrum)))
+        print(json.dumps(serve(a.serve, a.n, a.datasets, a.seed, a.queries, a.recall_queries, a.m, a.spectrum, not a.no_warm)))
         return 0
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "ERROR")
     results = []
@@ -400,6 +416,7 @@ def main(argv=None) -> int:
                     str(a.m),
                     "--spectrum",
                     a.spectrum,
+                    *(["--no-warm"] if a.no_warm else []),
                 ],
                 capture_output=True,
                 text=True,

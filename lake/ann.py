@@ -46,6 +46,7 @@ import numpy as np
 
 from lake.threads import one_blas_thread
 from lake.vectors import MappedRows, Run, file_runs, map_runs, random_access, read_runs, runs_json, sequential
+from lake.warm import Warmer
 from schemas.names import check_name, inside
 
 SUBCENTROIDS = 32  # routing centres per block (k-means on its sample)
@@ -461,12 +462,22 @@ def segment_rows(lake: Path, record: dict[str, Any], random: bool = False):
     return rows
 
 
+def segment_runs(lake: Path, record: dict[str, Any], rows) -> list[Run]:
+    """The runs of lake files a published segment's `rows` (segment_rows) lie in: its runs file's,
+    or its .f16.npy's one run after the header."""
+    if "runs" in record:
+        return read_runs(Path(lake) / record["runs"])[0]
+    return [Run(record["vectors"], int(rows.offset), int(rows.shape[0]))]
+
+
 def random_reads(vector_bytes: int) -> bool:
-    """Whether a memory's maps should be advised MADV_RANDOM: when its vectors exceed 3/4 of this
-    machine's RAM. Measured: at 10M frames (43.5 GB of vectors, 24 GiB of RAM) readahead around each
-    scattered rescoring fault evicted the next query's pages (warm p50 370 ms; advised random 12.2
-    ms); at 1M (4.4 GB, all cached) readahead helps, and advised random the first pass's p50 went
-    from 4.1 to 32 ms and the p99 after 100 queries from 6.9 to 56 ms."""
+    """Whether a memory is larger than RAM for its reads: its vectors exceed 3/4 of this machine's
+    RAM. Such a memory's maps are advised MADV_RANDOM and it is not warmed (a smaller one's maps are
+    advised random too, while lake/warm.py reads its rows in order: runtime/memory.py). Measured:
+    at 10M frames (43.5 GB of vectors, 24 GiB of RAM) readahead around each scattered rescoring
+    fault evicted the next query's pages (warm p50 370 ms; advised random 12.2 ms); at 1M (4.4 GB,
+    all cached), before the warmer, advised random the first pass's p50 went from 4.1 to 32 ms and
+    the p99 after 100 queries from 6.9 to 56 ms (readahead had been reading what later queries use)."""
     import os
 
     try:
@@ -508,27 +519,37 @@ class Segment:
         index: Any = None,
         calibration_path: Optional[Path] = None,
         calibration: Optional[np.ndarray] = None,
+        warmer: Optional[Warmer] = None,
+        runs: Sequence[Run] = (),
     ):
         self.vectors = vectors
         self.params = params
         self._ids_path, self._ids = ids_path, ids
         self._index_path, self._index = index_path, index
         self._calibration_path, self._calibration = calibration_path, calibration
+        self._warmer, self._runs = warmer, list(runs)  # where the rows lie, for the page cache (`warm`)
+        self._searched = False
         self._f32: Optional[np.ndarray] = None
         self._coarse: Optional[Coarse] = None
 
     @classmethod
-    def open(cls, lake: Path, record: dict[str, Any], params: AnnParams, random: bool = False) -> "Segment":
+    def open(
+        cls, lake: Path, record: dict[str, Any], params: AnnParams, random: bool = False, warmer: Optional[Warmer] = None
+    ) -> "Segment":
         """A published segment: its record's files under `lake` (nothing but the vectors' map opened
         now: the embeddings files' pages its runs name, or its own .f16.npy). `random`: advise the
-        maps MADV_RANDOM (lake/vectors.py `random_access`; the memory decides, `random_reads`)."""
+        maps MADV_RANDOM (lake/vectors.py `random_access`; the memory decides, `random_reads`).
+        `warmer`: reads the rows into the page cache when asked (`warm`; lake/warm.py)."""
         key = next((k for k in INDEX_KEYS if k in record), None)
+        rows = segment_rows(lake, record, random)
         return cls(
-            segment_rows(lake, record, random),
+            rows,
             replace(params, kind="hnsw") if key == "index" else params,
             ids_path=lake / record["ids"],
             index_path=lake / record[key] if key else None,
             calibration_path=lake / record["calibration"] if "calibration" in record else None,
+            warmer=warmer if key else None,
+            runs=segment_runs(lake, record, rows) if warmer is not None and key else (),
         )
 
     @classmethod
@@ -618,6 +639,19 @@ class Segment:
         index = self.index
         if index is None:
             return self.exact(q, k)
+        found = self._search(index, q, k)
+        if not self._searched:  # first searched in full: its rows read before the other segments',
+            self._searched = True  # after this query's own reads (a probe reads 4 rows: not counted)
+            self.warm(first=True)
+        return found
+
+    def warm(self, first: bool = False) -> None:
+        """Queue the segment's rows to be read into the page cache by its memory's warmer, before
+        the rows queued so far when `first` (lake/warm.py); nothing without a warmer."""
+        if self._warmer is not None and self._runs:
+            self._warmer.add(self._runs, int(self.vectors.shape[1]), first)
+
+    def _search(self, index, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         if self.params.kind == "hnsw":
             m = index.search(np.asarray(q, np.float16), min(k, len(self)), threads=1)
             return 1.0 - np.asarray(m.distances, np.float32), np.asarray(m.keys, np.int64)

@@ -10,7 +10,8 @@ Camera-consistent by default: only frames (and centroids) of the query's camera 
 
 Opening maps files (lake/ann.py): no vector is copied into the heap until a query reads it. A
 version indexed before the ANN segments existed (or not indexed) is served from its embeddings
-files, read on first use, with exact scans.
+files, read on first use, with exact scans. A memory whose vectors fit in RAM reads its segments'
+rows into the page cache in runs, in the background, the ones searched first (lake/warm.py).
 
 Routing (the first stage of `hierarchical` and `filtered`): `subcentroid` (the default) scores a
 dataset by its best-matching k-means centre of its sample (lake/ann.py `subcentroids`), right
@@ -31,6 +32,7 @@ from catalog.artifacts import AnnArtifact, IndexArtifact
 from lake.ann import AnnParams, Segment, random_reads, subcentroids
 from lake.threads import one_blas_thread
 from lake.vectors import Run, map_runs
+from lake.warm import Warmer
 from schemas.defaults import DEFAULT_ROUTER, MODES, ROUTERS, SEARCH_K, SEARCH_M, SEARCH_MODE
 from schemas.errors import RTCacheError
 
@@ -64,6 +66,11 @@ def _unit(vectors: np.ndarray) -> np.ndarray:
 
 class Memory:
     probe_segments = True  # filtered: probe routed segments and skip those that cannot contribute (bench/retrieval measures both)
+    # every segment's rows read into the page cache in runs in the background from the first
+    # query, the ones searched first, when the memory's vectors fit in RAM (lake/warm.py;
+    # bench/retrieval.py --no-warm measures without)
+    warm_segments = True
+    warmer: Optional[Warmer] = None
 
     def __init__(self, root: str, encoder: str, version: Optional[str] = None):
         from catalog.versions import get_version, require_readable
@@ -179,10 +186,17 @@ class Memory:
             return self._segments
         if self._ann:
             lake = self._lake()
-            random = random_reads(sum(f.bytes for f in self.version.files("embeddings")))
+            large = random_reads(sum(f.bytes for f in self.version.files("embeddings")))
+            self.warmer = Warmer(lake) if self.warm_segments and not large else None
+            # a query's faults read its own pages only (maps advised random) when the memory is
+            # larger than RAM, or when the warmer reads the rows in order (lake/warm.py)
+            random = large or self.warmer is not None
             for ds, cams in sorted(self._ann.datasets.items()):
                 for cam, recs in sorted(cams.items()):
-                    self._segments[(ds, cam)] = [Segment.open(lake, r, self.ann_params, random) for r in recs]
+                    self._segments[(ds, cam)] = [Segment.open(lake, r, self.ann_params, random, self.warmer) for r in recs]
+            largest = sorted((seg for segs in self._segments.values() for seg in segs), key=len, reverse=True)
+            for seg in largest:
+                seg.warm()  # the largest first; a segment searched jumps the queue (Segment.search)
         else:
             self._segments_from_embeddings()
         self._all_loaded = True

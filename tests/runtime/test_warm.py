@@ -1,0 +1,124 @@
+"""A memory's rows read into the page cache in runs (lake/warm.py): the warmer reads exactly the
+ranges it is given, each once, a segment searched goes before the rest, and a memory hands it its
+segments at its first query only when its vectors fit in RAM. The page cache is observed with
+`preadv(RWF_NOWAIT)`, which fails with EAGAIN on a page that is not cached."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # bench/_lake.py: the synthetic lake writer
+
+MB = 1 << 20
+
+
+def _cached(path: Path, offset: int) -> bool:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.preadv(fd, [bytearray(4096)], offset, os.RWF_NOWAIT)
+        return True
+    except BlockingIOError:
+        return False
+    finally:
+        os.close(fd)
+
+
+def _evict(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+        os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+    finally:
+        os.close(fd)
+
+
+@pytest.fixture
+def cold_file(tmp_path):
+    path = tmp_path / "rows.bin"
+    path.write_bytes(np.random.default_rng(0).integers(0, 255, 24 * MB, dtype=np.uint8).tobytes())
+    _evict(path)
+    if _cached(path, 12 * MB):
+        pytest.skip("this filesystem keeps the file's pages in memory (tmpfs): nothing to observe")
+    return path
+
+
+def test_a_warmer_reads_the_ranges_it_is_given_each_once_and_nothing_else(cold_file):
+    from lake.vectors import Run
+    from lake.warm import Warmer
+
+    dim = 512  # 1 KB a float16 row
+    warmer = Warmer(cold_file.parent, chunk=MB)
+    run = Run(cold_file.name, 4 * MB, 8 * 1024)  # 8 MB from 4 MB: eight chunks
+    warmer.add([run], dim)
+    assert warmer.wait(30)
+    assert warmer.bytes_read == 8 * MB
+    assert all(_cached(cold_file, off) for off in range(4 * MB, 12 * MB, 256 * 1024))
+    assert not _cached(cold_file, 20 * MB)  # outside the run: not read
+    warmer.add([run], dim)  # again: skipped
+    warmer.add([Run("missing.bin", 0, 10)], dim)  # a file that cannot be opened: skipped, no error
+    assert warmer.wait(30) and warmer.bytes_read == 8 * MB
+
+
+def test_runs_queued_first_go_before_those_still_waiting():
+    import threading
+
+    from lake.vectors import Run
+    from lake.warm import Warmer
+
+    warmer, order, started, release = Warmer(Path("."), chunk=MB), [], threading.Event(), threading.Event()
+
+    def read(path, offset, length):
+        order.append(path)
+        started.set()
+        release.wait(30)
+
+    warmer._read = read
+    warmer.add([Run(name, 0, 1) for name in "abcd"], 512)
+    assert started.wait(30)  # "a" is being read; b, c, d wait
+    warmer.add([Run("d", 0, 1), Run("e", 0, 1), Run("a", 0, 1)], 512, first=True)  # "a": read already
+    release.set()
+    assert warmer.wait(30)
+    assert order == ["a", "d", "e", "b", "c"]
+
+
+def test_a_memory_warms_its_segments_from_its_first_query_only_when_they_fit_in_ram(tmp_path, prefect_harness, monkeypatch):
+    import runtime.memory as memory_module
+    from bench._lake import ENCODER, commit_synthetic_lake
+    from flows.index import index_flow
+    from lake.ann import segment_runs
+    from runtime.memory import Memory
+
+    rng = np.random.default_rng(5)
+    big, other = (rng.normal(0, 1, (rows, 96)) for rows in (5000, 3000))
+    big, other = ((v / np.linalg.norm(v, axis=1, keepdims=True)).astype(np.float32) for v in (big, other))
+    root = tmp_path / "root"
+    commit_synthetic_lake(str(root), [("big", big), ("other", other)], seed=5)
+    index_flow(root=str(root), encoder=ENCODER, sample_size=300, seed=0)
+    lake = root / "lake"
+    ann = Memory(str(root), ENCODER)._ann.datasets
+    runs = [run for ds in ("big", "other") for rec in ann[ds]["front"] for run in segment_runs(lake, rec, None)]
+    for path in {run.path for run in runs}:
+        _evict(lake / path)
+    if _cached(lake / runs[0].path, runs[0].offset):
+        pytest.skip("this filesystem keeps the file's pages in memory (tmpfs): nothing to observe")
+
+    mem = Memory(str(root), ENCODER)
+    assert mem.warmer is None  # opened: nothing queued before the first query
+    mem.search(big[0], k=10, m=1, mode="filtered", camera="front")  # routed to "big" only
+    assert mem.warmer is not None and mem.warmer.wait(30)
+    assert mem.warmer.bytes_read == sum(run.rows for run in runs) * 96 * 2  # both segments, each once
+    assert all(_cached(lake / run.path, run.offset + run.rows * 96 * 2 - 4096) for run in runs)
+
+    off = Memory(str(root), ENCODER)
+    off.warm_segments = False
+    off.search(big[0], k=10, m=1, mode="filtered", camera="front")
+    assert off.warmer is None
+    monkeypatch.setattr(memory_module, "random_reads", lambda _bytes: True)  # a memory larger than RAM
+    large = Memory(str(root), ENCODER)
+    large.search(big[0], k=10, m=1, mode="filtered", camera="front")
+    assert large.warmer is None
