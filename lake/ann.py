@@ -45,7 +45,7 @@ from typing import Any, Optional, Sequence
 import numpy as np
 
 from lake.threads import one_blas_thread
-from lake.vectors import MappedRows, Run, file_runs, map_runs, random_access, read_runs, runs_json, sequential
+from lake.vectors import MappedRows, Run, file_runs, map_runs, random_access, read_runs, readahead_access, runs_json, sequential
 from lake.warm import Warmer
 from schemas.names import check_name, inside
 
@@ -647,9 +647,14 @@ class Segment:
 
     def warm(self, first: bool = False) -> None:
         """Queue the segment's rows to be read into the page cache by its memory's warmer, before
-        the rows queued so far when `first` (lake/warm.py); nothing without a warmer."""
-        if self._warmer is not None and self._runs:
-            self._warmer.add(self._runs, int(self.vectors.shape[1]), first)
+        the rows queued so far when `first` (lake/warm.py); nothing without a warmer. Queued first
+        (at its first full search), its maps read the kernel's readahead windows again: until then
+        a fault read its own page (the memory advised them random while the warmer reads in order)."""
+        if self._warmer is None or not self._runs:
+            return
+        self._warmer.add(self._runs, int(self.vectors.shape[1]), first)
+        if first:
+            readahead_access(self.vectors)
 
     def _search(self, index, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         if self.params.kind == "hnsw":

@@ -175,6 +175,15 @@ def random_access(array) -> None:
         mm.madvise(mmap.MADV_RANDOM)
 
 
+def readahead_access(array) -> None:
+    """madvise(MADV_NORMAL) on every file map behind `array` (a np.memmap, a view of one, or a
+    MappedRows): page faults read the kernel's readahead window again (undoes `random_access`)."""
+    for part in getattr(array, "parts", [array]):
+        mm = _file_map(part)
+        if mm is not None:
+            mm.madvise(mmap.MADV_NORMAL)
+
+
 def _file_map(array):
     """The mmap object behind a np.memmap (or a view of one) when it can be advised, else None."""
     mm = getattr(array, "_mmap", None)

@@ -10,6 +10,13 @@ memory whose vectors fit in RAM (lake/ann.py `random_reads` is False) hands ever
 runs to a `Warmer` at its first query, the largest segments first, and a segment's runs again, to go
 before the rest, when it is first searched in full (a probe reads 4 rows and does not count).
 
+While the warmer reads, the segments' maps are advised random, so the first search of a segment
+reads its ~350 rows page by page and not in 8 MB windows (the first query of a fresh 3M process
+spent 0.65-1.05 s gathering its rows with readahead, 0.17-0.30 s without); from its first full
+search on, a segment's maps read readahead windows again, which bring in the rows around the ones
+its queries use while the warmer is still elsewhere (Segment.warm). Measured against the maps
+advised random throughout and against readahead throughout: README "Open-X scale" (f).
+
 One background thread reads them front to back, one chunk at a time (`posix_fadvise(WILLNEED)` for
 the chunk, then a one-byte `pread` of its last byte that waits for it), so at most one chunk of its
 own is queued before a query's fault, and in the idle I/O class (`idle_io`), so the disk's scheduler
@@ -50,10 +57,7 @@ class Warmer:
     def add(self, runs: Sequence[Run], dim: int, first: bool = False) -> None:
         """Queue the runs' float16 rows (`dim` wide) to be read. A range queued before is not queued
         again; with `first` the runs go before everything still waiting (a range not read yet moves)."""
-        self._queue([(run.path, int(run.offset), int(run.rows) * int(dim) * 2) for run in runs], first)
-
-    def _queue(self, ranges: Sequence[tuple[str, int, int]], first: bool) -> None:
-        items = list(dict.fromkeys(ranges))
+        items = list(dict.fromkeys((run.path, int(run.offset), int(run.rows) * int(dim) * 2) for run in runs))
         with self._lock:
             fresh = {item for item in items if item not in self._seen and item[2] > 0}
             self._seen.update(fresh)
@@ -64,7 +68,7 @@ class Warmer:
                 self._todo = deque(front + [item for item in self._todo if item not in moved])
             else:
                 self._todo.extend(item for item in items if item in fresh)
-            if self._todo and self._thread is None:
+            if self._todo and (self._thread is None or not self._thread.is_alive()):  # (not alive: a forked child)
                 self._thread = threading.Thread(target=self._drain, name="rtcache-warm", daemon=True)
                 self._thread.start()
 

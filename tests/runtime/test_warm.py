@@ -28,6 +28,22 @@ def _cached(path: Path, offset: int) -> bool:
         os.close(fd)
 
 
+def _advised_random(array) -> bool:
+    """Whether the map under `array` (a np.memmap view, or a MappedRows's first part) is advised
+    MADV_RANDOM: its mapping's VmFlags in /proc/self/smaps carry "rr"."""
+    part = getattr(array, "parts", [array])[0]
+    base = np.asarray(part).__array_interface__["data"][0]
+    inside = False
+    for line in Path("/proc/self/smaps").read_text().splitlines():
+        head = line.split()[0]
+        if "-" in head and ":" not in head:
+            lo, hi = (int(x, 16) for x in head.split("-"))
+            inside = lo <= base < hi
+        elif inside and line.startswith("VmFlags:"):
+            return "rr" in line.split()[1:]
+    raise AssertionError("no mapping holds the array")
+
+
 def _evict(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:
@@ -111,6 +127,9 @@ def test_a_memory_warms_its_segments_from_its_first_query_only_when_they_fit_in_
     assert mem.warmer is None  # opened: nothing queued before the first query
     mem.search(big[0], k=10, m=1, mode="filtered", camera="front")  # routed to "big" only
     assert mem.warmer is not None and mem.warmer.wait(30)
+    segments = mem._all_segments()
+    assert not _advised_random(segments[("big", "front")][0].vectors)  # searched: readahead again
+    assert _advised_random(segments[("other", "front")][0].vectors)  # not searched: its own pages
     assert mem.warmer.bytes_read == sum(run.rows for run in runs) * 96 * 2  # both segments, each once
     assert all(_cached(lake / run.path, run.offset + run.rows * 96 * 2 - 4096) for run in runs)
 
@@ -118,7 +137,8 @@ def test_a_memory_warms_its_segments_from_its_first_query_only_when_they_fit_in_
     off.warm_segments = False
     off.search(big[0], k=10, m=1, mode="filtered", camera="front")
     assert off.warmer is None
+    assert not _advised_random(off._all_segments()[("other", "front")][0].vectors)  # not warmed: readahead
     monkeypatch.setattr(memory_module, "random_reads", lambda _bytes: True)  # a memory larger than RAM
     large = Memory(str(root), ENCODER)
     large.search(big[0], k=10, m=1, mode="filtered", camera="front")
-    assert large.warmer is None
+    assert large.warmer is None and _advised_random(large._all_segments()[("big", "front")][0].vectors)
