@@ -20,8 +20,9 @@ accuracy (the query's own dataset in the top m) per router, and the process's pe
 serving (before exact mode; split into heap `rss_anon` and mapped file pages `rss_file`) and after
 exact mode (which maps every vector into the process). Queries are
 held-out frames drawn like the memory (a dataset chosen in proportion to its size). A memory that
-fits in RAM reads each segment it searches into the page cache in the background (lake/warm.py):
-`warmed_gb_first_pass` is what it had read by the end of the first pass; `--no-warm` serves without."""
+fits in RAM reads its segments' rows into the page cache in the background from its first query,
+the ones searched first (lake/warm.py): `warmed_gb_first_pass` is what it had read by the end of the
+first pass; `--no-warm` serves without."""
 
 from __future__ import annotations
 
@@ -375,7 +376,7 @@ def main(argv=None) -> int:
     p.add_argument("--keep", default=None, help="keep each size's lake under DIR/<size>")
     p.add_argument("--no-reindex", action="store_true", help="serve a lake kept by an earlier --keep run with its index as it is")
     p.add_argument(
-        "--no-warm", action="store_true", help="serve without reading used segments into the page cache (lake/warm.py)"
+        "--no-warm", action="store_true", help="serve without reading the segments' rows into the page cache (lake/warm.py)"
     )
     p.add_argument("--serve", default=None, help=argparse.SUPPRESS)  # the fresh process
     p.add_argument("--n", type=int, default=None, help=argparse.SUPPRESS)
