@@ -212,16 +212,16 @@ def calibration_scores(vectors: np.ndarray, episode_ids: Sequence[str], queries:
     return np.sort(best).astype(np.float32)
 
 
-def _scan(vectors, q16: np.ndarray, k: int) -> np.ndarray:
+def _scan(vectors, q16: np.ndarray, k: int, random: bool = True) -> np.ndarray:
     """Rows of the k best by usearch's SIMD float16 brute force over the mapped rows (each part of
-    rows read in place, merged)."""
+    rows read in place, merged); `random`: whether the maps are advised random outside the scan."""
     from usearch.index import MetricKind, search
 
     parts = vectors.parts if isinstance(vectors, MappedRows) else [vectors]
     starts = vectors.starts if isinstance(vectors, MappedRows) else [0]
     keys, dists = [], []
     for start, part in zip(starts, parts):
-        with sequential(part):  # readahead on while it is read in order (the map is random for rescoring)
+        with sequential(part, random):  # readahead on while it is read in order (a random map stays random after)
             for lo in range(0, len(part), SCAN_CHUNK):
                 rows = _aligned(part[lo : lo + SCAN_CHUNK])  # a Parquet page's values may start at an odd byte
                 m = search(rows, q16, min(k, len(rows)), MetricKind.IP, exact=True, threads=0)
@@ -521,6 +521,7 @@ class Segment:
         calibration: Optional[np.ndarray] = None,
         warmer: Optional[Warmer] = None,
         runs: Sequence[Run] = (),
+        random: bool = False,
     ):
         self.vectors = vectors
         self.params = params
@@ -529,6 +530,7 @@ class Segment:
         self._calibration_path, self._calibration = calibration_path, calibration
         self._warmer, self._runs = warmer, list(runs)  # where the rows lie, for the page cache (`warm`)
         self._searched = False
+        self._random = random  # its maps advised MADV_RANDOM (until `warm` turns readahead back on)
         self._f32: Optional[np.ndarray] = None
         self._coarse: Optional[Coarse] = None
 
@@ -550,6 +552,7 @@ class Segment:
             calibration_path=lake / record["calibration"] if "calibration" in record else None,
             warmer=warmer if key else None,
             runs=segment_runs(lake, record, rows) if warmer is not None and key else (),
+            random=random,
         )
 
     @classmethod
@@ -629,7 +632,7 @@ class Segment:
             scores = self._small() @ np.asarray(q, np.float32)
             rows = np.argpartition(-scores, k - 1)[:k] if len(scores) > k else np.arange(len(scores))
             return scores[rows], rows
-        return self._rescore(q, _scan(self.vectors, np.asarray(q, np.float16), k))
+        return self._rescore(q, _scan(self.vectors, np.asarray(q, np.float16), k, self._random))
 
     @one_blas_thread()  # faiss's threads split the scan: no spinning BLAS workers beside them
     def search(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -655,6 +658,7 @@ class Segment:
         self._warmer.add(self._runs, int(self.vectors.shape[1]), first)
         if first:
             readahead_access(self.vectors)
+            self._random = False
 
     def _search(self, index, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         if self.params.kind == "hnsw":

@@ -191,10 +191,11 @@ def _file_map(array):
 
 
 @contextlib.contextmanager
-def sequential(array):
+def sequential(array, random: bool = True):
     """The pages under `array` (a view of a np.memmap) advised MADV_SEQUENTIAL while a scan reads
-    them in order (readahead on), then MADV_RANDOM again (`random_access`). Measured at 10M: an exact
-    scan of a map left random read ~70 MB/s, page by page."""
+    them in order (readahead on), then MADV_RANDOM again (`random_access`), or MADV_NORMAL for a map
+    that was not advised random (`random` False). Measured at 10M: an exact scan of a map left random
+    read ~70 MB/s, page by page."""
     mm = _file_map(array)
     if mm is None or array.size == 0:
         yield
@@ -207,7 +208,7 @@ def sequential(array):
     try:
         yield
     finally:
-        mm.madvise(mmap.MADV_RANDOM, lo, length)
+        mm.madvise(mmap.MADV_RANDOM if random else mmap.MADV_NORMAL, lo, length)
 
 
 def runs_json(runs: Sequence[Run], dim: int) -> bytes:

@@ -129,6 +129,8 @@ def test_a_memory_warms_its_segments_from_its_first_query_only_when_they_fit_in_
     assert mem.warmer is not None and mem.warmer.wait(30)
     segments = mem._all_segments()
     assert not _advised_random(segments[("big", "front")][0].vectors)  # searched: readahead again
+    mem.search(big[0], k=10, mode="exact", camera="front")  # a scan advises its range sequential, then back
+    assert not _advised_random(segments[("big", "front")][0].vectors)
     assert _advised_random(segments[("other", "front")][0].vectors)  # not searched: its own pages
     assert mem.warmer.bytes_read == sum(run.rows for run in runs) * 96 * 2  # both segments, each once
     assert all(_cached(lake / run.path, run.offset + run.rows * 96 * 2 - 4096) for run in runs)
@@ -142,3 +144,5 @@ def test_a_memory_warms_its_segments_from_its_first_query_only_when_they_fit_in_
     large = Memory(str(root), ENCODER)
     large.search(big[0], k=10, m=1, mode="filtered", camera="front")
     assert large.warmer is None and _advised_random(large._all_segments()[("big", "front")][0].vectors)
+    large.search(big[0], k=10, mode="exact", camera="front")
+    assert _advised_random(large._all_segments()[("big", "front")][0].vectors)
