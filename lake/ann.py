@@ -453,21 +453,19 @@ def segments_from_entries(entries) -> dict[str, dict[str, list[dict[str, Any]]]]
 def segment_rows(lake: Path, record: dict[str, Any], random: bool = False):
     """A published segment's float16 rows, read in place: the embeddings files' pages its runs name,
     or (an older segment) its own .f16.npy, memory-mapped (advised MADV_RANDOM when `random`)."""
+    return _mapped(lake, record, random)[0]
+
+
+def _mapped(lake: Path, record: dict[str, Any], random: bool) -> tuple[Any, list[Run]]:
+    """(segment_rows, the runs of lake files they lie in: its runs file's, or its .f16.npy's one run
+    after the header)."""
     if "runs" in record:
         runs, dim = read_runs(Path(lake) / record["runs"])
-        return map_runs(lake, runs, dim, random)
+        return map_runs(lake, runs, dim, random), runs
     rows = np.load(Path(lake) / record["vectors"], mmap_mode="r")
     if random:
         random_access(rows)
-    return rows
-
-
-def segment_runs(lake: Path, record: dict[str, Any], rows) -> list[Run]:
-    """The runs of lake files a published segment's `rows` (segment_rows) lie in: its runs file's,
-    or its .f16.npy's one run after the header."""
-    if "runs" in record:
-        return read_runs(Path(lake) / record["runs"])[0]
-    return [Run(record["vectors"], int(rows.offset), int(rows.shape[0]))]
+    return rows, [Run(record["vectors"], int(rows.offset), int(rows.shape[0]))]
 
 
 def random_reads(vector_bytes: int) -> bool:
@@ -543,15 +541,16 @@ class Segment:
         maps MADV_RANDOM (lake/vectors.py `random_access`; the memory decides, `random_reads`).
         `warmer`: reads the rows into the page cache when asked (`warm`; lake/warm.py)."""
         key = next((k for k in INDEX_KEYS if k in record), None)
-        rows = segment_rows(lake, record, random)
+        rows, runs = _mapped(lake, record, random)
+        warmer = warmer if key else None  # a small segment is scanned whole: nothing to warm ahead
         return cls(
             rows,
             replace(params, kind="hnsw") if key == "index" else params,
             ids_path=lake / record["ids"],
             index_path=lake / record[key] if key else None,
             calibration_path=lake / record["calibration"] if "calibration" in record else None,
-            warmer=warmer if key else None,
-            runs=segment_runs(lake, record, rows) if warmer is not None and key else (),
+            warmer=warmer,
+            runs=runs if warmer is not None else (),
             random=random,
         )
 

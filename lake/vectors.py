@@ -164,24 +164,26 @@ def map_runs(lake: Path, runs: Sequence[Run], dim: int, random: bool = False):
 
 
 def random_access(array) -> None:
-    """madvise(MADV_RANDOM) on the file map behind `array` (a np.memmap or a view of one): a page
-    fault then reads that page, not the kernel's readahead window around it. Rescoring gathers ~300
-    scattered rows a query; with readahead each fault read the disk's window (8 MB on this machine,
-    whose read_ahead_kb is 8192: README "Open-X scale"), and at 10M frames
+    """madvise(MADV_RANDOM) on the file maps behind `array` (a np.memmap, a view of one, or a
+    MappedRows): a page fault then reads that page, not the kernel's readahead window around it.
+    Rescoring gathers ~300 scattered rows a query; with readahead each fault read the disk's window
+    (8 MB on this machine, whose read_ahead_kb is 8192: README "Open-X scale"), and at 10M frames
     (43.5 GB of vectors against 24 GB of RAM) those reads evicted the pages the next query needed:
     the same query answered in 5 ms run twice in a row but in 70-400 ms in the bench's passes."""
-    mm = _file_map(array)
-    if mm is not None:
-        mm.madvise(mmap.MADV_RANDOM)
+    _advise(array, mmap.MADV_RANDOM)
 
 
 def readahead_access(array) -> None:
-    """madvise(MADV_NORMAL) on every file map behind `array` (a np.memmap, a view of one, or a
-    MappedRows): page faults read the kernel's readahead window again (undoes `random_access`)."""
+    """madvise(MADV_NORMAL) on the file maps behind `array`: page faults read the kernel's readahead
+    window again (undoes `random_access`)."""
+    _advise(array, mmap.MADV_NORMAL)
+
+
+def _advise(array, advice: int) -> None:
     for part in getattr(array, "parts", [array]):
         mm = _file_map(part)
         if mm is not None:
-            mm.madvise(mmap.MADV_NORMAL)
+            mm.madvise(advice)
 
 
 def _file_map(array):

@@ -106,7 +106,7 @@ def test_a_memory_warms_its_segments_from_its_first_query_only_when_they_fit_in_
     import runtime.memory as memory_module
     from bench._lake import ENCODER, commit_synthetic_lake
     from flows.index import index_flow
-    from lake.ann import segment_runs
+    from lake.vectors import read_runs
     from runtime.memory import Memory
 
     rng = np.random.default_rng(5)
@@ -117,7 +117,7 @@ def test_a_memory_warms_its_segments_from_its_first_query_only_when_they_fit_in_
     index_flow(root=str(root), encoder=ENCODER, sample_size=300, seed=0)
     lake = root / "lake"
     ann = Memory(str(root), ENCODER)._ann.datasets
-    runs = [run for ds in ("big", "other") for rec in ann[ds]["front"] for run in segment_runs(lake, rec, None)]
+    runs = [run for ds in ("big", "other") for rec in ann[ds]["front"] for run in read_runs(lake / rec["runs"])[0]]
     for path in {run.path for run in runs}:
         _evict(lake / path)
     if _cached(lake / runs[0].path, runs[0].offset):
