@@ -15,6 +15,7 @@ Kinematic control (joints set to the IK solution) keeps runs fast and bit-reprod
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import math
 import os
 import tempfile
@@ -142,15 +143,19 @@ def _asset_dir() -> Path:
 
 
 def low_poly_panda_urdf() -> str:
-    """The stock Panda URDF with its collision meshes as the visual meshes (absolute paths)."""
+    """The stock Panda URDF with its collision meshes as the visual meshes (absolute paths).
+
+    The file is named by the hash of its text, which holds the absolute path of this interpreter's
+    `pybullet_data`: a URDF written for another environment (a removed venv, another clone) is never
+    picked up, since its meshes may be gone."""
     import pybullet_data
 
     data = Path(pybullet_data.getDataPath()) / "franka_panda"
-    out = _asset_dir() / "panda_lowpoly.urdf"
+    text = (data / "panda.urdf").read_text()
+    text = text.replace("package://meshes/visual/", f"{data}/meshes/collision/")
+    text = text.replace("package://meshes/collision/", f"{data}/meshes/collision/")
+    out = _asset_dir() / f"panda_lowpoly-{hashlib.sha256(text.encode()).hexdigest()[:16]}.urdf"
     if not out.exists():
-        text = (data / "panda.urdf").read_text()
-        text = text.replace("package://meshes/visual/", f"{data}/meshes/collision/")
-        text = text.replace("package://meshes/collision/", f"{data}/meshes/collision/")
         tmp = out.with_suffix(f".tmp{os.getpid()}")
         tmp.write_text(text)
         os.replace(tmp, out)

@@ -196,6 +196,29 @@ def test_bad_choices_are_clear_errors(tmp_path):
     EvalConfig(protocol="few-shot", views=list(VIEWS)).check()
 
 
+def test_a_panda_written_for_a_removed_environment_is_not_reused(tmp_path, monkeypatch):
+    """The low-poly URDF holds absolute mesh paths: one written for a venv since removed (another
+    clone, a rebuilt environment) must not be what a later scene loads."""
+    import shutil
+
+    import pybullet_data
+
+    from sim.scene import low_poly_panda_urdf
+
+    monkeypatch.setenv("RTCACHE_SIM_ASSETS", str(tmp_path / "assets"))
+    real = pybullet_data.getDataPath()
+    old_env = tmp_path / "old_env"
+    shutil.copytree(Path(real) / "franka_panda", old_env / "franka_panda")
+    with monkeypatch.context() as m:
+        m.setattr(pybullet_data, "getDataPath", lambda: str(old_env))
+        stale = low_poly_panda_urdf()
+    shutil.rmtree(old_env)
+    fresh = low_poly_panda_urdf()
+    assert fresh != stale and str(old_env) not in Path(fresh).read_text()
+    s = PandaScene(32)
+    s.close()
+
+
 @pytest.fixture(scope="module")
 def sim_root(tmp_path_factory, prefect_harness):
     """A memory prepared by the evaluation itself: background fixtures (build), demos (append)."""
