@@ -45,7 +45,17 @@ from typing import Any, Optional, Sequence
 import numpy as np
 
 from lake.threads import one_blas_thread
-from lake.vectors import MappedRows, Run, file_runs, map_runs, random_access, read_runs, readahead_access, runs_json, sequential
+from lake.vectors import (
+    MappedRows,
+    Run,
+    file_runs,
+    map_runs,
+    prefetch,
+    random_access,
+    read_runs,
+    runs_json,
+    sequential,
+)
 from lake.warm import Warmer
 from schemas.names import check_name, inside
 
@@ -528,7 +538,8 @@ class Segment:
         self._calibration_path, self._calibration = calibration_path, calibration
         self._warmer, self._runs = warmer, list(runs)  # where the rows lie, for the page cache (`warm`)
         self._searched = False
-        self._random = random  # its maps advised MADV_RANDOM (until `warm` turns readahead back on)
+        self._cold = True  # its rows may not all be in the page cache yet (`_gather`)
+        self._random = random  # its maps advised MADV_RANDOM
         self._f32: Optional[np.ndarray] = None
         self._coarse: Optional[Coarse] = None
 
@@ -649,15 +660,10 @@ class Segment:
 
     def warm(self, first: bool = False) -> None:
         """Queue the segment's rows to be read into the page cache by its memory's warmer, before
-        the rows queued so far when `first` (lake/warm.py); nothing without a warmer. Queued first
-        (at its first full search), its maps read the kernel's readahead windows again: until then
-        a fault read its own page (the memory advised them random while the warmer reads in order)."""
+        the rows queued so far when `first` (lake/warm.py); nothing without a warmer."""
         if self._warmer is None or not self._runs:
             return
         self._warmer.add(self._runs, int(self.vectors.shape[1]), first)
-        if first:
-            readahead_access(self.vectors)
-            self._random = False
 
     def _search(self, index, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         if self.params.kind == "hnsw":
@@ -670,7 +676,7 @@ class Segment:
 
         # ranked by usearch's SIMD float16 scan of the gathered rows (4x numpy's float32 conversion),
         # the k kept scored in float32 like exact mode's (from the rows gathered, not read again)
-        block = np.ascontiguousarray(self.vectors[rows])
+        block = np.ascontiguousarray(self._gather(rows))
         m = search(block, np.asarray(q, np.float16), k, MetricKind.IP, exact=True, threads=1)
         kept = np.sort(np.asarray(m.keys, np.int64))
         return _scores(block[kept], q), rows[kept]
@@ -717,7 +723,17 @@ class Segment:
         """Scores of the found rows in float32 (the stored float16 vectors, renormalised, against the
         float32 query): exact mode's scores equal a float32 scan's."""
         rows = np.sort(np.asarray(keys, np.int64))  # ascending: one forward pass over the mapped file
-        return _scores(self.vectors[rows], q), rows
+        return _scores(self._gather(rows), q), rows
+
+    def _gather(self, rows: np.ndarray) -> np.ndarray:
+        """The rows (ascending), their reads queued together first while they may be cold: until the
+        memory's warmer has read the whole segment (lake/vectors.py `prefetch`). A cold query's ~350
+        rows then wait on the disk once, not one fault after another (README "Open-X scale" (g))."""
+        if self._cold and self._warmer is not None:
+            self._cold = not self._warmer.has_read(self._runs, int(self.vectors.shape[1]))
+            if self._cold:
+                prefetch(self.vectors, rows)
+        return self.vectors[rows]
 
 
 LO_SCALE = 2048.0  # 2^11: exact to multiply by and divide by

@@ -170,26 +170,48 @@ def random_access(array) -> None:
     (8 MB on this machine, whose read_ahead_kb is 8192: README "Open-X scale"), and at 10M frames
     (43.5 GB of vectors against 24 GB of RAM) those reads evicted the pages the next query needed:
     the same query answered in 5 ms run twice in a row but in 70-400 ms in the bench's passes."""
-    _advise(array, mmap.MADV_RANDOM)
-
-
-def readahead_access(array) -> None:
-    """madvise(MADV_NORMAL) on the file maps behind `array`: page faults read the kernel's readahead
-    window again (undoes `random_access`)."""
-    _advise(array, mmap.MADV_NORMAL)
-
-
-def _advise(array, advice: int) -> None:
     for part in getattr(array, "parts", [array]):
         mm = _file_map(part)
         if mm is not None:
-            mm.madvise(advice)
+            mm.madvise(mmap.MADV_RANDOM)
 
 
 def _file_map(array):
     """The mmap object behind a np.memmap (or a view of one) when it can be advised, else None."""
     mm = getattr(array, "_mmap", None)
     return mm if mm is not None and hasattr(mm, "madvise") else None
+
+
+def prefetch(array, rows) -> int:
+    """madvise(MADV_WILLNEED) on the pages of each of `rows` of `array` (a view of a np.memmap, or a
+    MappedRows): the kernel queues the reads of the ones not cached at once, and the gather that
+    follows waits for them together rather than faulting them in one after another. Measured on this
+    disk, 344 rows of a 2 GB embeddings file, evicted: 18-23 ms gathered by faults, 3-6 ms with the
+    advice first (its own cost ~2-3 ms of it). On cached pages the calls cost ~2 us a row, so a
+    memory issues them only while its rows may be cold (lake/ann.py `Segment`). Returns the calls made."""
+    rows = np.asarray(rows, np.int64).reshape(-1)
+    parts = getattr(array, "parts", None)
+    if parts is None:
+        return _willneed(array, rows)
+    which = np.searchsorted(array.starts, rows, side="right") - 1
+    return sum(_willneed(parts[j], rows[which == j] - array.starts[j]) for j in np.unique(which))
+
+
+def _willneed(part, rows: np.ndarray) -> int:
+    mm = _file_map(part)
+    if mm is None or len(rows) == 0:
+        return 0
+    width = int(part.shape[1]) * part.dtype.itemsize
+    starts = _offset_in_map(part, mm) + rows * width
+    pages = starts // mmap.PAGESIZE * mmap.PAGESIZE
+    for lo, end in zip(pages.tolist(), (starts + width).tolist()):
+        mm.madvise(mmap.MADV_WILLNEED, lo, end - lo)
+    return len(rows)
+
+
+def _offset_in_map(array, mm) -> int:
+    """Where `array`'s first byte lies in the file map `mm` it views."""
+    return array.__array_interface__["data"][0] - np.frombuffer(mm, np.uint8).__array_interface__["data"][0]
 
 
 @contextlib.contextmanager
@@ -202,8 +224,7 @@ def sequential(array, random: bool = True):
     if mm is None or array.size == 0:
         yield
         return
-    base = np.frombuffer(mm, np.uint8).__array_interface__["data"][0]
-    start = array.__array_interface__["data"][0] - base
+    start = _offset_in_map(array, mm)
     lo = start // mmap.PAGESIZE * mmap.PAGESIZE
     length = min(start + array.nbytes, len(mm)) - lo
     mm.madvise(mmap.MADV_SEQUENTIAL, lo, length)

@@ -1,28 +1,29 @@
 """A memory's vectors read into the page cache in runs, in the background, from its first query.
 
-A cold query rescores ~350 rows scattered over its segment's embeddings file, and each row it finds
-cold costs a fault that reads the kernel's readahead window around it (8 MB on this disk; README
-"Open-X scale", "The cold pass, fault by fault"): after the first 100 queries of a fresh 3M process
-the slowest ones still paid a few of those (p99 28-57 ms on the slower machines), and the first
-search of a dataset not searched before read most of its rows that way. The same bytes read in
-order cost a fraction: this disk serves a few large reads far better than many small ones. So a
-memory whose vectors fit in RAM (lake/ann.py `random_reads` is False) hands every indexed segment's
-runs to a `Warmer` at its first query, the largest segments first, and a segment's runs again, to go
-before the rest, when it is first searched in full (a probe reads 4 rows and does not count).
+A cold query rescores ~350 rows scattered over its segment's embeddings file. Faulted in one after
+another they cost ~0.12 ms each on this disk, and with the kernel's readahead on a fault reads an
+8 MB window around its row (README "Open-X scale", "The cold pass, fault by fault"). Two things
+make the first minutes of a fresh process cheap:
 
-While the warmer reads, the segments' maps are advised random, so the first search of a segment
-reads its ~350 rows page by page and not in 8 MB windows (the first query of a fresh 3M process
-spent 0.65-1.05 s gathering its rows with readahead, 0.17-0.30 s without); from its first full
-search on, a segment's maps read readahead windows again, which bring in the rows around the ones
-its queries use while the warmer is still elsewhere (Segment.warm). Measured against the maps
-advised random throughout and against readahead throughout: README "Open-X scale" (f).
+- a segment's rows are gathered with their reads queued together first (`Segment._gather`, lake/
+  vectors.py `prefetch`) while the warmer has not read that segment yet: 344 cold rows of the 3M
+  bench's biggest segment took 22-30 ms faulted page by page, 850-1,290 ms faulted with readahead,
+  and ~5 ms prefetched; the maps stay advised random (a page missed still reads one page);
+- a memory whose vectors fit in RAM (lake/ann.py `random_reads` is False) hands every indexed
+  segment's runs to a `Warmer` at its first query, the largest segments first, and a segment's runs
+  again, to go before the rest, when it is first searched in full (a probe reads 4 rows and does
+  not count). Once it has read a segment, that segment's gathers skip the prefetch (its calls cost
+  ~2 us a row on cached pages).
 
-One background thread reads them front to back, one chunk at a time (`posix_fadvise(WILLNEED)` for
-the chunk, then a one-byte `pread` of its last byte that waits for it), so at most one chunk of its
-own is queued before a query's fault, and in the idle I/O class (`idle_io`), so the disk's scheduler
-serves the query's fault first. Nothing is copied into the process or mapped by it: the pages land
-in the page cache, where the segments' maps find them (the process's RSS does not grow). A memory
-larger than RAM is not warmed: its pages would evict each other (README, the 10M run).
+One background thread reads them front to back, one 1 MB chunk at a time (`posix_fadvise(WILLNEED)`
+for the chunk, then a one-byte `pread` of its last byte that waits for it), so at most one small
+read of its own is queued before a query's; in the idle I/O class (`idle_io`), so the disk's
+scheduler serves the query's reads first; and under SCHED_IDLE (`idle_cpu`): its kernel time (~0.25
+s of CPU a GB read) never takes a core from a query's search threads. It therefore reads only while
+the cores are otherwise idle: between a robot's decisions, fast; under the bench's back-to-back
+queries, slowly (README "Open-X scale" (g)). Nothing is copied into the process or mapped by it: the
+pages land in the page cache, where the segments' maps find them (the process's RSS does not grow).
+A memory larger than RAM is not warmed: its pages would evict each other (README, the 10M run).
 
 Warming is a hint: a file that cannot be opened or read is skipped. The thread lives while it has
 work and ends when its queue is empty (the next `add` starts another)."""
@@ -38,7 +39,7 @@ from typing import Sequence
 
 from lake.vectors import Run
 
-CHUNK = 8 << 20  # one read: the disk's readahead window here (read_ahead_kb 8192)
+CHUNK = 1 << 20  # one read: small, so a query's reads never wait long behind one (1.6 GB/s here, 8 MB: 1.35)
 
 
 class Warmer:
@@ -52,12 +53,13 @@ class Warmer:
         self._seen: set[tuple[str, int, int]] = set()
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None  # set and cleared under the lock
+        self._read: set[tuple[str, int, int]] = set()  # the ranges read to their end
         self.bytes_read = 0  # what it has asked the kernel for: the ranges' bytes, each once
 
     def add(self, runs: Sequence[Run], dim: int, first: bool = False) -> None:
         """Queue the runs' float16 rows (`dim` wide) to be read. A range queued before is not queued
         again; with `first` the runs go before everything still waiting (a range not read yet moves)."""
-        items = list(dict.fromkeys((run.path, int(run.offset), int(run.rows) * int(dim) * 2) for run in runs))
+        items = _items(runs, dim)
         with self._lock:
             fresh = {item for item in items if item not in self._seen and item[2] > 0}
             self._seen.update(fresh)
@@ -72,6 +74,13 @@ class Warmer:
                 self._thread = threading.Thread(target=self._drain, name="rtcache-warm", daemon=True)
                 self._thread.start()
 
+    def has_read(self, runs: Sequence[Run], dim: int) -> bool:
+        """Whether every range of the runs (`dim`-wide float16 rows) has been read to its end (a file
+        that could not be read counts as read: nothing more will come of it)."""
+        items = _items(runs, dim)
+        with self._lock:
+            return all(item in self._read or item[2] <= 0 for item in items)
+
     def wait(self, timeout: float | None = None) -> bool:
         """Block until the queue is read (True) or `timeout` seconds pass (False)."""
         with self._lock:
@@ -82,15 +91,18 @@ class Warmer:
 
     def _drain(self) -> None:
         idle_io()
+        idle_cpu()
         while True:
             with self._lock:
                 if not self._todo:
                     self._thread = None  # the next add starts another
                     return
-                path, offset, length = self._todo.popleft()
-            self._read(path, offset, length)
+                item = self._todo.popleft()
+            self._read_range(*item)
+            with self._lock:
+                self._read.add(item)
 
-    def _read(self, path: str, offset: int, length: int) -> None:
+    def _read_range(self, path: str, offset: int, length: int) -> None:
         try:
             fd = os.open(self.lake / path, os.O_RDONLY)
         except OSError:
@@ -108,6 +120,11 @@ class Warmer:
             os.close(fd)
 
 
+def _items(runs: Sequence[Run], dim: int) -> list[tuple[str, int, int]]:
+    """The runs as (path, byte offset, bytes) ranges, each once, in their order."""
+    return list(dict.fromkeys((run.path, int(run.offset), int(run.rows) * int(dim) * 2) for run in runs))
+
+
 def idle_io() -> bool:
     """Put the calling thread's I/O in the idle class (psutil's ionice on this thread's id: Linux
     sets it per thread), so the block layer serves a query's faults before the warmer's reads when
@@ -120,5 +137,24 @@ def idle_io() -> bool:
     try:
         psutil.Process(threading.get_native_id()).ionice(idle)
     except (psutil.Error, OSError):
+        return False
+    return True
+
+
+def idle_cpu() -> bool:
+    """Run the calling thread under SCHED_IDLE (Linux sets it per thread): it gets a core only when
+    no other thread wants it. Why: the warmer's reads cost kernel time (page allocation, I/O
+    submission), and on 2 cores a third runnable thread beside faiss's two search threads made a
+    query wait for whichever of them was descheduled. Measured on the cached 3M lake, 100 warm
+    queries while a thread read an evicted file in 8 MB chunks: p50 / p99 2.96 / 4.5 ms alone,
+    4.0-4.6 / 27-35 ms beside the reader, 2.95-3.15 / 4.7-6.1 ms beside it under SCHED_IDLE
+    (nice 19: 2.97-3.19 / 5.0-5.8 ms). Falls back to nice 19 where SCHED_IDLE is missing. True when set."""
+    tid = threading.get_native_id()
+    try:
+        if hasattr(os, "SCHED_IDLE"):
+            os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
+        else:
+            os.setpriority(os.PRIO_PROCESS, tid, 19)
+    except (OSError, AttributeError):
         return False
     return True

@@ -189,8 +189,8 @@ class Memory:
             large = random_reads(sum(f.bytes for f in self.version.files("embeddings")))
             self.warmer = Warmer(lake) if self.warm_segments and not large else None
             # a query's faults read its own pages only (maps advised random) when the memory is
-            # larger than RAM, or while the warmer reads the rows of a segment not searched yet
-            # (lake/warm.py; Segment.warm turns readahead back on at its first full search)
+            # larger than RAM, or when the warmer reads the rows in runs and a query's gather
+            # queues its own rows' reads together (lake/warm.py)
             random = large or self.warmer is not None
             for ds, cams in sorted(self._ann.datasets.items()):
                 for cam, recs in sorted(cams.items()):

@@ -28,6 +28,21 @@ def _cached(path: Path, offset: int) -> bool:
         os.close(fd)
 
 
+def _resident(m: np.memmap, offset: int) -> bool:
+    """Whether the page at `offset` of the file mapped by `m` is in the page cache: mincore(2), which
+    reads nothing (a missed `preadv(RWF_NOWAIT)` may start the readahead of a window around it)."""
+    import ctypes
+    import mmap
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    base = m.__array_interface__["data"][0]
+    page = base + offset // mmap.PAGESIZE * mmap.PAGESIZE
+    vec = (ctypes.c_ubyte * 1)()
+    if libc.mincore(ctypes.c_void_p(page), ctypes.c_size_t(mmap.PAGESIZE), vec):
+        raise OSError(ctypes.get_errno(), "mincore")
+    return bool(vec[0] & 1)
+
+
 def _advised_random(array) -> bool:
     """Whether the map under `array` (a np.memmap view, or a MappedRows's first part) is advised
     MADV_RANDOM: its mapping's VmFlags in /proc/self/smaps carry "rr"."""
@@ -93,13 +108,55 @@ def test_runs_queued_first_go_before_those_still_waiting():
         started.set()
         release.wait(30)
 
-    warmer._read = read
+    warmer._read_range = read
     warmer.add([Run(name, 0, 1) for name in "abcd"], 512)
     assert started.wait(30)  # "a" is being read; b, c, d wait
     warmer.add([Run("d", 0, 1), Run("e", 0, 1), Run("a", 0, 1)], 512, first=True)  # "a": read already
     release.set()
     assert warmer.wait(30)
     assert order == ["a", "d", "e", "b", "c"]
+
+
+def test_a_prefetch_queues_the_reads_of_exactly_the_rows_asked_for(cold_file):
+    import time
+
+    from lake.vectors import MappedRows, prefetch
+
+    dim, rows = 1024, np.array([3, 700, 2500, 5000])  # 2 KB rows: 12 MB in two maps of 6 MB
+    m = np.memmap(cold_file, np.uint8, mode="r")
+    parts = [m[o : o + 6 * MB].view(np.float16).reshape(-1, dim) for o in (2 * MB, 12 * MB)]
+    both = MappedRows(parts, dim)
+    assert prefetch(both, rows) == len(rows)
+    spots = [2 * MB + int(r) * 2048 if r < 3072 else 12 * MB + (int(r) - 3072) * 2048 for r in rows]
+    deadline = time.monotonic() + 10
+    while not all(_resident(m, off) for off in spots) and time.monotonic() < deadline:
+        time.sleep(0.01)  # the advice queues the reads: they land a moment later
+    assert all(_resident(m, off) for off in spots)
+    assert not _resident(m, 2 * MB + 1500 * 2048) and not _resident(m, 20 * MB)  # no other row
+    assert prefetch(np.zeros((4, dim), np.float16), rows[:2]) == 0  # not a file map: nothing to advise
+
+
+def test_the_warmer_reads_under_the_idle_cpu_and_io_classes():
+    import threading
+
+    import psutil
+
+    from lake.vectors import Run
+    from lake.warm import Warmer
+
+    if not hasattr(os, "SCHED_IDLE"):
+        pytest.skip("no SCHED_IDLE on this platform")
+    warmer, seen = Warmer(Path("."), chunk=MB), []
+
+    def read(path, offset, length):
+        tid = threading.get_native_id()
+        seen.append((os.sched_getscheduler(tid), psutil.Process(tid).ionice().ioclass))
+
+    warmer._read_range = read
+    warmer.add([Run("a", 0, 1)], 512)
+    assert warmer.wait(30)
+    assert seen == [(os.SCHED_IDLE, psutil.IOPRIO_CLASS_IDLE)]
+    assert os.sched_getscheduler(threading.get_native_id()) != os.SCHED_IDLE  # the caller's own class untouched
 
 
 def test_a_memory_warms_its_segments_from_its_first_query_only_when_they_fit_in_ram(tmp_path, prefect_harness, monkeypatch):
@@ -123,15 +180,29 @@ def test_a_memory_warms_its_segments_from_its_first_query_only_when_they_fit_in_
     if _cached(lake / runs[0].path, runs[0].offset):
         pytest.skip("this filesystem keeps the file's pages in memory (tmpfs): nothing to observe")
 
+    import threading
+
+    import lake.ann as ann_module
+    from lake.warm import Warmer
+
+    prefetched, release = [], threading.Event()
+    real_prefetch, real_read = ann_module.prefetch, Warmer._read_range
+    monkeypatch.setattr(ann_module, "prefetch", lambda array, rows: prefetched.append(len(rows)) or real_prefetch(array, rows))
+    monkeypatch.setattr(Warmer, "_read_range", lambda self, *item: release.wait(30) and real_read(self, *item))
     mem = Memory(str(root), ENCODER)
     assert mem.warmer is None  # opened: nothing queued before the first query
     mem.search(big[0], k=10, m=1, mode="filtered", camera="front")  # routed to "big" only
-    assert mem.warmer is not None and mem.warmer.wait(30)
+    assert prefetched and mem.warmer is not None  # not warmed yet: the query's own rows queued together
+    release.set()
+    assert mem.warmer.wait(30)
+    prefetched.clear()
+    mem.search(big[1], k=10, m=1, mode="filtered", camera="front")
+    assert not prefetched  # the warmer has read the segment: its gathers read the page cache directly
     segments = mem._all_segments()
-    assert not _advised_random(segments[("big", "front")][0].vectors)  # searched: readahead again
+    assert _advised_random(segments[("big", "front")][0].vectors)  # searched or not: a fault reads its own page
     mem.search(big[0], k=10, mode="exact", camera="front")  # a scan advises its range sequential, then back
-    assert not _advised_random(segments[("big", "front")][0].vectors)
-    assert _advised_random(segments[("other", "front")][0].vectors)  # not searched: its own pages
+    assert _advised_random(segments[("big", "front")][0].vectors)
+    assert _advised_random(segments[("other", "front")][0].vectors)
     assert mem.warmer.bytes_read == sum(run.rows for run in runs) * 96 * 2  # both segments, each once
     assert all(_cached(lake / run.path, run.offset + run.rows * 96 * 2 - 4096) for run in runs)
 
