@@ -538,7 +538,8 @@ class Segment:
         self._calibration_path, self._calibration = calibration_path, calibration
         self._warmer, self._runs = warmer, list(runs)  # where the rows lie, for the page cache (`warm`)
         self._searched = False
-        self._cold = True  # its rows may not all be in the page cache yet (`_gather`)
+        # the rows gathered so far, while the warmer has not read them all (`_gather`): 1 B a row
+        self._touched = np.zeros(len(vectors), bool) if warmer is not None and runs else None
         self._random = random  # its maps advised MADV_RANDOM
         self._f32: Optional[np.ndarray] = None
         self._coarse: Optional[Coarse] = None
@@ -726,13 +727,18 @@ class Segment:
         return _scores(self._gather(rows), q), rows
 
     def _gather(self, rows: np.ndarray) -> np.ndarray:
-        """The rows (ascending), their reads queued together first while they may be cold: until the
-        memory's warmer has read the whole segment (lake/vectors.py `prefetch`). A cold query's ~350
-        rows then wait on the disk once, not one fault after another (README "Open-X scale" (g))."""
-        if self._cold and self._warmer is not None:
-            self._cold = not self._warmer.has_read(self._runs, int(self.vectors.shape[1]))
-            if self._cold:
-                prefetch(self.vectors, rows)
+        """The rows (ascending). Until the memory's warmer has read its whole queue, the reads of
+        the rows no earlier gather took are queued together first (lake/vectors.py `prefetch`): a
+        cold query's ~350 rows then wait on the disk once, not one fault after another, and a row
+        gathered before (in the page cache since: the memory fits in RAM) costs no call (README
+        "Open-X scale" (g))."""
+        if self._touched is not None:
+            if self._warmer.finished:
+                self._touched = None  # all of it in the page cache: nothing more to track
+            else:
+                fresh = rows[~self._touched[rows]]
+                self._touched[fresh] = True
+                prefetch(self.vectors, fresh)
         return self.vectors[rows]
 
 

@@ -188,7 +188,8 @@ def prefetch(array, rows) -> int:
     follows waits for them together rather than faulting them in one after another. Measured on this
     disk, 344 rows of a 2 GB embeddings file, evicted: 18-23 ms gathered by faults, 3-6 ms with the
     advice first (its own cost ~2-3 ms of it). On cached pages the calls cost ~2 us a row, so a
-    memory issues them only while its rows may be cold (lake/ann.py `Segment`). Returns the calls made."""
+    memory issues them only for rows that may be cold (lake/ann.py `Segment._gather`). Returns the
+    calls made."""
     rows = np.asarray(rows, np.int64).reshape(-1)
     parts = getattr(array, "parts", None)
     if parts is None:

@@ -12,8 +12,8 @@ make the first minutes of a fresh process cheap:
 - a memory whose vectors fit in RAM (lake/ann.py `random_reads` is False) hands every indexed
   segment's runs to a `Warmer` at its first query, the largest segments first, and a segment's runs
   again, to go before the rest, when it is first searched in full (a probe reads 4 rows and does
-  not count). Once it has read a segment, that segment's gathers skip the prefetch (its calls cost
-  ~2 us a row on cached pages).
+  not count). Until it has read all it was given, a gather prefetches only the rows no earlier
+  gather took (the calls cost ~2 us a row on cached pages); after, none.
 
 One background thread reads them front to back, one 1 MB chunk at a time (`posix_fadvise(WILLNEED)`
 for the chunk, then a one-byte `pread` of its last byte that waits for it), so at most one small
@@ -53,7 +53,6 @@ class Warmer:
         self._seen: set[tuple[str, int, int]] = set()
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None  # set and cleared under the lock
-        self._read: set[tuple[str, int, int]] = set()  # the ranges read to their end
         self.bytes_read = 0  # what it has asked the kernel for: the ranges' bytes, each once
 
     def add(self, runs: Sequence[Run], dim: int, first: bool = False) -> None:
@@ -74,12 +73,12 @@ class Warmer:
                 self._thread = threading.Thread(target=self._drain, name="rtcache-warm", daemon=True)
                 self._thread.start()
 
-    def has_read(self, runs: Sequence[Run], dim: int) -> bool:
-        """Whether every range of the runs (`dim`-wide float16 rows) has been read to its end (a file
-        that could not be read counts as read: nothing more will come of it)."""
-        items = _items(runs, dim)
-        with self._lock:
-            return all(item in self._read or item[2] <= 0 for item in items)
+    @property
+    def finished(self) -> bool:
+        """Whether every range queued so far has been read (or skipped: a file that could not be
+        read). Read without the lock: a hint, and it only ever turns True for good once the memory
+        has queued all its segments (at its first query, before any search)."""
+        return not self._todo and self._thread is None
 
     def wait(self, timeout: float | None = None) -> bool:
         """Block until the queue is read (True) or `timeout` seconds pass (False)."""
@@ -97,10 +96,8 @@ class Warmer:
                 if not self._todo:
                     self._thread = None  # the next add starts another
                     return
-                item = self._todo.popleft()
-            self._read_range(*item)
-            with self._lock:
-                self._read.add(item)
+                path, offset, length = self._todo.popleft()
+            self._read_range(path, offset, length)
 
     def _read_range(self, path: str, offset: int, length: int) -> None:
         try:

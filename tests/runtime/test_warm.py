@@ -192,12 +192,15 @@ def test_a_memory_warms_its_segments_from_its_first_query_only_when_they_fit_in_
     mem = Memory(str(root), ENCODER)
     assert mem.warmer is None  # opened: nothing queued before the first query
     mem.search(big[0], k=10, m=1, mode="filtered", camera="front")  # routed to "big" only
-    assert prefetched and mem.warmer is not None  # not warmed yet: the query's own rows queued together
+    assert sum(prefetched) > 0 and mem.warmer is not None  # not warmed yet: the query's own rows queued together
+    prefetched.clear()
+    mem.search(big[0], k=10, m=1, mode="filtered", camera="front")
+    assert sum(prefetched) == 0  # the same rows again: gathered before, in the page cache since
     release.set()
     assert mem.warmer.wait(30)
     prefetched.clear()
     mem.search(big[1], k=10, m=1, mode="filtered", camera="front")
-    assert not prefetched  # the warmer has read the segment: its gathers read the page cache directly
+    assert not prefetched  # the warmer has read everything: gathers read the page cache directly
     segments = mem._all_segments()
     assert _advised_random(segments[("big", "front")][0].vectors)  # searched or not: a fault reads its own page
     mem.search(big[0], k=10, mode="exact", camera="front")  # a scan advises its range sequential, then back
