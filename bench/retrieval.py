@@ -12,7 +12,8 @@ Printed per size, all measured in one run: build (lake write, index stage) and d
 embeddings, the ANN files, the samples: the local index and its sidecars, a fixed cost per dataset
 and camera, and bytes a frame with and without them); in the fresh
 process: open time, open + first filtered query, p50/p99 of the filtered index query (first pass:
-each query's pages mapped on first touch; warm: the same queries again; unprobed: warm again
+each query's pages mapped on first touch; warm: the same queries again; paced: the first 50 of them
+warm again with 0.1 s before each, a robot's 10 Hz, where an idle core must wake; unprobed: warm again
 with every routed segment searched in full, so `probe_gain_warm` is the skip's gain) and of a whole
 search call (routing, k-NN, N=3 snippets from the lake; embedding excluded), hierarchical p50,
 recall@10/@50 of filtered and hierarchical against exact (a float16 scan of everything), routing
@@ -39,6 +40,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 DIM = 2176
+PACED_QUERIES, PACED_GAP_S = 50, 0.1  # the paced warm pass: 10 Hz, a robot's decision rate
 
 
 SPECTRA = ("clusters", "powerlaw")
@@ -273,6 +275,10 @@ def serve(
     for q in qs:  # again, every page these queries touch now mapped into the process
         warm_ms.append(mem.search(q, k=50, m=m, mode="filtered", camera="front")[1]["knn"])
     samples.append(memory_split())
+    paced_ms = []
+    for q in qs[:PACED_QUERIES]:  # warm again, at a robot's rate: a pause before each query
+        time.sleep(PACED_GAP_S)
+        paced_ms.append(mem.search(q, k=50, m=m, mode="filtered", camera="front")[1]["knn"])
     mem.probe_segments = False  # the same warm queries searching every routed segment in full: the probe's gain
     unpruned_ms = [mem.search(q, k=50, m=m, mode="filtered", camera="front")[1]["knn"] for q in qs]
     mem.probe_segments = True
@@ -330,6 +336,8 @@ def serve(
             "filtered_index_p99_ms_after_100": pct(index_ms[100:], 99) if len(index_ms) > 100 else None,
             "filtered_index_warm_p50_ms": pct(warm_ms, 50),
             "filtered_index_warm_p99_ms": pct(warm_ms, 99),
+            "filtered_index_paced_10hz_p50_ms": pct(paced_ms, 50),
+            "filtered_index_paced_10hz_p99_ms": pct(paced_ms, 99),
             "filtered_index_warm_unprobed_p50_ms": pct(unpruned_ms, 50),
             "probe_gain_warm": round(pct(unpruned_ms, 50) / max(pct(warm_ms, 50), 1e-9), 2),
             "whole_search_p50_ms": pct(whole, 50),

@@ -44,7 +44,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from lake.threads import one_blas_thread
+from lake.threads import omp_threads, one_blas_thread
 from lake.vectors import (
     MappedRows,
     Run,
@@ -64,7 +64,9 @@ SUBCENTROIDS = 32  # routing centres per block (k-means on its sample)
 # thread, merged). faiss's default picks a split over queries, which a one-query search cannot use.
 # Measured on the 3M bench's biggest segment alone (474k rows, 2 cores, one query repeated): 4.13 ->
 # 2.57 ms. Inside a memory's search it ran on one thread until the BLAS limit stopped setting the
-# OpenMP count (lake/threads.py): the bench's warm p50 3.1 -> 2.65 ms since.
+# OpenMP count (lake/threads.py): the bench's warm p50 3.1 -> 2.65 ms since. Since 2026-12-23 a
+# query's scan runs on AnnParams.search_threads (1): the split only pays back to back (README
+# "Open-X scale" (g)); with more threads it still splits the lists.
 FASTSCAN_IMPLEM = 14
 # A segment's files as staged FileEntry rows (the index pipeline's output); after the commit they are
 # named by the version's artifacts ("ann"), not listed among its tables.
@@ -91,6 +93,7 @@ SEARCH_FIELDS = (
     "probe_candidates",
     "rescore",
     "rescore_per_sqrt",
+    "search_threads",
 )
 
 
@@ -113,6 +116,7 @@ class AnnParams:
     rescore: int = 320  # candidates rescored from the float16 vectors (>= k); 300 held 3M recall@50 at 0.9496
     rescore_per_sqrt: float = 0.5  # a large segment rescores more: `rescored` (the 10M bench's 1.58M-row segment)
     query_bits: int = 8  # RaBitQ: the query quantized to 8 bits (faster scan, same recall)
+    search_threads: int = 1  # faiss's OpenMP threads for one query's scan (lake/threads.py omp_threads)
     seed: int = 0  # k-means of the IVF lists and the calibration's draw of held-out frames
     calibration_queries: int = 256  # held-out frames whose best other-episode score calibrates confidence
 
@@ -697,7 +701,8 @@ class Segment:
         params.nprobe, k = len(lists), min(n, len(self))
         scores, keys = np.empty(k, np.float32), np.empty(k, np.int64)
         ptr = faiss.swig_ptr  # the C call: faiss's Python wrapper of search_preassigned takes no params
-        self.index.search_preassigned_c(1, ptr(q32), k, ptr(lists), ptr(dis), ptr(scores), ptr(keys), False, params)
+        with omp_threads(self.params.search_threads):
+            self.index.search_preassigned_c(1, ptr(q32), k, ptr(lists), ptr(dis), ptr(scores), ptr(keys), False, params)
         return keys[keys >= 0]
 
     @one_blas_thread()

@@ -64,3 +64,26 @@ def one_blas_thread():
             yield
     finally:
         _DEPTH.n = depth
+
+
+@contextmanager
+def omp_threads(n: int):
+    """faiss's OpenMP thread count set to `n` for the calling thread while it holds the context, and
+    restored after (libgomp keeps the count per thread: other threads' searches and builds keep
+    theirs). Why one for a query (lake/ann.py AnnParams.search_threads): a second OpenMP thread halves
+    a scan only while it is awake. After an idle gap the split woke a sleeping thread, and on these
+    machines that cost ~10 ms: 3M lake, warm, 60 queries with a pause before each, p50 of the
+    filtered k-NN with two threads / one: 2.78-3.07 / 3.02-3.19 ms back to back, 3.28-3.57 / 3.43-3.76
+    ms after 10 ms, 4.44-5.60 / 3.66-3.91 ms after 30 ms (p90 15 / 5.1-5.3), 15.0-15.1 / 3.84-4.62 ms
+    after 100 ms, a robot's 10 Hz."""
+    import faiss
+
+    before = faiss.omp_get_max_threads()
+    if before == n:
+        yield
+        return
+    faiss.omp_set_num_threads(n)
+    try:
+        yield
+    finally:
+        faiss.omp_set_num_threads(before)

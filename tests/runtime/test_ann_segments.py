@@ -245,25 +245,50 @@ def test_numpy_blas_runs_on_one_thread_while_a_search_holds_it_and_nested_holder
     assert blas_threads() == before
 
 
-def test_a_search_leaves_faiss_its_openmp_threads_to_split_the_lists_over(monkeypatch):
-    """faiss's bundled OpenBLAS is an OpenMP build: limiting it set the searching thread's OpenMP
-    count to one, so the fast-scan search never split a query's lists over the cores inside a
-    memory's search (the bench's warm p50 3.1 -> 2.65 ms once it did). The limit leaves it alone."""
+def test_a_query_scans_its_lists_on_search_threads_openmp_threads_and_leaves_the_callers_count(monkeypatch):
+    """The fast-scan search runs on AnnParams.search_threads OpenMP threads (1: waking a second one
+    after an idle gap cost ~10 ms a query here, lake/threads.py `omp_threads`), whatever the calling
+    thread's own count, which is restored after; libgomp keeps the count per thread, so another
+    thread's is never touched."""
+    import contextlib
+    import threading
+    from dataclasses import replace
+
     import faiss
 
+    import lake.ann as ann_module
     from lake.ann import AnnParams, Segment
+    from lake.threads import omp_threads
 
     rows = _unit(np.random.default_rng(3).normal(0, 1, (3000, 96)))
     seg = Segment.in_memory(rows, [f"e{i // 30}" for i in range(3000)], np.arange(3000) % 30, params=AnnParams())
-    found, seen = seg._candidates, []
-    monkeypatch.setattr(seg, "_candidates", lambda *args: seen.append(faiss.omp_get_max_threads()) or found(*args))
+    real, seen = ann_module.omp_threads, []
+
+    @contextlib.contextmanager
+    def watched(n):
+        with real(n):
+            seen.append(faiss.omp_get_max_threads())
+            yield
+
+    monkeypatch.setattr(ann_module, "omp_threads", watched)
     before = faiss.omp_get_max_threads()
     faiss.omp_set_num_threads(2)
     try:
         seg.search(rows[0], 10)
+        assert faiss.omp_get_max_threads() == 2  # the caller's count, restored
+        seg.params = replace(seg.params, search_threads=2)
+        seg.search(rows[1], 10)
     finally:
         faiss.omp_set_num_threads(before)
-    assert seen == [2]
+    assert seen == [1, 2]
+
+    other = []
+    with omp_threads(1):
+        worker = threading.Thread(target=lambda: other.append(faiss.omp_get_max_threads()))
+        worker.start()
+        worker.join()
+        assert faiss.omp_get_max_threads() == 1
+    assert other == [before] and faiss.omp_get_max_threads() == before
 
 
 def test_a_recorded_index_is_searched_with_the_codes_search_params_and_keeps_its_build_params():
