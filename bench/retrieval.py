@@ -182,11 +182,15 @@ def embedded_version(root: Path):
 
 def evict(root: Path) -> int:
     """Drop every lake file's pages from the page cache (posix_fadvise DONTNEED: clean pages of files
-    this user can open; no root needed), so the serving process reads from disk; returns the bytes."""
+    this user can open; no root needed), so the serving process reads from disk; returns the bytes.
+    Each file is fsynced first: DONTNEED leaves dirty pages, and a lake just written would otherwise
+    stay partly cached and be written back while the serving process reads (until 2026-12-23 a fresh
+    lake's cold figures were measured so, the served-again ones were not)."""
     total = 0
     for path in (root / "lake").rglob("*"):
         if path.is_file():
             with open(path, "rb") as f:
+                os.fsync(f.fileno())
                 os.posix_fadvise(f.fileno(), 0, 0, os.POSIX_FADV_DONTNEED)
             total += path.stat().st_size
     return total
