@@ -37,7 +37,9 @@ only (no Beam)."""
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import threading
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Optional, Sequence
@@ -65,8 +67,8 @@ SUBCENTROIDS = 32  # routing centres per block (k-means on its sample)
 # Measured on the 3M bench's biggest segment alone (474k rows, 2 cores, one query repeated): 4.13 ->
 # 2.57 ms. Inside a memory's search it ran on one thread until the BLAS limit stopped setting the
 # OpenMP count (lake/threads.py): the bench's warm p50 3.1 -> 2.65 ms since. Since 2026-12-23 a
-# query's scan runs on AnnParams.search_threads (1): the split only pays back to back (README
-# "Open-X scale" (g)); with more threads it still splits the lists.
+# memory's query splits only soon after its previous one, while the threads are awake
+# (`query_threads`; README "Open-X scale" (g)); else its scans run on the calling thread.
 FASTSCAN_IMPLEM = 14
 # A segment's files as staged FileEntry rows (the index pipeline's output); after the commit they are
 # named by the version's artifacts ("ann"), not listed among its tables.
@@ -116,7 +118,7 @@ class AnnParams:
     rescore: int = 320  # candidates rescored from the float16 vectors (>= k); 300 held 3M recall@50 at 0.9496
     rescore_per_sqrt: float = 0.5  # a large segment rescores more: `rescored` (the 10M bench's 1.58M-row segment)
     query_bits: int = 8  # RaBitQ: the query quantized to 8 bits (faster scan, same recall)
-    search_threads: int = 1  # faiss's OpenMP threads for one query's scan (lake/threads.py omp_threads)
+    search_threads: int = 0  # faiss's OpenMP threads for a scan (0: its own count); a memory's query: `query_threads`
     seed: int = 0  # k-means of the IVF lists and the calibration's draw of held-out frames
     calibration_queries: int = 256  # held-out frames whose best other-episode score calibrates confidence
 
@@ -701,7 +703,7 @@ class Segment:
         params.nprobe, k = len(lists), min(n, len(self))
         scores, keys = np.empty(k, np.float32), np.empty(k, np.int64)
         ptr = faiss.swig_ptr  # the C call: faiss's Python wrapper of search_preassigned takes no params
-        with omp_threads(self.params.search_threads):
+        with omp_threads(_scan_threads(self.params.search_threads)):
             self.index.search_preassigned_c(1, ptr(q32), k, ptr(lists), ptr(dis), ptr(scores), ptr(keys), False, params)
         return keys[keys >= 0]
 
@@ -745,6 +747,34 @@ class Segment:
                 self._touched[fresh] = True
                 prefetch(self.vectors, fresh)
         return self.vectors[rows]
+
+
+SPLIT_WITHIN_S = 0.01  # a query's scans split their lists over threads only this soon after the last query
+_QUERY = threading.local()  # the OpenMP threads of the current query's scans (`query_threads`)
+
+
+@contextlib.contextmanager
+def query_threads(threads: int):
+    """The OpenMP threads every scan of this thread uses while it holds the context (0: faiss's own
+    count), instead of AnnParams.search_threads. A memory holds it for each query (runtime/memory.py):
+    all threads when its last query ended less than SPLIT_WITHIN_S ago, one otherwise. Why: a split
+    over threads that have gone to sleep waits for them to wake, and that cost ~10 ms a query here
+    after 30-100 ms of idle (lake/threads.py `omp_threads`); back to back the split halves a big
+    segment's scan."""
+    before = getattr(_QUERY, "threads", None)
+    _QUERY.threads = threads
+    try:
+        yield
+    finally:
+        _QUERY.threads = before
+
+
+def _scan_threads(threads: int) -> int:
+    import faiss
+
+    chosen = getattr(_QUERY, "threads", None)
+    chosen = threads if chosen is None else chosen
+    return chosen if chosen > 0 else faiss.omp_get_max_threads()
 
 
 LO_SCALE = 2048.0  # 2^11: exact to multiply by and divide by

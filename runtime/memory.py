@@ -29,7 +29,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from catalog.artifacts import AnnArtifact, IndexArtifact
-from lake.ann import AnnParams, Segment, random_reads, subcentroids
+from lake.ann import SPLIT_WITHIN_S, AnnParams, Segment, query_threads, random_reads, subcentroids
 from lake.threads import one_blas_thread
 from lake.vectors import Run, map_runs
 from lake.warm import Warmer
@@ -71,6 +71,7 @@ class Memory:
     # bench/retrieval.py --no-warm measures without)
     warm_segments = True
     warmer: Optional[Warmer] = None
+    _last_knn = float("-inf")  # when this memory's last k-NN ended (time.monotonic): `query_threads`
 
     def __init__(self, root: str, encoder: str, version: Optional[str] = None):
         from catalog.versions import get_version, require_readable
@@ -381,6 +382,13 @@ class Memory:
         probe's own error, which recall@k against exact measures (bench/retrieval.py). Routed
         datasets rarely all hold neighbours, so most queries make one full search instead of m."""
         segments = self._all_segments()
+        awake = time.monotonic() - self._last_knn < SPLIT_WITHIN_S  # faiss's threads still spinning
+        with query_threads(self.ann_params.search_threads if awake else 1):
+            found = self._knn_of(segments, keys, q, k, ann)
+        self._last_knn = time.monotonic()
+        return found
+
+    def _knn_of(self, segments, keys: list[tuple[str, str]], q: np.ndarray, k: int, ann: bool) -> list[Neighbour]:
         todo = [(ds, cam, seg) for ds, cam in keys for seg in segments.get((ds, cam), []) if len(seg)]
         first = keys[0][0] if keys else None
         probe = ann and self.probe_segments

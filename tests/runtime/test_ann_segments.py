@@ -245,24 +245,31 @@ def test_numpy_blas_runs_on_one_thread_while_a_search_holds_it_and_nested_holder
     assert blas_threads() == before
 
 
-def test_a_query_scans_its_lists_on_search_threads_openmp_threads_and_leaves_the_callers_count(monkeypatch):
-    """The fast-scan search runs on AnnParams.search_threads OpenMP threads (1: waking a second one
-    after an idle gap cost ~10 ms a query here, lake/threads.py `omp_threads`), whatever the calling
-    thread's own count, which is restored after; libgomp keeps the count per thread, so another
-    thread's is never touched."""
+def test_a_memory_splits_a_querys_scans_over_threads_only_right_after_its_last_query(monkeypatch):
+    """A scan splits its lists over faiss's OpenMP threads (AnnParams.search_threads, 0: faiss's own
+    count) only when the memory's previous query ended less than SPLIT_WITHIN_S ago, while those
+    threads still spin; after a pause every scan of the query runs on the calling thread (waking a
+    sleeping thread cost ~10 ms a query here). The caller's own count is restored, and libgomp keeps
+    it per thread, so another thread's is never touched."""
     import contextlib
     import threading
-    from dataclasses import replace
+    import types
 
     import faiss
 
     import lake.ann as ann_module
-    from lake.ann import AnnParams, Segment
+    import runtime.memory as memory_module
+    from lake.ann import SPLIT_WITHIN_S
     from lake.threads import omp_threads
+    from runtime.memory import Block, Memory
 
-    rows = _unit(np.random.default_rng(3).normal(0, 1, (3000, 96)))
-    seg = Segment.in_memory(rows, [f"e{i // 30}" for i in range(3000)], np.arange(3000) % 30, params=AnnParams())
-    real, seen = ann_module.omp_threads, []
+    rng = np.random.default_rng(3)
+    blocks = [
+        Block(ds, "front", [f"e{i // 30}" for i in range(3000)], np.arange(3000) % 30, _unit(rng.normal(0, 1, (3000, 96))))
+        for ds in ("a", "b")
+    ]
+    mem = Memory.from_blocks("synthetic", blocks, blocks)
+    real, seen, clock = ann_module.omp_threads, [], [100.0]
 
     @contextlib.contextmanager
     def watched(n):
@@ -271,16 +278,23 @@ def test_a_query_scans_its_lists_on_search_threads_openmp_threads_and_leaves_the
             yield
 
     monkeypatch.setattr(ann_module, "omp_threads", watched)
+    monkeypatch.setattr(memory_module, "time", types.SimpleNamespace(monotonic=lambda: clock[0], perf_counter=lambda: 0.0))
     before = faiss.omp_get_max_threads()
     faiss.omp_set_num_threads(2)
     try:
-        seg.search(rows[0], 10)
+        q = blocks[0].vectors[0]
+        mem.search(q, k=10, m=2, mode="filtered", camera="front")  # the first query: nothing awake
+        first, seen[:] = list(seen), []
+        clock[0] += SPLIT_WITHIN_S / 2
+        mem.search(q, k=10, m=2, mode="filtered", camera="front")  # right after it
+        soon, seen[:] = list(seen), []
+        clock[0] += 0.1  # a robot's 10 Hz
+        mem.search(q, k=10, m=2, mode="filtered", camera="front")
+        later = list(seen)
         assert faiss.omp_get_max_threads() == 2  # the caller's count, restored
-        seg.params = replace(seg.params, search_threads=2)
-        seg.search(rows[1], 10)
     finally:
         faiss.omp_set_num_threads(before)
-    assert seen == [1, 2]
+    assert first and set(first) == {1} and soon and set(soon) == {2} and later and set(later) == {1}
 
     other = []
     with omp_threads(1):
