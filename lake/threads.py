@@ -70,8 +70,9 @@ def one_blas_thread():
 def omp_threads(n: int):
     """faiss's OpenMP thread count set to `n` for the calling thread while it holds the context, and
     restored after (libgomp keeps the count per thread: other threads' searches and builds keep
-    theirs). Why one for a query (lake/ann.py AnnParams.search_threads): a second OpenMP thread halves
-    a scan only while it is awake. After an idle gap the split woke a sleeping thread, and on these
+    theirs). A memory's query scans on one thread unless its previous query ended just before
+    (lake/ann.py `query_threads`): a second OpenMP thread halves a scan only while it is awake. After
+    an idle gap the split woke a sleeping thread, and on these
     machines that cost ~10 ms: 3M lake, warm, 60 queries with a pause before each, p50 of the
     filtered k-NN with two threads / one: 2.78-3.07 / 3.02-3.19 ms back to back, 3.28-3.57 / 3.43-3.76
     ms after 10 ms, 4.44-5.60 / 3.66-3.91 ms after 30 ms (p90 15 / 5.1-5.3), 15.0-15.1 / 3.84-4.62 ms
