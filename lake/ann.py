@@ -95,7 +95,6 @@ SEARCH_FIELDS = (
     "probe_candidates",
     "rescore",
     "rescore_per_sqrt",
-    "search_threads",
 )
 
 
@@ -118,7 +117,6 @@ class AnnParams:
     rescore: int = 320  # candidates rescored from the float16 vectors (>= k); 300 held 3M recall@50 at 0.9496
     rescore_per_sqrt: float = 0.5  # a large segment rescores more: `rescored` (the 10M bench's 1.58M-row segment)
     query_bits: int = 8  # RaBitQ: the query quantized to 8 bits (faster scan, same recall)
-    search_threads: int = 0  # faiss's OpenMP threads for a scan (0: its own count); a memory's query: `query_threads`
     seed: int = 0  # k-means of the IVF lists and the calibration's draw of held-out frames
     calibration_queries: int = 256  # held-out frames whose best other-episode score calibrates confidence
 
@@ -703,7 +701,7 @@ class Segment:
         params.nprobe, k = len(lists), min(n, len(self))
         scores, keys = np.empty(k, np.float32), np.empty(k, np.int64)
         ptr = faiss.swig_ptr  # the C call: faiss's Python wrapper of search_preassigned takes no params
-        with omp_threads(_scan_threads(self.params.search_threads)):
+        with omp_threads(_scan_threads()):
             self.index.search_preassigned_c(1, ptr(q32), k, ptr(lists), ptr(dis), ptr(scores), ptr(keys), False, params)
         return keys[keys >= 0]
 
@@ -756,7 +754,7 @@ _QUERY = threading.local()  # the OpenMP threads of the current query's scans (`
 @contextlib.contextmanager
 def query_threads(threads: int):
     """The OpenMP threads every scan of this thread uses while it holds the context (0: faiss's own
-    count), instead of AnnParams.search_threads. A memory holds it for each query (runtime/memory.py):
+    count; without the context a scan uses faiss's count). A memory holds it for each query (runtime/memory.py):
     all threads when its last query ended less than SPLIT_WITHIN_S ago, one otherwise. Why: a split
     over threads that have gone to sleep waits for them to wake, and that cost ~10 ms a query here
     after 30-100 ms of idle (lake/threads.py `omp_threads`); back to back the split halves a big
@@ -769,12 +767,11 @@ def query_threads(threads: int):
         _QUERY.threads = before
 
 
-def _scan_threads(threads: int) -> int:
+def _scan_threads() -> int:
     import faiss
 
     chosen = getattr(_QUERY, "threads", None)
-    chosen = threads if chosen is None else chosen
-    return chosen if chosen > 0 else faiss.omp_get_max_threads()
+    return chosen if chosen else faiss.omp_get_max_threads()
 
 
 LO_SCALE = 2048.0  # 2^11: exact to multiply by and divide by

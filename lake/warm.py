@@ -58,7 +58,7 @@ class Warmer:
     def add(self, runs: Sequence[Run], dim: int, first: bool = False) -> None:
         """Queue the runs' float16 rows (`dim` wide) to be read. A range queued before is not queued
         again; with `first` the runs go before everything still waiting (a range not read yet moves)."""
-        items = _items(runs, dim)
+        items = list(dict.fromkeys((run.path, int(run.offset), int(run.rows) * int(dim) * 2) for run in runs))
         with self._lock:
             fresh = {item for item in items if item not in self._seen and item[2] > 0}
             self._seen.update(fresh)
@@ -115,11 +115,6 @@ class Warmer:
             return
         finally:
             os.close(fd)
-
-
-def _items(runs: Sequence[Run], dim: int) -> list[tuple[str, int, int]]:
-    """The runs as (path, byte offset, bytes) ranges, each once, in their order."""
-    return list(dict.fromkeys((run.path, int(run.offset), int(run.rows) * int(dim) * 2) for run in runs))
 
 
 def idle_io() -> bool:

@@ -383,7 +383,7 @@ class Memory:
         datasets rarely all hold neighbours, so most queries make one full search instead of m."""
         segments = self._all_segments()
         awake = time.monotonic() - self._last_knn < SPLIT_WITHIN_S  # faiss's threads still spinning
-        with query_threads(self.ann_params.search_threads if awake else 1):
+        with query_threads(0 if awake else 1):
             found = self._knn_of(segments, keys, q, k, ann)
         self._last_knn = time.monotonic()
         return found

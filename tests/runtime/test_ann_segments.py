@@ -246,7 +246,7 @@ def test_numpy_blas_runs_on_one_thread_while_a_search_holds_it_and_nested_holder
 
 
 def test_a_memory_splits_a_querys_scans_over_threads_only_right_after_its_last_query(monkeypatch):
-    """A scan splits its lists over faiss's OpenMP threads (AnnParams.search_threads, 0: faiss's own
+    """A scan splits its lists over faiss's OpenMP threads (faiss's own
     count) only when the memory's previous query ended less than SPLIT_WITHIN_S ago, while those
     threads still spin; after a pause every scan of the query runs on the calling thread (waking a
     sleeping thread cost ~10 ms a query here). The caller's own count is restored, and libgomp keeps
