@@ -214,7 +214,7 @@ def measure(work: Path, size: int, lab: Path, new: Path, models: Path) -> dict:
                           WHERE e.dataset = 'bridge' AND e.episode_id IN (
                               SELECT episode_id FROM episodes WHERE dataset = 'bridge' AND source = '{r["source"]}') LIMIT 1""",
     ).to_pylist()[0]
-    mem = Memory(str(root), ENCODER)
+    mem = Memory.open(str(root), ENCODER)
     hits, _ = mem.search(np.asarray(row["vector"], np.float32), k=10, m=3, mode="hierarchical", camera=row["camera"])
     found_s = time.perf_counter() - t0
     best = [h for h in hits if h.score >= hits[0].score - 1e-6]

@@ -254,7 +254,7 @@ def serve(
     from runtime.records import LakeRecordStore
     from runtime.search import SearchParams, search_vector
 
-    mem = Memory(root, ENCODER)
+    mem = Memory.open(root, ENCODER)
     mem.warm_segments = warm
     open_s = time.perf_counter() - t0
     samples = [memory_split()]  # heap and mapped file pages at each phase's end: which one peaks

@@ -80,7 +80,7 @@ from runtime.factory import make_record_store
 from runtime.search import SearchParams, search_vector
 root, n = sys.argv[1], int(sys.argv[2])
 q = np.load(sys.argv[3])
-m = Memory(root, "dinov2-siglip"); r = make_record_store(root, None); sp = SearchParams(**json.loads(sys.argv[4]))
+m = Memory.open(root, "dinov2-siglip"); r = make_record_store(root, None); sp = SearchParams(**json.loads(sys.argv[4]))
 for v in q[:n]:
     search_vector(m, r, v, sp)
 print([l for l in open("/proc/self/status") if l.startswith("VmHWM")][0].split()[1])
@@ -96,7 +96,7 @@ def vector_phase(root: Path, queries: np.ndarray, params: dict) -> dict:
     server, url, port = start_server(root, "--no-encoder")
     try:
         client = ServeClient(url)
-        memory, records, sp = Memory(str(root), ENCODER), make_record_store(str(root), None), SearchParams(**params)
+        memory, records, sp = Memory.open(str(root), ENCODER), make_record_store(str(root), None), SearchParams(**params)
         for q in queries[:20]:  # both sides warmed the same way
             client.search(vector=q, params=params)
             search_vector(memory, records, q, sp)
@@ -184,7 +184,7 @@ def image_phase(work: Path, queries: int) -> dict:
     server, url, _ = start_server(root, "--model-dir", str(models))
     try:
         client = ServeClient(url)
-        memory, records = Memory(str(root), ENCODER), make_record_store(str(root), None)
+        memory, records = Memory.open(str(root), ENCODER), make_record_store(str(root), None)
         encoder = load_encoder(resolve_encoder(ENCODER, str(models)), "cpu")
         sp = SearchParams(**params)
         for img in images[:10]:

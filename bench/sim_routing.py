@@ -43,7 +43,7 @@ def main(argv=None) -> int:
     ensure_api()
     model_dir = eval_model_dir(root, a.encoder, a.model_dir)
     prepare_memory(root, a.encoder, model_dir)
-    mem = Memory(root, a.encoder)
+    mem = Memory.open(root, a.encoder)
     enc = load_encoder(resolve_encoder(a.encoder, model_dir), "cpu")
     scene = PandaScene()
     hits: dict[str, dict[str, list[bool]]] = {r: {v: [] for v in VIEWS} for r in ROUTERS}

@@ -572,7 +572,7 @@ def cmd_search(args) -> int:
                 "--state needs --state-dataset: positions are only compared within the dataset whose frame they are in"
             )
     version = args.version or published_version(args.root)
-    memory = Memory(args.root, args.encoder, version)
+    memory = Memory.open(args.root, args.encoder, version)
     camera = None if args.any_camera else args.camera
     memory.check_camera(camera)  # an unknown camera fails before the model loads
     started = time.perf_counter()

@@ -73,30 +73,59 @@ class Memory:
     warmer: Optional[Warmer] = None
     _last_knn = float("-inf")  # when this memory's last k-NN ended (time.monotonic): `query_threads`
 
-    def __init__(self, root: str, encoder: str, version: Optional[str] = None):
-        from catalog.versions import get_version, require_readable
-
+    def __init__(
+        self,
+        encoder: str,
+        version,
+        dim: int,
+        centroids: Optional[list[dict]],
+        *,
+        root: Optional[str] = None,
+        outputs: Sequence[str] = (),
+        index: Optional[IndexArtifact] = None,
+        ann: Optional[AnnArtifact] = None,
+        ann_params: Optional[AnnParams] = None,
+        segments: Optional[dict[tuple[str, str], list[Segment]]] = None,
+        local: Sequence[Block] = (),
+        synthetic: bool = False,
+    ):
+        """One constructor; `open` (a lake version) and `from_blocks` (in-process arrays) are its
+        factories. `centroids` are (dataset, camera | None, count, vector) rows; None: computed from
+        the segments' own vectors (a version not indexed yet). `segments` None: opened from the ANN
+        artifact (or the embeddings files) at first use."""
         self.root = root
         self.encoder = encoder
-        self.version = require_readable(get_version(root, version))
-        emb = self.version.artifacts.embeddings.get(encoder)
-        if emb is None:
-            raise RTCacheError(f"memory {self.version.id} has no embeddings for encoder {encoder!r}: run `rtcache embed`")
-        self.dim = emb.dim
-        self._outputs = emb.outputs
-        self._index: Optional[IndexArtifact] = self.version.artifacts.index.get(encoder)
-        self._index_stats = self._index.datasets if self._index else {}
-        self._synthetic = False
-        self._ann: Optional[AnnArtifact] = self.version.artifacts.ann.get(encoder)
-        self.ann_params = AnnParams.from_record(self._ann.params) if self._ann else AnnParams()
-        self._segments: dict[tuple[str, str], list[Segment]] = {}
+        self.version = version
+        self.dim = int(dim)
+        self._outputs = tuple(outputs)
+        self._index = index
+        self._index_stats = index.datasets if index else {}
+        self._synthetic = synthetic
+        self._ann = ann
+        self.ann_params = ann_params or (AnnParams.from_record(ann.params) if ann else AnnParams())
+        self._segments = dict(segments) if segments is not None else {}
+        self._all_loaded = segments is not None
+        self._local = {(block.dataset, block.camera): block for block in local}
         self._calibrations: dict[tuple[str, str], Optional[np.ndarray]] = {}
-        self._all_loaded = False
-        self._local: dict[tuple[str, str], Block] = {}
         self._route: dict[tuple[str, Optional[str]], tuple[float, float]] = {}
         self._centres: dict[tuple[str, str], np.ndarray] = {}
         self._centre_matrix: dict[Optional[str], tuple[np.ndarray, np.ndarray]] = {}
-        self._load_centroids()
+        self._set_centroids(centroids if centroids is not None else self._centroids_from_embeddings())
+
+    @classmethod
+    def open(cls, root: str, encoder: str, version: Optional[str] = None) -> "Memory":
+        """The memory of `encoder` in a lake version (the current one by default): its files are
+        mapped at first use, nothing is read into the heap but the centroids."""
+        from catalog.versions import get_version, require_readable
+
+        ver = require_readable(get_version(root, version))
+        emb = ver.artifacts.embeddings.get(encoder)
+        if emb is None:
+            raise RTCacheError(f"memory {ver.id} has no embeddings for encoder {encoder!r}: run `rtcache embed`")
+        index = ver.artifacts.index.get(encoder)
+        rows = _centroid_rows(root, ver, index)
+        ann = ver.artifacts.ann.get(encoder)
+        return cls(encoder, ver, emb.dim, rows or None, root=root, outputs=emb.outputs, index=index, ann=ann)
 
     @classmethod
     def from_blocks(
@@ -112,23 +141,13 @@ class Memory:
         at least min_rows rows get an index of `params`' kind (built here) unless `ann` is False."""
         from types import SimpleNamespace
 
-        self = cls.__new__(cls)
-        self.root, self.encoder = None, encoder
-        self.version = SimpleNamespace(id=version_id)
-        self.dim = full[0].vectors.shape[1]
-        self._index, self._index_stats, self._synthetic, self._outputs = None, {}, True, ()
-        self._ann = None
-        self.ann_params = params or AnnParams()
-        self._segments, self._calibrations = {}, {}
-        for block in full:
-            self._segments[(block.dataset, block.camera)] = [
-                Segment.in_memory(_unit(block.vectors), block.episodes, np.asarray(block.steps), self.ann_params if ann else None)
+        params = params or AnnParams()
+        segments = {
+            (block.dataset, block.camera): [
+                Segment.in_memory(_unit(block.vectors), block.episodes, np.asarray(block.steps), params if ann else None)
             ]
-        self._all_loaded = True
-        self._local = {(block.dataset, block.camera): block for block in local}
-        self._route = {}
-        self._centres = {}
-        self._centre_matrix = {}
+            for block in full
+        }
         rows = []
         for ds in sorted({block.dataset for block in full}):
             blocks = [block for block in full if block.dataset == ds]
@@ -136,10 +155,9 @@ class Memory:
                 rows.append({"dataset": ds, "camera": block.camera, "count": len(block.steps), "vector": block.vectors.mean(0)})
             allv = np.concatenate([block.vectors for block in blocks])
             rows.append({"dataset": ds, "camera": None, "count": len(allv), "vector": allv.mean(0)})
-        self.cameras = sorted({r["camera"] for r in rows if r["camera"] is not None})
-        self._cent_keys = [(r["dataset"], r["camera"]) for r in rows]
-        self._cent = _unit(np.asarray([r["vector"] for r in rows], dtype=np.float64))
-        return self
+        version = SimpleNamespace(id=version_id)
+        dim = full[0].vectors.shape[1]
+        return cls(encoder, version, dim, rows, ann_params=params, segments=segments, local=local, synthetic=True)
 
     # --- loading -------------------------------------------------------------------------------
     def _lake(self):
@@ -147,23 +165,12 @@ class Memory:
 
         return lake_dir(self.root)
 
-    def _load_centroids(self) -> None:
-        import pyarrow.parquet as pq
-
-        outputs = set(self._index.outputs) if self._index else set()
-        rows = []
-        for entry in self.version.files("centroids"):
-            if entry.path in outputs:
-                rows += pq.read_table(self._lake() / entry.path).to_pylist()
-        if not rows:  # no index yet: centroids computed from the embeddings themselves
-            rows = self._centroids_from_embeddings()
-        self.cameras = sorted({r["camera"] for r in rows if r["camera"] is not None})
-        self._cent_keys = [(r["dataset"], r["camera"]) for r in rows]
-        self._cent = (
-            _unit(np.asarray([r["vector"] for r in rows], dtype=np.float64)) if rows else np.zeros((0, self.dim), np.float32)
-        )
+    def _set_centroids(self, rows: list[dict]) -> None:
         if not rows:
             raise RTCacheError(f"memory {self.version.id} is empty for encoder {self.encoder!r}")
+        self.cameras = sorted({r["camera"] for r in rows if r["camera"] is not None})
+        self._cent_keys = [(r["dataset"], r["camera"]) for r in rows]
+        self._cent = _unit(np.asarray([r["vector"] for r in rows], dtype=np.float64))
 
     def _centroids_from_embeddings(self) -> list[dict]:
         rows = []
@@ -460,6 +467,20 @@ class Memory:
             result = self._knn_segments(self._keys(datasets, camera), q, k, ann=(mode == "filtered"))
             timing["knn"] = (time.perf_counter() - started) * 1e3
         return result, timing
+
+
+def _centroid_rows(root: str, version, index: Optional[IndexArtifact]) -> list[dict]:
+    """The index stage's centroid rows of `version` (none before it ran)."""
+    import pyarrow.parquet as pq
+
+    from lake.files import lake_dir
+
+    outputs = set(index.outputs) if index else set()
+    rows: list[dict] = []
+    for entry in version.files("centroids"):
+        if entry.path in outputs:
+            rows += pq.read_table(lake_dir(root) / entry.path).to_pylist()
+    return rows
 
 
 def _kth_best(scores: np.ndarray, k: int) -> float:

@@ -102,7 +102,7 @@ class MemoryService:
         from runtime.memory import Memory
 
         t0 = time.perf_counter()
-        memory = Memory(self.root, self.encoder_name, version)
+        memory = Memory.open(self.root, self.encoder_name, version)
         memory.check_weights(self.weights_hash, self.where)
         if exclude:
             memory.exclude_datasets(set(exclude))

@@ -86,7 +86,7 @@ def load_runtime(root: str, cfg: EvalConfig, version: Optional[str] = None):
     from runtime.memory import Memory
     from transforms.encoders import load_encoder, resolve_encoder
 
-    memory = Memory(root, cfg.encoder, version)
+    memory = Memory.open(root, cfg.encoder, version)
     if cfg.protocol == "zero-shot":
         memory.exclude_datasets(set(ZERO_SHOT_EXCLUDED))
     records = make_record_store(root, memory.version.id)

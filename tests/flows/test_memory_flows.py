@@ -148,7 +148,7 @@ def test_append_then_search_finds_the_new_frames_and_qdrant_follows(memory, lab_
                                USING (dataset, episode_id) WHERE p.source LIKE '%batch0%' LIMIT 2""",
     ).to_pylist()
     assert sampled  # the fold let some new frames into the sample (bridge outgrew S, so not all)
-    mem = Memory(str(memory), ENCODER)
+    mem = Memory.open(str(memory), ENCODER)
     for mode, rows in (("filtered", new), ("hierarchical", sampled)):  # every new frame / the sampled ones
         for row in rows:
             hits, _ = mem.search(np.asarray(row["vector"], np.float32), k=5, m=2, mode=mode, camera=row["camera"])

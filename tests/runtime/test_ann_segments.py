@@ -54,7 +54,7 @@ def test_the_index_stage_writes_checksummed_ivf_segments_that_a_fresh_memory_sea
     assert "ivf" in big and "index" not in big and "ivf" not in ann.datasets["small"]["front"][0]  # small: scanned
     listed = {e.path: e for e in version.artifact_files}
     assert listed[big["ivf"]].sha256 and listed[big["ivf"]].bytes == (root / "lake" / big["ivf"]).stat().st_size
-    mem = Memory(str(root), ENCODER)
+    mem = Memory.open(str(root), ENCODER)
     queries = _unit(centres[rng.integers(0, 30, 20)] + 0.35 * rng.normal(0, 1, (20, DIM)))
     recalls = []
     for q in queries:
@@ -64,7 +64,7 @@ def test_the_index_stage_writes_checksummed_ivf_segments_that_a_fresh_memory_sea
     assert np.mean(recalls) >= 0.95
     seg = mem._segments[("big", "front")][0]
     assert seg.params.kind == "ivf-rabitq" and seg.index.ntotal == 5000
-    fresh = Memory(str(root), ENCODER)._all_segments()[("big", "front")][0]
+    fresh = Memory.open(str(root), ENCODER)._all_segments()[("big", "front")][0]
     assert fresh._ids is None and fresh.index is not None and fresh._ids is not None  # read with the index
 
 
@@ -107,7 +107,7 @@ def test_the_hnsw_kind_stays_an_option_and_a_default_index_replaces_it(indexed):
     assert code == 0, err
     big = current_version(root).artifacts.ann[ENCODER].datasets["big"]["front"][0]
     assert "index" in big and "ivf" not in big and big["index"].endswith(".usearch")
-    mem = Memory(str(root), ENCODER)
+    mem = Memory.open(str(root), ENCODER)
     q = _unit(centres[0] + 0.35 * rng.normal(0, 1, DIM))
     hnsw = {(n.episode_id, n.step_id) for n in mem.search(q, k=20, m=2, mode="filtered", camera="front")[0]}
     want = {(n.episode_id, n.step_id) for n in mem.search(q, k=20, mode="exact", camera="front")[0]}

@@ -67,7 +67,7 @@ def test_index_artifact_records_each_samples_routing_statistics(memory_root):
     from runtime.memory import Memory
 
     stats = current_version(memory_root).artifacts.index["pixels"].datasets
-    mem = Memory(str(memory_root), "pixels")
+    mem = Memory.open(str(memory_root), "pixels")
     for ds, cams in stats.items():
         for cam, st in cams.items():
             assert 0.0 < st["route_mean"] <= 1.0 and st["route_std"] >= 0.0, (ds, cam)
@@ -88,7 +88,7 @@ def _vectors(root, where=""):
 def test_hierarchical_matches_a_brute_force_reimplementation(memory_root, router):
     from runtime.memory import Memory
 
-    mem = Memory(str(memory_root), "pixels")
+    mem = Memory.open(str(memory_root), "pixels")
     cents = query(
         memory_root, "SELECT dataset, camera, vector FROM centroids WHERE camera = 'front' ORDER BY dataset"
     ).to_pylist()
@@ -151,7 +151,7 @@ def test_index_writes_ann_segments_that_open_memory_mapped_and_cover_every_frame
     assert all(
         "runs" in info for cams in v.artifacts.index["pixels"].datasets.values() for info in cams.values() if "ids" in info
     )
-    mem = Memory(str(memory_root), "pixels")
+    mem = Memory.open(str(memory_root), "pixels")
     segs = mem._all_segments()
     parts = [p for ss in segs.values() for s in ss for p in getattr(s.vectors, "parts", [s.vectors])]
     assert all(isinstance(p, np.memmap) for p in parts)  # mapped, not copied
@@ -187,7 +187,7 @@ def test_verify_lake_names_a_missing_ann_file(memory_root, tmp_path):
 def test_exact_and_filtered_modes_and_camera_filter(memory_root):
     from runtime.memory import Memory
 
-    mem = Memory(str(memory_root), "pixels")
+    mem = Memory.open(str(memory_root), "pixels")
     rows, vecs = _vectors(memory_root, "WHERE camera = 'wrist'")
     q = vecs[5]
     exact, _ = mem.search(q, k=10, mode="exact", camera="wrist")
@@ -305,7 +305,7 @@ def test_filtered_through_qdrant_equals_in_process(memory_root, tmp_path, prefec
     root = tmp_path / "root"
     shutil.copytree(memory_root, root)
     publish_flow(root=str(root))
-    mem = Memory(str(root), "pixels")
+    mem = Memory.open(str(root), "pixels")
     store = QdrantStore(QdrantTarget(path=str(root / "qdrant")))
     _, vecs = _vectors(root, "WHERE camera = 'front'")
     for q in vecs[[3, 30]]:
@@ -342,7 +342,7 @@ def test_search_command_end_to_end(memory_root, tmp_path, capsys):
     # a frame the hierarchical index sampled (15 of the dataset's frames), so a search can find it
     # itself, at least 3 steps before its episode's end (the sample, like the episode ids, depends on
     # the fixture's paths: its first frame was sometimes a last step, whose snippet is short)
-    sampled = Memory(str(memory_root), "pixels")._local_block("taco_play", "wrist")
+    sampled = Memory.open(str(memory_root), "pixels")._local_block("taco_play", "wrist")
     store = LakeRecordStore(str(memory_root))
     episode, step = next(
         (ep, int(st)) for ep, st in zip(sampled.episodes, sampled.steps) if len(store.actions("taco_play", ep, int(st), 3)) == 3
@@ -640,7 +640,7 @@ def test_qdrant_server_publish_verify_and_filtered_search(memory_root, prefect_h
         assert verify(str(memory_root), current_version(memory_root), target, None)["ok"]
         info = store.client.get_collection(name)
         assert info.config.quantization_config is not None and info.config.hnsw_config.m == 32
-        mem = Memory(str(memory_root), "pixels")
+        mem = Memory.open(str(memory_root), "pixels")
         _, vecs = _vectors(memory_root, "WHERE camera = 'front'")
         got, _ = mem.search(vecs[0], k=5, m=2, mode="filtered", camera="front", qdrant=(store, name))
         assert got and all(n.camera == "front" for n in got)
@@ -732,7 +732,7 @@ def test_one_source_frame_one_vector_and_a_top_50_of_distinct_images(memory_root
     for ds, r in counts.items():
         assert r["frames"] == r["embedded"] == sum(int(s["rows"]) for s in ann.segments(ds)), ds
     assert counts["bridge"]["frames"] * 2 <= counts["bridge"]["shown"]  # 5 Hz: each frame shown on 2 steps
-    mem = Memory(str(memory_root), "pixels")
+    mem = Memory.open(str(memory_root), "pixels")
     row = query(memory_root, "SELECT vector FROM embeddings WHERE dataset = 'bridge' AND camera = 'front' LIMIT 1")
     q = np.asarray(row.to_pylist()[0]["vector"], np.float32)
     hits, _ = mem.search(q, k=50, mode="exact", camera="front")

@@ -128,7 +128,7 @@ def test_a_segment_over_many_files_searches_like_one_array(tmp_path, prefect_har
     index_flow(root=str(root), encoder=synthetic.ENCODER, sample_size=300, seed=0)
     seg_rec = current_version(root).artifacts.ann[synthetic.ENCODER].datasets["big"]["front"][0]
     assert "runs" in seg_rec and not list((root / "lake").rglob("*.f16.npy"))
-    mem = Memory(str(root), synthetic.ENCODER)
+    mem = Memory.open(str(root), synthetic.ENCODER)
     seg = mem._all_segments()[("big", "front")][0]
     assert isinstance(seg.vectors, MappedRows) and len(seg.vectors.parts) == 4
     stored = big.astype(np.float16).astype(np.float32)

@@ -173,7 +173,7 @@ def test_a_memory_warms_its_segments_from_its_first_query_only_when_they_fit_in_
     commit_synthetic_lake(str(root), [("big", big), ("other", other)], seed=5)
     index_flow(root=str(root), encoder=ENCODER, sample_size=300, seed=0)
     lake = root / "lake"
-    ann = Memory(str(root), ENCODER)._ann.datasets
+    ann = Memory.open(str(root), ENCODER)._ann.datasets
     runs = [run for ds in ("big", "other") for rec in ann[ds]["front"] for run in read_runs(lake / rec["runs"])[0]]
     for path in {run.path for run in runs}:
         _evict(lake / path)
@@ -189,7 +189,7 @@ def test_a_memory_warms_its_segments_from_its_first_query_only_when_they_fit_in_
     real_prefetch, real_read = ann_module.prefetch, Warmer._read_range
     monkeypatch.setattr(ann_module, "prefetch", lambda array, rows: prefetched.append(len(rows)) or real_prefetch(array, rows))
     monkeypatch.setattr(Warmer, "_read_range", lambda self, *item: release.wait(30) and real_read(self, *item))
-    mem = Memory(str(root), ENCODER)
+    mem = Memory.open(str(root), ENCODER)
     assert mem.warmer is None  # opened: nothing queued before the first query
     mem.search(big[0], k=10, m=1, mode="filtered", camera="front")  # routed to "big" only
     assert sum(prefetched) > 0 and mem.warmer is not None  # not warmed yet: the query's own rows queued together
@@ -209,13 +209,13 @@ def test_a_memory_warms_its_segments_from_its_first_query_only_when_they_fit_in_
     assert mem.warmer.bytes_read == sum(run.rows for run in runs) * 96 * 2  # both segments, each once
     assert all(_cached(lake / run.path, run.offset + run.rows * 96 * 2 - 4096) for run in runs)
 
-    off = Memory(str(root), ENCODER)
+    off = Memory.open(str(root), ENCODER)
     off.warm_segments = False
     off.search(big[0], k=10, m=1, mode="filtered", camera="front")
     assert off.warmer is None
     assert not _advised_random(off._all_segments()[("other", "front")][0].vectors)  # not warmed: readahead
     monkeypatch.setattr(memory_module, "random_reads", lambda _bytes: True)  # a memory larger than RAM
-    large = Memory(str(root), ENCODER)
+    large = Memory.open(str(root), ENCODER)
     large.search(big[0], k=10, m=1, mode="filtered", camera="front")
     assert large.warmer is None and _advised_random(large._all_segments()[("big", "front")][0].vectors)
     large.search(big[0], k=10, mode="exact", camera="front")

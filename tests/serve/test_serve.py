@@ -117,7 +117,7 @@ def test_search_through_the_server_equals_the_in_process_search(server):
     image, meta = _frame(root)
     client = ServeClient(srv.url)
     remote = client.search(image=image, params={"k": 10, "m": 2, "camera": "front", "mode": "filtered"})
-    memory = Memory(str(root), "pixels")
+    memory = Memory.open(str(root), "pixels")
     vector = load_encoder(resolve_encoder("pixels"), "cpu").embed([image])[0]
     local = search_vector(
         memory, make_record_store(str(root), None), vector, SearchParams(k=10, m=2, camera="front", mode="filtered")

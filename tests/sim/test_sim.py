@@ -245,7 +245,7 @@ def test_demos_round_trip_through_append_into_search(sim_root):
         f"""SELECT episode_id, step_id, vector FROM embeddings WHERE dataset = '{DEMO_DATASET}'
                           AND camera = 'side' ORDER BY episode_id, step_id LIMIT 1""",
     ).to_pylist()[0]
-    hits, _ = Memory(root, "pixels").search(np.asarray(row["vector"], np.float32), k=3, m=2, camera="side")
+    hits, _ = Memory.open(root, "pixels").search(np.asarray(row["vector"], np.float32), k=3, m=2, camera="side")
     assert hits[0].dataset == DEMO_DATASET and hits[0].score > 0.999
 
 
