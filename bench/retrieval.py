@@ -12,7 +12,8 @@ Printed per size, all measured in one run: build (lake write, index stage) and d
 embeddings, the ANN files, the samples: the local index and its sidecars, a fixed cost per dataset
 and camera, and bytes a frame with and without them); in the fresh
 process: open time, open + first filtered query, p50/p99 of the filtered index query (first pass:
-each query's pages mapped on first touch; warm: the same queries again; paced: the first 50 of them
+each query's pages mapped on first touch; warm: the same queries again, once the warmer below has
+read the memory: the steady state a controller serves in; paced: the first 50 of them
 warm again with 0.1 s before each, a robot's 10 Hz, where an idle core must wake; unprobed: warm again
 with every routed segment searched in full, so `probe_gain_warm` is the skip's gain) and of a whole
 search call (routing, k-NN, N=3 snippets from the lake; embedding excluded), hierarchical p50,
@@ -23,7 +24,7 @@ exact mode (which maps every vector into the process). Queries are
 held-out frames drawn like the memory (a dataset chosen in proportion to its size). A memory that
 fits in RAM reads its segments' rows into the page cache in the background from its first query,
 the ones searched first (lake/warm.py): `warmed_gb_first_pass` is what it had read by the end of the
-first pass; `--no-warm` serves without."""
+first pass, `warmed_s_after_first_query` when it had read all; `--no-warm` serves without."""
 
 from __future__ import annotations
 
@@ -264,6 +265,7 @@ def serve(
     weights = np.array([s for _, s, _ in spec], float)
     owner = qrng.choice(len(spec), queries, p=weights / weights.sum())
     qs = [frames(qrng, spec[d][2], 1, spectrum=shape)[0] for d in owner]
+    first_at = time.monotonic()
     mem.search(qs[0], k=50, m=m, mode="filtered", camera="front")
     first_s = time.perf_counter() - t0
     samples.append(memory_split())
@@ -275,6 +277,9 @@ def serve(
         filtered.append([(x.dataset, x.episode_id, x.step_id) for x in got])
     samples.append(memory_split())
     out["warmed_gb_first_pass"] = round(mem.warmer.bytes_read / 1e9, 2) if mem.warmer else 0.0
+    if mem.warmer is not None:  # the warm passes measure the memory warmed: a controller after its first seconds
+        mem.warmer.wait()
+        out["warmed_s_after_first_query"] = round(mem.warmer.finished_at - first_at, 2)
     warm_ms = []
     for q in qs:  # again, every page these queries touch now mapped into the process
         warm_ms.append(mem.search(q, k=50, m=m, mode="filtered", camera="front")[1]["knn"])

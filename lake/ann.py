@@ -755,7 +755,8 @@ _QUERY = threading.local()  # the OpenMP threads of the current query's scans (`
 def query_threads(threads: int):
     """The OpenMP threads every scan of this thread uses while it holds the context (0: faiss's own
     count; without the context a scan uses faiss's count). A memory holds it for each query (runtime/memory.py):
-    all threads when its last query ended less than SPLIT_WITHIN_S ago, one otherwise. Why: a split
+    all threads when its last query ended less than SPLIT_WITHIN_S ago and its warmer is not reading
+    (lake/warm.py: the second core is the warmer's), one otherwise. Why: a split
     over threads that have gone to sleep waits for them to wake, and that cost ~10 ms a query here
     after 30-100 ms of idle (lake/threads.py `omp_threads`); back to back the split halves a big
     segment's scan."""

@@ -20,8 +20,10 @@ for the chunk, then a one-byte `pread` of its last byte that waits for it), so a
 read of its own is queued before a query's; in the idle I/O class (`idle_io`), so the disk's
 scheduler serves the query's reads first; and under SCHED_IDLE (`idle_cpu`): its kernel time (~0.25
 s of CPU a GB read) never takes a core from a query's search threads. It therefore reads only while
-the cores are otherwise idle: between a robot's decisions, fast; under the bench's back-to-back
-queries, slowly (README "Open-X scale" (g)). Nothing is copied into the process or mapped by it: the
+the cores are otherwise idle. While it reads, a memory's query scans on its calling thread only
+(runtime/memory.py), so under back-to-back queries the second core is the warmer's: the 1M bench's
+first pass warmed 1.39-1.58 GB of 4.36 instead of 0.40-0.53, and its p99 after 100 queries fell
+20.6-21.1 -> 9.6 ms (README "Open-X scale" (h)). Nothing is copied into the process or mapped by it: the
 pages land in the page cache, where the segments' maps find them (the process's RSS does not grow).
 A memory larger than RAM is not warmed: its pages would evict each other (README, the 10M run).
 
@@ -33,6 +35,7 @@ from __future__ import annotations
 import os
 import sys
 import threading
+import time
 from collections import deque
 from pathlib import Path
 from typing import Sequence
@@ -54,6 +57,7 @@ class Warmer:
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None  # set and cleared under the lock
         self.bytes_read = 0  # what it has asked the kernel for: the ranges' bytes, each once
+        self.finished_at: float | None = None  # time.monotonic() when the queue last ran empty
 
     def add(self, runs: Sequence[Run], dim: int, first: bool = False) -> None:
         """Queue the runs' float16 rows (`dim` wide) to be read. A range queued before is not queued
@@ -70,6 +74,7 @@ class Warmer:
             else:
                 self._todo.extend(item for item in items if item in fresh)
             if self._todo and (self._thread is None or not self._thread.is_alive()):  # (not alive: a forked child)
+                self.finished_at = None
                 self._thread = threading.Thread(target=self._drain, name="rtcache-warm", daemon=True)
                 self._thread.start()
 
@@ -95,6 +100,7 @@ class Warmer:
             with self._lock:
                 if not self._todo:
                     self._thread = None  # the next add starts another
+                    self.finished_at = time.monotonic()
                     return
                 path, offset, length = self._todo.popleft()
             self._read_range(path, offset, length)

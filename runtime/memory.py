@@ -389,7 +389,11 @@ class Memory:
         probe's own error, which recall@k against exact measures (bench/retrieval.py). Routed
         datasets rarely all hold neighbours, so most queries make one full search instead of m."""
         segments = self._all_segments()
-        awake = time.monotonic() - self._last_knn < SPLIT_WITHIN_S  # faiss's threads still spinning
+        # split over faiss's threads only while they still spin, and never while the warmer reads:
+        # it runs on the core no query thread wants (lake/warm.py `idle_cpu`), so a split would leave
+        # it none (the 1M bench's first pass: 0.40-0.53 GB warmed splitting, 1.39-1.58 GB not)
+        warming = self.warmer is not None and not self.warmer.finished
+        awake = not warming and time.monotonic() - self._last_knn < SPLIT_WITHIN_S
         with query_threads(0 if awake else 1):
             found = self._knn_of(segments, keys, q, k, ann)
         self._last_knn = time.monotonic()

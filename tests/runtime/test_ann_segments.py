@@ -248,8 +248,9 @@ def test_numpy_blas_runs_on_one_thread_while_a_search_holds_it_and_nested_holder
 def test_a_memory_splits_a_querys_scans_over_threads_only_right_after_its_last_query(monkeypatch):
     """A scan splits its lists over faiss's OpenMP threads (faiss's own
     count) only when the memory's previous query ended less than SPLIT_WITHIN_S ago, while those
-    threads still spin; after a pause every scan of the query runs on the calling thread (waking a
-    sleeping thread cost ~10 ms a query here). The caller's own count is restored, and libgomp keeps
+    threads still spin, and its warmer is not reading (the second core is the warmer's); after a
+    pause every scan of the query runs on the calling thread (waking a sleeping thread cost ~10 ms
+    a query here). The caller's own count is restored, and libgomp keeps
     it per thread, so another thread's is never touched."""
     import contextlib
     import threading
@@ -290,11 +291,21 @@ def test_a_memory_splits_a_querys_scans_over_threads_only_right_after_its_last_q
         soon, seen[:] = list(seen), []
         clock[0] += 0.1  # a robot's 10 Hz
         mem.search(q, k=10, m=2, mode="filtered", camera="front")
-        later = list(seen)
+        later, seen[:] = list(seen), []
+        mem.warmer = types.SimpleNamespace(finished=False)  # a warmer still reading: the second core is its
+        mem.search(q, k=10, m=2, mode="filtered", camera="front")
+        clock[0] += SPLIT_WITHIN_S / 2
+        mem.search(q, k=10, m=2, mode="filtered", camera="front")  # right after the last: still one thread
+        warming, seen[:] = list(seen), []
+        mem.warmer.finished = True
+        clock[0] += SPLIT_WITHIN_S / 2
+        mem.search(q, k=10, m=2, mode="filtered", camera="front")
+        warmed = list(seen)
         assert faiss.omp_get_max_threads() == 2  # the caller's count, restored
     finally:
         faiss.omp_set_num_threads(before)
     assert first and set(first) == {1} and soon and set(soon) == {2} and later and set(later) == {1}
+    assert warming and set(warming) == {1} and warmed and set(warmed) == {2}
 
     other = []
     with omp_threads(1):

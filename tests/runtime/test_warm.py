@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -85,9 +86,11 @@ def test_a_warmer_reads_the_ranges_it_is_given_each_once_and_nothing_else(cold_f
     dim = 512  # 1 KB a float16 row
     warmer = Warmer(cold_file.parent, chunk=MB)
     run = Run(cold_file.name, 4 * MB, 8 * 1024)  # 8 MB from 4 MB: eight chunks
+    queued = time.monotonic()
     warmer.add([run], dim)
     assert warmer.wait(30)
     assert warmer.bytes_read == 8 * MB
+    assert warmer.finished and queued <= warmer.finished_at <= time.monotonic()  # when it ran empty
     assert all(_cached(cold_file, off) for off in range(4 * MB, 12 * MB, 256 * 1024))
     assert not _cached(cold_file, 20 * MB)  # outside the run: not read
     warmer.add([run], dim)  # again: skipped
