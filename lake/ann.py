@@ -484,8 +484,9 @@ def _mapped(lake: Path, record: dict[str, Any], random: bool) -> tuple[Any, list
 
 def random_reads(vector_bytes: int) -> bool:
     """Whether a memory is larger than RAM for its reads: its vectors exceed 3/4 of this machine's
-    RAM. Such a memory's maps are advised MADV_RANDOM and it is not warmed (a smaller one's maps are
-    advised random too, while lake/warm.py reads its rows in order: runtime/memory.py). Measured:
+    RAM. Such a memory's maps are advised MADV_RANDOM, it is not warmed and its gathers prefetch the
+    rows they have not gathered before (`Segment._gather`; a smaller one's maps are advised random
+    too, while lake/warm.py reads its rows in order: runtime/memory.py). Measured:
     at 10M frames (43.5 GB of vectors, 24 GiB of RAM) readahead around each scattered rescoring
     fault evicted the next query's pages (warm p50 370 ms; advised random 12.2 ms); at 1M (4.4 GB,
     all cached), before the warmer, advised random the first pass's p50 went from 4.1 to 32 ms and
@@ -534,6 +535,7 @@ class Segment:
         warmer: Optional[Warmer] = None,
         runs: Sequence[Run] = (),
         random: bool = False,
+        cold: bool = False,
     ):
         self.vectors = vectors
         self.params = params
@@ -542,20 +544,28 @@ class Segment:
         self._calibration_path, self._calibration = calibration_path, calibration
         self._warmer, self._runs = warmer, list(runs)  # where the rows lie, for the page cache (`warm`)
         self._searched = False
-        # the rows gathered so far, while the warmer has not read them all (`_gather`): 1 B a row
-        self._touched = np.zeros(len(vectors), bool) if warmer is not None and runs else None
+        # the rows gathered so far (`_gather`), 1 B a row: while the warmer has not read them all, or
+        # for good when the memory is larger than RAM (`cold`: no warmer, most rows on disk)
+        self._touched = np.zeros(len(vectors), bool) if (warmer is not None and runs) or cold else None
         self._random = random  # its maps advised MADV_RANDOM
         self._f32: Optional[np.ndarray] = None
         self._coarse: Optional[Coarse] = None
 
     @classmethod
     def open(
-        cls, lake: Path, record: dict[str, Any], params: AnnParams, random: bool = False, warmer: Optional[Warmer] = None
+        cls,
+        lake: Path,
+        record: dict[str, Any],
+        params: AnnParams,
+        random: bool = False,
+        warmer: Optional[Warmer] = None,
+        cold: bool = False,
     ) -> "Segment":
         """A published segment: its record's files under `lake` (nothing but the vectors' map opened
         now: the embeddings files' pages its runs name, or its own .f16.npy). `random`: advise the
         maps MADV_RANDOM (lake/vectors.py `random_access`; the memory decides, `random_reads`).
-        `warmer`: reads the rows into the page cache when asked (`warm`; lake/warm.py)."""
+        `warmer`: reads the rows into the page cache when asked (`warm`; lake/warm.py). `cold`: the
+        memory is larger than RAM, so a gather queues its fresh rows' reads together for good."""
         key = next((k for k in INDEX_KEYS if k in record), None)
         rows, runs = _mapped(lake, record, random)
         warmer = warmer if key else None  # a small segment is scanned whole: nothing to warm ahead
@@ -568,6 +578,7 @@ class Segment:
             warmer=warmer,
             runs=runs if warmer is not None else (),
             random=random,
+            cold=cold and key is not None,  # a small segment is scanned whole, in order
         )
 
     @classmethod
@@ -732,13 +743,13 @@ class Segment:
         return _scores(self._gather(rows), q), rows
 
     def _gather(self, rows: np.ndarray) -> np.ndarray:
-        """The rows (ascending). Until the memory's warmer has read its whole queue, the reads of
-        the rows no earlier gather took are queued together first (lake/vectors.py `prefetch`): a
-        cold query's ~350 rows then wait on the disk once, not one fault after another, and a row
-        gathered before (in the page cache since: the memory fits in RAM) costs no call (README
-        "Open-X scale" (g))."""
+        """The rows (ascending). Until the memory's warmer has read its whole queue, or always in a
+        memory larger than RAM, the reads of the rows no earlier gather took are queued together
+        first (lake/vectors.py `prefetch`): a cold query's ~350 rows then wait on the disk once, not
+        one fault after another, and a row gathered before (mapped since) costs no call (README
+        "Open-X scale" (g), (h))."""
         if self._touched is not None:
-            if self._warmer.finished:
+            if self._warmer is not None and self._warmer.finished:
                 self._touched = None  # all of it in the page cache: nothing more to track
             else:
                 fresh = rows[~self._touched[rows]]

@@ -25,7 +25,9 @@ the cores are otherwise idle. While it reads, a memory's query scans on its call
 first pass warmed 1.39-1.58 GB of 4.36 instead of 0.40-0.53, and its p99 after 100 queries fell
 20.6-21.1 -> 9.6 ms (README "Open-X scale" (h)). Nothing is copied into the process or mapped by it: the
 pages land in the page cache, where the segments' maps find them (the process's RSS does not grow).
-A memory larger than RAM is not warmed: its pages would evict each other (README, the 10M run).
+A memory larger than RAM is not warmed: its pages would evict each other (README, the 10M run);
+its gathers queue their fresh rows' reads together for good instead (lake/ann.py `Segment._gather`:
+the 3M lake served as larger than RAM, evicted, first-pass p50 21.5-24.0 -> 9.2-9.8 ms).
 
 Warming is a hint: a file that cannot be opened or read is skipped. The thread lives while it has
 work and ends when its queue is empty (the next `add` starts another)."""

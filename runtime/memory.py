@@ -202,7 +202,9 @@ class Memory:
             random = large or self.warmer is not None
             for ds, cams in sorted(self._ann.datasets.items()):
                 for cam, recs in sorted(cams.items()):
-                    self._segments[(ds, cam)] = [Segment.open(lake, r, self.ann_params, random, self.warmer) for r in recs]
+                    self._segments[(ds, cam)] = [
+                        Segment.open(lake, r, self.ann_params, random, self.warmer, cold=large) for r in recs
+                    ]
             largest = sorted((seg for segs in self._segments.values() for seg in segs), key=len, reverse=True)
             for seg in largest:
                 seg.warm()  # the largest first; a segment searched jumps the queue (Segment.search)

@@ -219,7 +219,14 @@ def test_a_memory_warms_its_segments_from_its_first_query_only_when_they_fit_in_
     assert not _advised_random(off._all_segments()[("other", "front")][0].vectors)  # not warmed: readahead
     monkeypatch.setattr(memory_module, "random_reads", lambda _bytes: True)  # a memory larger than RAM
     large = Memory.open(str(root), ENCODER)
+    prefetched.clear()
     large.search(big[0], k=10, m=1, mode="filtered", camera="front")
     assert large.warmer is None and _advised_random(large._all_segments()[("big", "front")][0].vectors)
+    assert sum(prefetched) > 0  # no warmer, ever: a gather's fresh rows are queued together for good
+    prefetched.clear()
+    large.search(big[0], k=10, m=1, mode="filtered", camera="front")
+    assert sum(prefetched) == 0  # rows gathered before: no call
+    large.search(big[2], k=10, m=1, mode="filtered", camera="front")
+    assert sum(prefetched) > 0  # another query's rows, not gathered before
     large.search(big[0], k=10, mode="exact", camera="front")
     assert _advised_random(large._all_segments()[("big", "front")][0].vectors)
