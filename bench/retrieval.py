@@ -279,7 +279,8 @@ def serve(
     out["warmed_gb_first_pass"] = round(mem.warmer.bytes_read / 1e9, 2) if mem.warmer else 0.0
     if mem.warmer is not None:  # the warm passes measure the memory warmed: a controller after its first seconds
         mem.warmer.wait()
-        out["warmed_s_after_first_query"] = round(mem.warmer.finished_at - first_at, 2)
+        done = mem.warmer.finished_at  # None: it was given nothing to read
+        out["warmed_s_after_first_query"] = round(done - first_at, 2) if done is not None else 0.0
     warm_ms = []
     for q in qs:  # again, every page these queries touch now mapped into the process
         warm_ms.append(mem.search(q, k=50, m=m, mode="filtered", camera="front")[1]["knn"])
