@@ -70,8 +70,6 @@ class Memory:
     # query, the ones searched first, when the memory's vectors fit in RAM (lake/warm.py;
     # bench/retrieval.py --no-warm measures without)
     warm_segments = True
-    warmer: Optional[Warmer] = None
-    _last_knn = float("-inf")  # when this memory's last k-NN ended (time.monotonic): `query_threads`
 
     def __init__(
         self,
@@ -110,6 +108,8 @@ class Memory:
         self._route: dict[tuple[str, Optional[str]], tuple[float, float]] = {}
         self._centres: dict[tuple[str, str], np.ndarray] = {}
         self._centre_matrix: dict[Optional[str], tuple[np.ndarray, np.ndarray]] = {}
+        self.warmer: Optional[Warmer] = None  # set when the segments are opened (`_all_segments`)
+        self._last_knn = float("-inf")  # when this memory's last k-NN ended (time.monotonic): `query_threads`
         self._set_centroids(centroids if centroids is not None else self._centroids_from_embeddings())
 
     @classmethod
@@ -482,10 +482,11 @@ def _centroid_rows(root: str, version, index: Optional[IndexArtifact]) -> list[d
     from lake.files import lake_dir
 
     outputs = set(index.outputs) if index else set()
+    lake = lake_dir(root)
     rows: list[dict] = []
     for entry in version.files("centroids"):
         if entry.path in outputs:
-            rows += pq.read_table(lake_dir(root) / entry.path).to_pylist()
+            rows += pq.read_table(lake / entry.path).to_pylist()
     return rows
 
 
