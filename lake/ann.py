@@ -513,6 +513,11 @@ class EpisodeIds:
     def __getitem__(self, row: int) -> str:
         return self.names[int(self.codes[row])]
 
+    def take(self, rows: np.ndarray) -> list[str]:
+        """The episode ids of `rows`, in their order."""
+        names = self.names
+        return [names[c] for c in self.codes[rows].tolist()]
+
     def __len__(self) -> int:
         return len(self.codes)
 

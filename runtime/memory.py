@@ -312,9 +312,9 @@ class Memory:
                     else [cam_name for d, cam_name in self._cent_keys if d == ds and cam_name is not None]
                 )
                 for cam_name in cams:
-                    m = self.centres(ds, cam_name)
-                    mats.append(m)
-                    owner += [j] * len(m)
+                    centres = self.centres(ds, cam_name)
+                    mats.append(centres)
+                    owner += [j] * len(centres)
             owner = np.asarray(owner, np.int64)  # ascending: each dataset's centres are one run of rows
             starts = np.searchsorted(owner, np.arange(len(idx)))
             self._centre_matrix[camera] = (np.concatenate(mats) if mats else np.zeros((0, self.dim), np.float32), starts)
@@ -377,7 +377,7 @@ class Memory:
                         rows,
                         block.dataset,
                         block.camera,
-                        lambda r, block=block: (block.episodes[r], int(block.steps[r])),
+                        lambda r, block=block: (_take(block.episodes, r), np.asarray(block.steps)[r].tolist()),
                     )
                 )
         return _pool(parts, k)
@@ -413,7 +413,7 @@ class Memory:
                 continue
             scores, rows = seg.search(q, k) if ann else seg.exact(q, k)
             found = np.concatenate([found, np.asarray(scores, np.float32)])
-            parts.append((scores, rows, ds, cam, lambda r, seg=seg: (seg.ids()[0][r], int(seg.ids()[1][r]))))
+            parts.append((scores, rows, ds, cam, lambda r, seg=seg: (_take(seg.ids()[0], r), seg.ids()[1][r].tolist())))
         return _pool(parts, k)
 
     def calibration(self, ds: str, cam: str) -> Optional[np.ndarray]:
@@ -497,17 +497,23 @@ def _kth_best(scores: np.ndarray, k: int) -> float:
     return float(np.partition(scores, len(scores) - k)[len(scores) - k])
 
 
+def _take(episodes, rows: np.ndarray) -> list[str]:
+    """The episode ids of `rows` from a segment's `EpisodeIds` or a block's list."""
+    return episodes.take(rows) if hasattr(episodes, "take") else [episodes[i] for i in rows.tolist()]
+
+
 def _pool(parts: list, k: int) -> list[Neighbour]:
-    """The k best of every part's (scores, rows, dataset, camera, ids_of_row) candidates, ties broken
+    """The k best of every part's (scores, rows, dataset, camera, ids_of_rows) candidates, ties broken
     by (dataset, camera, episode, step): deterministic. Only candidates at or above the k-th best
-    score become Python objects (a pool of m x k is mostly discarded)."""
+    score become Python objects (a pool of m x k is mostly discarded); `ids_of_rows` maps an array
+    of rows to (episode ids, step ids) lists at once."""
     if not parts:
         return []
     floor = _kth_best(np.concatenate([p[0] for p in parts]), k)
     cands = []
     for scores, rows, ds, cam, ids_of in parts:
-        for i in np.flatnonzero(scores >= floor):
-            episode_id, step_id = ids_of(int(rows[i]))
-            cands.append((float(scores[i]), ds, cam, episode_id, step_id))
+        hit = np.flatnonzero(scores >= floor)
+        episodes, steps = ids_of(np.asarray(rows)[hit])
+        cands += [(score, ds, cam, ep, step) for score, ep, step in zip(np.asarray(scores)[hit].tolist(), episodes, steps)]
     cands.sort(key=lambda c: (-c[0], c[1], c[2], c[3], c[4]))
     return [Neighbour(sc, ds, episode_id, step_id, cam) for sc, ds, cam, episode_id, step_id in cands[:k]]

@@ -9,6 +9,9 @@ from typing import Optional, Protocol
 
 import numpy as np
 
+from schemas.errors import RTCacheError
+from schemas.lake import ACTION_DIM, STATE_DIM
+
 
 class RecordStore(Protocol):
     def actions(self, dataset: str, episode_id: str, start: int, n: int) -> np.ndarray:
@@ -35,28 +38,32 @@ class LakeRecordStore:
         from lake.files import lake_dir
 
         lake_version = get_version(self.root, self.version)
-        parts = [
-            pq.read_table(lake_dir(self.root) / f.path, columns=["episode_id", "step_id", "action", "state"])
-            for f in lake_version.files("steps")
-            if f.dataset == dataset
-        ]
-        for table in parts:
-            eps = table.column("episode_id").to_pylist()
-            steps = np.asarray(table.column("step_id").to_pylist())
-            acts = np.asarray(table.column("action").to_pylist(), dtype=np.float32).reshape(-1, 7)
-            states = table.column("state")
-            has_state = states.null_count < len(states)
-            positions = np.asarray([s if s is not None else [np.nan] * 3 for s in states.to_pylist()], np.float32).reshape(-1, 3)
-            order = np.lexsort((steps, np.asarray(eps, dtype=object).astype(str)))
-            eps_sorted = [eps[i] for i in order]
-            start = 0
-            for i in range(1, len(order) + 1):
-                if i == len(order) or eps_sorted[i] != eps_sorted[start]:
-                    key = (dataset, eps_sorted[start])
-                    self._episodes[key] = acts[order[start:i]]
-                    self._states[key] = positions[order[start:i]] if has_state else None
-                    start = i
+        for f in lake_version.files("steps"):
+            if f.dataset == dataset:
+                self._add(
+                    dataset, pq.read_table(lake_dir(self.root) / f.path, columns=["episode_id", "step_id", "action", "state"])
+                )
         self._loaded.add(dataset)
+
+    def _add(self, dataset: str, table) -> None:
+        """One steps file's episodes, each its actions (and positions) in step order: columnar, one
+        sort, the episodes views of one array (per-row Python objects cost ~1.5 s for the 3M bench's
+        474k-step dataset, inside the first whole search that named it)."""
+        if table.num_rows == 0:
+            return
+        episodes = table.column("episode_id").combine_chunks().dictionary_encode()
+        codes = episodes.indices.to_numpy(zero_copy_only=False)
+        names = episodes.dictionary.to_pylist()
+        order = np.lexsort((table.column("step_id").to_numpy(), codes))
+        acts = _fixed_rows(table.column("action").combine_chunks(), ACTION_DIM)[order]
+        positions = _positions(table.column("state").combine_chunks())
+        positions = positions[order] if positions is not None else None
+        grouped = codes[order]
+        cuts = [0, *(np.flatnonzero(np.diff(grouped)) + 1).tolist(), len(order)]
+        for lo, hi in zip(cuts[:-1], cuts[1:]):
+            key = (dataset, names[int(grouped[lo])])
+            self._episodes[key] = acts[lo:hi]
+            self._states[key] = positions[lo:hi] if positions is not None else None
 
     def actions(self, dataset: str, episode_id: str, start: int, n: int) -> np.ndarray:
         if dataset not in self._loaded:
@@ -71,6 +78,26 @@ class LakeRecordStore:
         if positions is None or not 0 <= step_id < len(positions) or np.isnan(positions[step_id]).any():
             return None
         return positions[step_id]
+
+
+def _fixed_rows(column, width: int) -> np.ndarray:
+    """A fixed-size list column's values as float32 rows [n, width]."""
+    return np.asarray(column.flatten().to_numpy(zero_copy_only=False), np.float32).reshape(-1, width)
+
+
+def _positions(column) -> Optional[np.ndarray]:
+    """A state column as float32 rows [n, STATE_DIM], NaN where a step has none; None when no step has one."""
+    import pyarrow.compute as pc
+
+    if column.null_count == len(column):
+        return None
+    present = np.asarray(column.is_valid().to_numpy(zero_copy_only=False), bool)
+    lengths = np.asarray(pc.list_value_length(column).fill_null(STATE_DIM).to_numpy(zero_copy_only=False))
+    if np.any(lengths != STATE_DIM):
+        raise RTCacheError(f"a step's state has {int(lengths[lengths != STATE_DIM][0])} values, not {STATE_DIM}")
+    out = np.full((len(column), STATE_DIM), np.nan, np.float32)
+    out[present] = np.asarray(column.flatten().to_numpy(zero_copy_only=False), np.float32).reshape(-1, STATE_DIM)
+    return out
 
 
 class MongoRecordStore:

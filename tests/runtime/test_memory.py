@@ -205,6 +205,42 @@ def test_exact_and_filtered_modes_and_camera_filter(memory_root):
         mem.search(np.ones(5), camera="wrist")
 
 
+def test_the_lake_record_store_groups_shuffled_steps_by_episode_in_step_order():
+    """The columnar loader against a per-row reference: steps shuffled across interleaved episodes,
+    one step without a state (NaN, so `state` answers None), an episode with none at all; a state of
+    the wrong size is a clear error, not a wrong position."""
+    import pyarrow as pa
+
+    from runtime.records import LakeRecordStore
+
+    rng = np.random.default_rng(0)
+    rows = [(ep, step) for ep in ("b", "a", "c") for step in range(int(rng.integers(3, 9)))]
+    rows = [rows[i] for i in rng.permutation(len(rows))]
+    acts = rng.normal(size=(len(rows), 7)).astype(np.float32)
+    states = [None if ep == "c" or (ep, step) == ("a", 1) else [float(step), 1.0, 2.0] for ep, step in rows]
+    action_type = pa.list_(pa.float32(), 7)
+    table = pa.table(
+        {
+            "episode_id": [ep for ep, _ in rows],
+            "step_id": pa.array([step for _, step in rows], pa.int32()),
+            "action": pa.array(acts.tolist(), action_type),
+            "state": pa.array(states, pa.list_(pa.float32())),
+        }
+    )
+    store = LakeRecordStore("unused")
+    store._add("ds", table)
+    store._loaded.add("ds")
+    for ep in ("a", "b", "c"):
+        mine = sorted((step, i) for i, (e, step) in enumerate(rows) if e == ep)
+        np.testing.assert_array_equal(store.actions("ds", ep, 0, 99), acts[[i for _, i in mine]])
+        np.testing.assert_array_equal(store.actions("ds", ep, 2, 2), acts[[i for _, i in mine[2:4]]])
+    assert store.state("ds", "a", 1) is None and store.state("ds", "c", 0) is None
+    np.testing.assert_array_equal(store.state("ds", "b", 2), [2.0, 1.0, 2.0])
+    bad = table.set_column(3, "state", pa.array([[1.0, 2.0]] * len(rows), pa.list_(pa.float32())))
+    with pytest.raises(RTCacheError, match="2 values, not 3"):
+        LakeRecordStore("unused")._add("ds", bad)
+
+
 def test_snippets_are_cut_at_episode_end_and_mean_is_the_numpy_average(memory_root):
     from runtime.records import LakeRecordStore, choose_actions, snippet
 
