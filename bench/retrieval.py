@@ -24,7 +24,9 @@ exact mode (which maps every vector into the process). Queries are
 held-out frames drawn like the memory (a dataset chosen in proportion to its size). A memory that
 fits in RAM reads its segments' rows into the page cache in the background from its first query,
 the ones searched first (lake/warm.py): `warmed_gb_first_pass` is what it had read by the end of the
-first pass, `warmed_s_after_first_query` when it had read all; `--no-warm` serves without."""
+first pass, `warmed_s_after_first_query` when it had read all; `--no-warm` serves without.
+`memory_read_gb_s_before_warm` / `_after_whole`: one thread's memory read speed at those moments
+(`memory_read_gb_s`), the machine's speed the warm figures were measured at."""
 
 from __future__ import annotations
 
@@ -171,6 +173,23 @@ def rss_gb() -> float:
     return peak if peak is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
 
 
+def memory_read_gb_s(mb: int = 64, repeats: int = 9) -> float:
+    """How fast one thread reads memory now: the best of `repeats` sums over a `mb` MB array (twice
+    this machine's 32 MB L3). A warm query's time is mostly its codes' reads from DRAM (README "Open-X
+    scale" (i)), and this machine's speed drifts within the hour, so the bench prints it before the
+    warm pass and after the whole search: two runs' warm figures compare only at like speeds. Adds
+    at most `mb` MB to the process's peak resident memory."""
+    buf = np.ones((mb << 20) // 8, np.float64)
+    best = min(_timed(buf.sum) for _ in range(repeats))
+    return round(buf.nbytes / best / 1e9, 1)
+
+
+def _timed(call) -> float:
+    t = time.perf_counter()
+    call()
+    return time.perf_counter() - t
+
+
 def embedded_version(root: Path):
     """The id of the first version of a synthetic lake kept under `root` (its embeddings), else None."""
     from catalog.versions import list_versions
@@ -281,6 +300,7 @@ def serve(
         mem.warmer.wait()
         done = mem.warmer.finished_at  # None: it was given nothing to read
         out["warmed_s_after_first_query"] = round(done - first_at, 2) if done is not None else 0.0
+    out["memory_read_gb_s_before_warm"] = memory_read_gb_s()
     warm_ms = []
     for q in qs:  # again, every page these queries touch now mapped into the process
         warm_ms.append(mem.search(q, k=50, m=m, mode="filtered", camera="front")[1]["knn"])
@@ -322,6 +342,7 @@ def serve(
         got, _ = mem.search(q, k=50, m=m, mode="hierarchical", camera="front")
         hier_ms.append((time.perf_counter() - t) * 1e3)
         hier.append([(x.dataset, x.episode_id, x.step_id) for x in got])
+    out["memory_read_gb_s_after_whole"] = memory_read_gb_s()
     serving_rss = rss_gb()  # before exact mode, which reads every vector (file-backed pages count in RSS)
     serving_mem = memory_split()
     samples.append(serving_mem)
