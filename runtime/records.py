@@ -12,6 +12,8 @@ import numpy as np
 from schemas.errors import RTCacheError
 from schemas.lake import ACTION_DIM, STATE_DIM
 
+STEP_COLUMNS = ["episode_id", "step_id", "action", "state"]  # what a snippet and the state key read
+
 
 class RecordStore(Protocol):
     def actions(self, dataset: str, episode_id: str, start: int, n: int) -> np.ndarray:
@@ -40,12 +42,10 @@ class LakeRecordStore:
         lake_version = get_version(self.root, self.version)
         for f in lake_version.files("steps"):
             if f.dataset == dataset:
-                self._add(
-                    dataset, pq.read_table(lake_dir(self.root) / f.path, columns=["episode_id", "step_id", "action", "state"])
-                )
+                self._add(dataset, pq.read_table(lake_dir(self.root) / f.path, columns=STEP_COLUMNS), f.path)
         self._loaded.add(dataset)
 
-    def _add(self, dataset: str, table) -> None:
+    def _add(self, dataset: str, table, source: str = "a steps table") -> None:
         """One steps file's episodes, each its actions (and positions) in step order: columnar, one
         sort, the episodes views of one array (per-row Python objects cost ~1.5 s for the 3M bench's
         474k-step dataset, inside the first whole search that named it)."""
@@ -55,8 +55,11 @@ class LakeRecordStore:
         codes = episodes.indices.to_numpy(zero_copy_only=False)
         names = episodes.dictionary.to_pylist()
         order = np.lexsort((table.column("step_id").to_numpy(), codes))
-        acts = _fixed_rows(table.column("action").combine_chunks(), ACTION_DIM)[order]
-        positions = _positions(table.column("state").combine_chunks())
+        actions = table.column("action").combine_chunks()
+        if actions.null_count:
+            raise RTCacheError(f"{source}: {actions.null_count} steps have no action")
+        acts = _fixed_rows(actions, ACTION_DIM, source, "action")[order]
+        positions = _positions(table.column("state").combine_chunks(), source)
         positions = positions[order] if positions is not None else None
         grouped = codes[order]
         cuts = [0, *(np.flatnonzero(np.diff(grouped)) + 1).tolist(), len(order)]
@@ -69,7 +72,7 @@ class LakeRecordStore:
         if dataset not in self._loaded:
             self._load(dataset)
         episode_actions = self._episodes.get((dataset, episode_id))
-        return np.zeros((0, 7), np.float32) if episode_actions is None else episode_actions[start : start + n]
+        return np.zeros((0, ACTION_DIM), np.float32) if episode_actions is None else episode_actions[start : start + n]
 
     def state(self, dataset: str, episode_id: str, step_id: int) -> Optional[np.ndarray]:
         if dataset not in self._loaded:
@@ -80,23 +83,23 @@ class LakeRecordStore:
         return positions[step_id]
 
 
-def _fixed_rows(column, width: int) -> np.ndarray:
-    """A fixed-size list column's values as float32 rows [n, width]."""
+def _fixed_rows(column, width: int, source: str, name: str) -> np.ndarray:
+    """A list column's present values as float32 rows [n present, width]; a row of another width is
+    a clear error naming `source`."""
+    import pyarrow.compute as pc
+
+    lengths = np.asarray(pc.list_value_length(column).drop_null().to_numpy(zero_copy_only=False))
+    if np.any(lengths != width):
+        raise RTCacheError(f"{source}: a step's {name} has {int(lengths[lengths != width][0])} values, not {width}")
     return np.asarray(column.flatten().to_numpy(zero_copy_only=False), np.float32).reshape(-1, width)
 
 
-def _positions(column) -> Optional[np.ndarray]:
+def _positions(column, source: str) -> Optional[np.ndarray]:
     """A state column as float32 rows [n, STATE_DIM], NaN where a step has none; None when no step has one."""
-    import pyarrow.compute as pc
-
     if column.null_count == len(column):
         return None
-    present = np.asarray(column.is_valid().to_numpy(zero_copy_only=False), bool)
-    lengths = np.asarray(pc.list_value_length(column).fill_null(STATE_DIM).to_numpy(zero_copy_only=False))
-    if np.any(lengths != STATE_DIM):
-        raise RTCacheError(f"a step's state has {int(lengths[lengths != STATE_DIM][0])} values, not {STATE_DIM}")
     out = np.full((len(column), STATE_DIM), np.nan, np.float32)
-    out[present] = np.asarray(column.flatten().to_numpy(zero_copy_only=False), np.float32).reshape(-1, STATE_DIM)
+    out[np.asarray(column.is_valid().to_numpy(zero_copy_only=False), bool)] = _fixed_rows(column, STATE_DIM, source, "state")
     return out
 
 
