@@ -38,6 +38,7 @@ only (no Beam)."""
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import threading
 from dataclasses import dataclass, replace
@@ -656,21 +657,21 @@ class Segment:
     def exact(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """(scores, rows) of the k best rows. A large segment: usearch's float16 brute force over the
         mapped vectors, then the k found rows scored in float32; a small one: its float32 copy."""
-        k = min(k, len(self))
+        k, q = min(k, len(self)), Query.of(q)
         if k == 0:
             return np.zeros(0, np.float32), np.zeros(0, np.int64)
         if len(self) < self.params.min_rows:
-            scores = self._small() @ np.asarray(q, np.float32)
+            scores = self._small() @ q.vector
             rows = np.argpartition(-scores, k - 1)[:k] if len(scores) > k else np.arange(len(scores))
             return scores[rows], rows
-        return self._rescore(q, _scan(self.vectors, np.asarray(q, np.float16), k, self._random))
+        return self._rescore(q, _scan(self.vectors, q.f16, k, self._random))
 
     @one_blas_thread()  # faiss's threads split the scan: no spinning BLAS workers beside them
     def search(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """(scores, rows): through the index when the segment has one, else exact. An HNSW's scores
         are its float16 distances; an IVF's candidates (its `rescored` best by their codes) are
-        rescored exactly and the k best kept."""
-        index = self.index
+        rescored exactly and the k best kept. `q`: a unit vector or its `Query`."""
+        index, q = self.index, Query.of(q)
         if index is None:
             return self.exact(q, k)
         found = self._search(index, q, k)
@@ -686,9 +687,9 @@ class Segment:
             return
         self._warmer.add(self._runs, int(self.vectors.shape[1]), first)
 
-    def _search(self, index, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    def _search(self, index, q: Query, k: int) -> tuple[np.ndarray, np.ndarray]:
         if self.params.kind == "hnsw":
-            m = index.search(np.asarray(q, np.float16), min(k, len(self)), threads=1)
+            m = index.search(q.f16, min(k, len(self)), threads=1)
             return 1.0 - np.asarray(m.distances, np.float32), np.asarray(m.keys, np.int64)
         rows = np.sort(self._candidates(q, self.params.rescored(len(self), k), self.params.nprobe))
         if len(rows) <= k:
@@ -698,37 +699,42 @@ class Segment:
         # ranked by usearch's SIMD float16 scan of the gathered rows (4x numpy's float32 conversion),
         # the k kept scored in float32 like exact mode's (from the rows gathered, not read again)
         block = np.ascontiguousarray(self._gather(rows))
-        m = search(block, np.asarray(q, np.float16), k, MetricKind.IP, exact=True, threads=1)
+        m = search(block, q.f16, k, MetricKind.IP, exact=True, threads=1)
         kept = np.sort(np.asarray(m.keys, np.int64))
         return _scores(block[kept], q), rows[kept]
 
-    def _candidates(self, q: np.ndarray, n: int, nprobe: int) -> np.ndarray:
+    def _candidates(self, q, n: int, nprobe: int) -> np.ndarray:
+        """Rows of the n best codes over the `nprobe` lists nearest q (a vector or its `Query`)."""
         import faiss
 
+        q = Query.of(q)
         if isinstance(self.index, faiss.IndexIVFFastScan):  # the query's bits are the index's own
             params = faiss.IVFSearchParameters()
         else:  # a plain IVF-RaBitQ file (an index built before the fast-scan layout)
             params = faiss.IVFRaBitQSearchParameters()
             params.qb = self.params.query_bits
-        q32 = np.ascontiguousarray(np.asarray(q, np.float32).reshape(1, -1))
-        if self._coarse is None:
-            self._coarse = Coarse.of(self.index)
-        lists, dis = self._coarse.nearest(q32[0], nprobe)
+        lists, dis = self.coarse.nearest(q, nprobe)
         params.nprobe, k = len(lists), min(n, len(self))
         scores, keys = np.empty(k, np.float32), np.empty(k, np.int64)
         ptr = faiss.swig_ptr  # the C call: faiss's Python wrapper of search_preassigned takes no params
         with omp_threads(_scan_threads()):
-            self.index.search_preassigned_c(1, ptr(q32), k, ptr(lists), ptr(dis), ptr(scores), ptr(keys), False, params)
+            self.index.search_preassigned_c(1, ptr(q.f32), k, ptr(lists), ptr(dis), ptr(scores), ptr(keys), False, params)
         return keys[keys >= 0]
 
+    @property
+    def coarse(self) -> "Coarse":
+        if self._coarse is None:
+            self._coarse = Coarse.of(self.index)
+        return self._coarse
+
     @one_blas_thread()
-    def best_score(self, q: np.ndarray) -> float:
+    def best_score(self, q) -> float:
         """The segment's best score for q by a cheap probe (HNSW: one neighbour at ef
         `probe_expansion`, ef and not k setting a search's cost; IVF: the `probe_candidates` best codes
-        of `probe_nprobe` lists, rescored exactly): the score of a row it holds, so a lower bound of its true best,
-        and close to it. +inf without an index (a small segment is scanned exactly, which costs less
-        than deciding)."""
-        index = self.index
+        of `probe_nprobe` lists, rescored exactly): the score of a row it holds, so a lower bound of its
+        true best, and close to it. +inf without an index (a small segment is scanned exactly, which
+        costs less than deciding)."""
+        index, q = self.index, Query.of(q)
         if index is None:
             return float("inf")
         if self.params.kind != "hnsw":
@@ -736,12 +742,12 @@ class Segment:
             return float(self._rescore(q, rows)[0].max()) if len(rows) else float("-inf")
         index.expansion_search = self.params.probe_expansion
         try:
-            m = index.search(np.asarray(q, np.float16), 1, threads=1)
+            m = index.search(q.f16, 1, threads=1)
         finally:
             index.expansion_search = self.params.expansion_search
         return float(1.0 - np.asarray(m.distances, np.float32).reshape(-1)[0]) if len(m.keys) else float("-inf")
 
-    def _rescore(self, q: np.ndarray, keys) -> tuple[np.ndarray, np.ndarray]:
+    def _rescore(self, q: Query, keys) -> tuple[np.ndarray, np.ndarray]:
         """Scores of the found rows in float32 (the stored float16 vectors, renormalised, against the
         float32 query): exact mode's scores equal a float32 scan's."""
         rows = np.sort(np.asarray(keys, np.int64))  # ascending: one forward pass over the mapped file
@@ -794,21 +800,53 @@ def _scan_threads() -> int:
 LO_SCALE = 2048.0  # 2^11: exact to multiply by and divide by
 
 
-def _scores(stored16: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """float32 scores of float16 rows, renormalised, against the float32 query, by numkong's SIMD
-    float16 dot products: the query split into two float16 halves (q = hi + lo, ~22 bits kept), so
-    the scores stay within ~1e-7 of a float32 computation. numpy's float16 -> float32 conversion
-    made the old way 8x slower (50 rows x 2176: 0.25 -> 0.03 ms)."""
+@dataclass(frozen=True)
+class Query:
+    """A query vector in every form a segment's search reads: float32 [1, dim] (faiss, numpy),
+    float16 (usearch), and the float16 halves `_scores` multiplies (q = hi + lo / LO_SCALE). Made once
+    per memory search (`Query.of`) and passed to every segment it touches: the split cost ~25 us and
+    was redone at each of a query's 3-4 rescorings (its probes' and its full search's)."""
+
+    f32: np.ndarray  # float32 [1, dim], C-contiguous
+    f16: np.ndarray  # float16 [dim]
+    hi: np.ndarray  # float16 [1, dim]: the float32 value's top 10 mantissa bits, a float16's
+    lo: np.ndarray  # float16 [1, dim]: the remainder scaled by 2^11 out of float16's subnormal range
+
+    @classmethod
+    def of(cls, q) -> "Query":
+        if isinstance(q, Query):
+            return q
+        q32 = np.ascontiguousarray(np.asarray(q, np.float32).reshape(1, -1))
+        hi32 = (q32.view(np.uint32) & np.uint32(0xFFFFE000)).view(np.float32)
+        # (numpy converts subnormals 30x slower: hence lo's scale)
+        hi, lo = hi32.astype(np.float16), ((q32 - hi32) * LO_SCALE).astype(np.float16)
+        return cls(q32, q32[0].astype(np.float16), hi, lo)
+
+    @property
+    def vector(self) -> np.ndarray:
+        """float32 [dim]."""
+        return self.f32[0]
+
+    @functools.cached_property
+    def int8(self) -> np.ndarray:
+        """int8 [1, dim]: q scaled so its largest component is 127, rounded (`Coarse.nearest`'s
+        shortlist; made once for the query's 3 coarse steps, ~15 us each here)."""
+        q = self.f32
+        return np.round(q * (127.0 / max(float(np.abs(q).max()), 1e-12))).astype(np.int8)
+
+
+def _scores(stored16: np.ndarray, q) -> np.ndarray:
+    """float32 scores of float16 rows, renormalised, against the float32 query (a vector or a
+    `Query`), by numkong's SIMD float16 dot products: the query split in two float16 halves (q = hi
+    + lo, ~22 bits kept), so the scores stay within ~1e-7 of a float32 computation. numpy's float16
+    -> float32 conversion made the old way 8x slower (50 rows x 2176: 0.25 -> 0.03 ms)."""
     import numkong
 
     stored16 = np.ascontiguousarray(stored16, np.float16)
     if len(stored16) == 0:
         return np.zeros(0, np.float32)
-    q32 = np.ascontiguousarray(q, np.float32).reshape(-1)
-    hi32 = (q32.view(np.uint32) & np.uint32(0xFFFFE000)).view(np.float32)  # 10 mantissa bits: a float16's
-    # the remainder scaled by 2^11 out of float16's subnormal range (numpy converts subnormals 30x slower)
-    hi, lo = hi32.astype(np.float16), ((q32 - hi32) * LO_SCALE).astype(np.float16)
-    dots = np.asarray(numkong.cdist(hi[None], stored16, "dot")) + np.asarray(numkong.cdist(lo[None], stored16, "dot")) / LO_SCALE
+    q = Query.of(q)
+    dots = np.asarray(numkong.cdist(q.hi, stored16, "dot")) + np.asarray(numkong.cdist(q.lo, stored16, "dot")) / LO_SCALE
     norms = np.sqrt(np.asarray(numkong.dot(stored16, stored16)))
     return (dots.reshape(-1) / np.maximum(norms, 1e-12)).astype(np.float32)
 
@@ -841,18 +879,18 @@ class Coarse:
         codes = np.round(centres / scales[:, None]).astype(np.int8)
         return cls(centres, codes, scales.astype(np.float32), index)
 
-    def nearest(self, q: np.ndarray, nprobe: int) -> tuple[np.ndarray, np.ndarray]:
-        """(lists, inner products) of the `nprobe` centres nearest `q` (float32 [dim]), best first."""
+    def nearest(self, q, nprobe: int) -> tuple[np.ndarray, np.ndarray]:
+        """(lists, inner products) of the `nprobe` centres nearest `q` (float32 [dim] or a `Query`),
+        best first."""
         import numkong
 
-        nlist = len(self.codes)
+        nlist, q = len(self.codes), Query.of(q)
         wide = min(nlist, nprobe + COARSE_SLACK)
         if wide < nlist:
-            q8 = np.round(q * (127.0 / max(float(np.abs(q).max()), 1e-12))).astype(np.int8)
-            approx = np.asarray(numkong.cdist(q8[None], self.codes, "dot")).reshape(-1) * self.scales
+            approx = np.asarray(numkong.cdist(q.int8, self.codes, "dot")).reshape(-1) * self.scales
             shortlist = np.argpartition(-approx, wide - 1)[:wide]
         else:
             shortlist = np.arange(nlist)
-        exact = self.centres[shortlist] @ q
+        exact = self.centres[shortlist] @ q.vector
         best = np.argsort(-exact, kind="stable")[: min(nprobe, nlist)]
         return shortlist[best].astype(np.int64), exact[best].astype(np.float32)

@@ -29,7 +29,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from catalog.artifacts import AnnArtifact, IndexArtifact
-from lake.ann import SPLIT_WITHIN_S, AnnParams, Segment, query_threads, random_reads, subcentroids
+from lake.ann import SPLIT_WITHIN_S, AnnParams, Query, Segment, query_threads, random_reads, subcentroids
 from lake.threads import one_blas_thread
 from lake.vectors import Run, map_runs
 from lake.warm import Warmer
@@ -403,7 +403,7 @@ class Memory:
 
     def _knn_of(self, segments, keys: list[tuple[str, str]], q: np.ndarray, k: int, ann: bool) -> list[Neighbour]:
         todo = [(ds, cam, seg) for ds, cam in keys for seg in segments.get((ds, cam), []) if len(seg)]
-        first = keys[0][0] if keys else None
+        first, q = keys[0][0] if keys else None, Query.of(q)  # its forms made once for every segment
         probe = ann and self.probe_segments
         bounds = [seg.best_score(q) if probe and ds != first else float("inf") for ds, _, seg in todo]
         parts, found = [], np.zeros(0, np.float32)
@@ -428,7 +428,7 @@ class Memory:
     def partition_best(self, vector: np.ndarray, ds: str, cam: str) -> float:
         """The best score of `vector` among all frames of (ds, cam): a small segment scanned exactly,
         a large one by its probe (a lower bound, close to the best)."""
-        q = _unit(np.asarray(vector, np.float32).reshape(-1))
+        q = Query.of(_unit(np.asarray(vector, np.float32).reshape(-1)))
         best = float("-inf")
         for seg in self._all_segments().get((ds, cam), []):
             if len(seg) == 0:

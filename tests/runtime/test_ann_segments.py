@@ -200,6 +200,24 @@ def test_the_coarse_step_picks_the_lists_and_centre_scores_faiss_own_quantizer_p
         assert set(seg._candidates(q, 300, 32).tolist()) == set(want[0][want[0] >= 0].tolist())
 
 
+def test_a_query_is_made_once_in_every_form_a_segment_reads():
+    """Query.of (runtime/memory.py makes one per search and passes it to every segment it touches):
+    its float16 form is the vector's own conversion, its hi/lo halves add back up to the float32
+    vector, its int8 form peaks at 127, and a Query passed again is the same object."""
+    from lake.ann import LO_SCALE, Query
+
+    rng = np.random.default_rng(12)
+    for q in _unit(rng.normal(0, 1, (8, 2176))).astype(np.float32):
+        q[:3] = [1e-9, -3e-5, 0.0]  # below float16's normal range
+        made = Query.of(q)
+        assert Query.of(made) is made and made.vector.tolist() == q.tolist()
+        assert made.f16.tolist() == q.astype(np.float16).tolist()
+        halves = made.hi[0].astype(np.float64) + made.lo[0].astype(np.float64) / LO_SCALE
+        assert np.max(np.abs(halves - q)) < 1e-7  # ~22 of float32's 24 bits
+        assert made.int8.dtype == np.int8 and int(np.abs(made.int8).max()) == 127
+        assert np.max(np.abs(made.int8[0] * (np.abs(q).max() / 127.0) - q)) <= np.abs(q).max() / 254.0 + 1e-7
+
+
 def test_scores_match_float64_arithmetic_on_the_stored_float16_rows():
     """_scores: numkong's float16 dot products with the query split in two halves (hi + lo scaled
     out of float16's subnormals) stay as close to exact as a float32 computation."""
