@@ -723,6 +723,7 @@ class Segment:
 
     @property
     def coarse(self) -> "Coarse":
+        """The IVF's coarse step (`Coarse`), made from its quantizer on first use."""
         if self._coarse is None:
             self._coarse = Coarse.of(self.index)
         return self._coarse
@@ -800,7 +801,7 @@ def _scan_threads() -> int:
 LO_SCALE = 2048.0  # 2^11: exact to multiply by and divide by
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # compared by identity: its fields are arrays
 class Query:
     """A query vector in every form a segment's search reads: float32 [1, dim] (faiss, numpy),
     float16 (usearch), and the float16 halves `_scores` multiplies (q = hi + lo / LO_SCALE). Made once
