@@ -92,6 +92,7 @@ SEARCH_FIELDS = (
     "expansion_search",
     "probe_expansion",
     "nprobe",
+    "nprobe_tuned",
     "probe_nprobe",
     "probe_candidates",
     "rescore",
@@ -112,7 +113,9 @@ class AnnParams:
     min_rows: int = 2048  # segments this large get an index; smaller ones are scanned
     lists_per_sqrt: float = 1.0  # IVF lists = sqrt(rows) (at most rows / 39: k-means wants 39 points a list)
     kmeans_iterations: int = 10
-    nprobe: int = 32  # IVF lists scanned per query
+    nprobe: int = 32  # IVF lists scanned per query (at most: a segment's own, `tune_nprobe`, may be fewer)
+    nprobe_tuned: bool = True  # a segment scans the lists its index stage chose (False: `nprobe` everywhere)
+    tune_recall: float = 0.97  # the held-out recall@50 a segment's chosen list count must reach (`tune_nprobe`)
     probe_nprobe: int = 1  # lists of the probe that decides whether a segment is searched
     probe_candidates: int = 4  # its best codes, rescored: the probe's bound is their best exact score
     rescore: int = 320  # candidates rescored from the float16 vectors (>= k); 300 held 3M recall@50 at 0.9496
@@ -136,7 +139,10 @@ class AnnParams:
     def key(self) -> str:
         if self.kind == "hnsw":
             return f"usearch-hnsw-f16|M{self.connectivity}|efc{self.expansion_add}|min{self.min_rows}"
-        return f"faiss-ivf-rabitq1-fastscan|lists{self.lists_per_sqrt:g}sqrt|it{self.kmeans_iterations}|seed{self.seed}|min{self.min_rows}"
+        return (
+            f"faiss-ivf-rabitq1-fastscan|lists{self.lists_per_sqrt:g}sqrt|it{self.kmeans_iterations}|seed{self.seed}"
+            f"|min{self.min_rows}|tune{self.tune_recall:g}of{self.nprobe}"
+        )
 
     def rescored(self, rows: int, k: int) -> int:
         """Candidates a segment of `rows` rescores for a top k: `rescore`, or rescore_per_sqrt x
@@ -167,11 +173,13 @@ def build_hnsw(vectors: np.ndarray, params: AnnParams) -> Any:
     return index
 
 
-def build_ivf(vectors: np.ndarray, params: AnnParams) -> Any:
+def build_ivf(vectors: np.ndarray, params: AnnParams, held: Optional["HeldOut"] = None) -> Any:
     """A faiss IVF over 1-bit RaBitQ codes of `vectors` (unit rows), inner product; row i has id i.
     The lists are k-means centres of a seeded sample of 39 rows a list (all rows when fewer). The
     codes are in faiss's fast-scan layout (blocks of 32 codes scanned by SIMD table lookups), which
-    answers the same candidates as the plain layout (README "Open-X scale")."""
+    answers the same candidates as the plain layout (README "Open-X scale"). With `held` (the
+    segment's held-out frames) the index's own nprobe, which faiss stores in the file, is the list
+    count `tune_nprobe` chooses; else faiss's default 1 (a search then scans `params.nprobe`)."""
     import faiss
 
     n, dim = vectors.shape
@@ -184,7 +192,48 @@ def build_ivf(vectors: np.ndarray, params: AnnParams) -> Any:
     index.train(np.ascontiguousarray(vectors[rows], np.float32))
     for start in range(0, n, 65536):  # float32 a chunk at a time: never the whole segment
         index.add(np.ascontiguousarray(vectors[start : start + 65536], np.float32))
+    chosen = tune_nprobe(index, vectors, held, params) if held is not None else None
+    if chosen is not None:
+        index.nprobe = chosen
     return index
+
+
+NPROBE_STEPS = (8, 12, 16, 24, 32, 48, 64)  # the list counts `tune_nprobe` tries, fewest first
+TUNE_QUERIES = 128  # of the calibration's held-out frames, those that tune a segment's nprobe
+TUNE_K = 50  # the recall@k they measure: the bench's and the runtime's k
+
+
+def tune_nprobe(index, vectors, held: "HeldOut", params: AnnParams) -> Optional[int]:
+    """The fewest IVF lists (NPROBE_STEPS up to `params.nprobe`) whose leave-one-episode-out
+    recall@TUNE_K on the held-out frames reaches `params.tune_recall`, each frame searched as a new
+    episode's would be (its own episode's rows dropped from the candidates; rescoring the `rescored`
+    best exactly keeps every true top-k row among them); None when `params.nprobe` lists do not reach it (a search then scans
+    `nprobe`, whatever it is at search time), or with fewer than two episodes. Why
+    per segment: where a segment's lists are even (power-law spectrum) its top 50 lies in few of
+    them and half the lists keep recall; where a cluster fills a few giant lists (the bench's
+    isotropic clusters) fewer lists cost recall and save little (README "Open-X scale" (k))."""
+    import faiss
+
+    cap = min(params.nprobe, int(index.nlist))
+    if len(held.top) == 0 or held.top.shape[1] == 0 or cap <= 1:
+        return None
+    q = _unit_rows(vectors[held.tuned])  # the held-out pass's queries, as the runtime's: unit float32
+    n = params.rescored(len(vectors), held.top.shape[1])
+    own = held.codes[held.tuned]
+    wide = n + int(np.bincount(held.codes)[own].max())  # room for the query's own episode's rows
+
+    def recall(nprobe: int) -> float:  # the top k of n candidates holds every true top-k row among them
+        search = faiss.IVFSearchParameters()
+        search.nprobe = nprobe
+        keys = index.search(q, min(wide, len(vectors)), params=search)[1]
+        found = (
+            np.intersect1d(f[(f >= 0) & (held.codes[np.maximum(f, 0)] != o)][:n], t).size for f, o, t in zip(keys, own, held.top)
+        )
+        return sum(found) / held.top.size
+
+    if recall(cap) < params.tune_recall:
+        return None
+    return next((s for s in NPROBE_STEPS if s < cap and recall(s) >= params.tune_recall), cap)
 
 
 def subcentroids(vectors: np.ndarray, seed: int, k: int = SUBCENTROIDS) -> np.ndarray:
@@ -211,20 +260,53 @@ def calibration_scores(vectors: np.ndarray, episode_ids: Sequence[str], queries:
     """How close a new episode of this (dataset, camera) comes to the stored ones: for up to `queries`
     seeded frames, the best cosine to a frame of *another* episode (leave one episode out), sorted.
     A query's best score below most of these says it is unlike this memory's own data
-    (runtime/confidence.py). Exact, float32, in chunks of rows: measured 7.2 s for 474k x 2176
-    float16 rows and 256 queries on 2 cores, most of it numpy's float16 conversion (usearch's
-    float16 exact scan of the same: 13.9 s). Empty with fewer than two episodes."""
-    codes = np.unique(np.asarray(episode_ids, dtype=object), return_inverse=True)[1].reshape(-1)
+    (runtime/confidence.py). Empty with fewer than two episodes (`held_out`)."""
+    return np.sort(held_out(vectors, episode_ids, queries, seed).best).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class HeldOut:
+    """A segment's held-out frames, each searched exactly as a new episode's (its own episode left
+    out): what calibrates confidence (`best`) and tunes the IVF's nprobe (`top`)."""
+
+    codes: np.ndarray  # each row's episode, as an int
+    picked: np.ndarray  # the held-out rows, ascending
+    best: np.ndarray  # each picked row's best cosine to another episode's row
+    tuned: np.ndarray  # the picked rows that tune nprobe (every other one: TUNE_QUERIES of 256)
+    top: np.ndarray  # [len(tuned), k] their k best other-episode rows (empty when k is 0)
+
+
+def held_out(vectors: np.ndarray, episode_ids: Sequence[str], queries: int, seed: int, k: int = 0) -> HeldOut:
+    """Up to `queries` seeded rows' best other-episode cosine and, for TUNE_QUERIES of them, their k
+    best other-episode rows: one exact float32 pass in chunks of rows. Measured 7.2 s for 474k x
+    2176 float16 rows and 256 queries on 2 cores, most of it numpy's float16 conversion (usearch's
+    float16 exact scan of the same: 13.9 s). Nothing picked with fewer than two episodes."""
+    codes = np.unique(np.asarray(episode_ids, dtype=object), return_inverse=True)[1].reshape(-1).astype(np.int64)
+    none = np.zeros(0, np.int64)
     if len(vectors) == 0 or codes.max() == 0:
-        return np.zeros(0, np.float32)
+        return HeldOut(codes, none, np.zeros(0, np.float32), none, np.zeros((0, k), np.int64))
     picked = np.sort(np.random.default_rng(seed).choice(len(vectors), size=min(queries, len(vectors)), replace=False))
+    tuned = np.arange(len(picked))[:: max(1, len(picked) // TUNE_QUERIES)][:TUNE_QUERIES]
+    k = min(k, len(vectors) - int(np.bincount(codes)[codes[picked]].max()))
     q = _unit_rows(vectors[picked])
     best = np.full(len(picked), -np.inf, np.float32)
+    top_s, top_r = np.full((len(tuned), k), -np.inf, np.float32), np.zeros((len(tuned), k), np.int64)
     for start in range(0, len(vectors), CALIBRATION_CHUNK):
         scores = q @ _unit_rows(vectors[start : start + CALIBRATION_CHUNK]).T
         scores[codes[picked][:, None] == codes[start : start + CALIBRATION_CHUNK][None, :]] = -np.inf
         best = np.maximum(best, scores.max(axis=1))
-    return np.sort(best).astype(np.float32)
+        if k:
+            top_s, top_r = _merged_top(top_s, top_r, scores[tuned], start, k)
+    return HeldOut(codes, picked, best, picked[tuned], top_r if k else np.zeros((len(tuned), 0), np.int64))
+
+
+def _merged_top(top_s: np.ndarray, top_r: np.ndarray, scores: np.ndarray, start: int, k: int):
+    """The k best (scores, rows) per query of the best so far and a chunk's scores (rows from `start`)."""
+    part = np.argpartition(-scores, k - 1, axis=1)[:, :k] if scores.shape[1] > k else np.indices(scores.shape)[1]
+    s = np.concatenate([top_s, np.take_along_axis(scores, part, axis=1)], axis=1)
+    r = np.concatenate([top_r, part + start], axis=1)
+    keep = np.argpartition(-s, k - 1, axis=1)[:, :k]
+    return np.take_along_axis(s, keep, axis=1), np.take_along_axis(r, keep, axis=1)
 
 
 def _scan(vectors, q16: np.ndarray, k: int, random: bool = True) -> np.ndarray:
@@ -306,8 +388,10 @@ def write_segment(
         pq.write_table(ids, out)
     sums[f"{base}.ids.parquet"] = (out.size, out.digest)
     info: dict[str, Any] = {stored[0]: f"{base}{stored[1]}", "ids": f"{base}.ids.parquet", "rows": int(len(v16))}
+    indexed = len(v16) >= params.min_rows and params.kind != "hnsw"
+    held = held_out(v16, episode_ids, params.calibration_queries, params.seed, TUNE_K if indexed else 0)
     with HashingFile(out_dir / f"{base}.calib.npy") as out:
-        np.save(out, calibration_scores(v16, episode_ids, params.calibration_queries, params.seed))
+        np.save(out, np.sort(held.best).astype(np.float32))
     sums[f"{base}.calib.npy"] = (out.size, out.digest)
     info["calibration"] = f"{base}.calib.npy"
     if len(v16) >= params.min_rows and params.kind == "hnsw":
@@ -319,7 +403,7 @@ def write_segment(
         import faiss
 
         with HashingFile(out_dir / f"{base}.ivf") as out:
-            out.write(faiss.serialize_index(build_ivf(v16, params)))
+            out.write(faiss.serialize_index(build_ivf(v16, params, held)))
         sums[f"{base}.ivf"] = (out.size, out.digest)
         info["ivf"] = f"{base}.ivf"
     return info
@@ -596,7 +680,10 @@ class Segment:
         v16 = np.ascontiguousarray(vectors, np.float16)
         index = None
         if params is not None and len(v16) >= params.min_rows:
-            index = build_hnsw(v16, params) if params.kind == "hnsw" else build_ivf(v16, params)
+            if params.kind == "hnsw":
+                index = build_hnsw(v16, params)
+            else:
+                index = build_ivf(v16, params, held_out(v16, episode_ids, params.calibration_queries, params.seed, TUNE_K))
         return cls(v16, params or AnnParams(), ids=(list(episode_ids), np.asarray(step_ids)), index=index)
 
     def __len__(self) -> int:
@@ -691,7 +778,7 @@ class Segment:
         if self.params.kind == "hnsw":
             m = index.search(q.f16, min(k, len(self)), threads=1)
             return 1.0 - np.asarray(m.distances, np.float32), np.asarray(m.keys, np.int64)
-        rows = np.sort(self._candidates(q, self.params.rescored(len(self), k), self.params.nprobe))
+        rows = np.sort(self._candidates(q, self.params.rescored(len(self), k), self.nprobe))
         if len(rows) <= k:
             return self._rescore(q, rows)
         from usearch.index import MetricKind, search
@@ -720,6 +807,14 @@ class Segment:
         with omp_threads(_scan_threads()):
             self.index.search_preassigned_c(1, ptr(q.f32), k, ptr(lists), ptr(dis), ptr(scores), ptr(keys), False, params)
         return keys[keys >= 0]
+
+    @property
+    def nprobe(self) -> int:
+        """Lists a full search scans: the IVF file's own nprobe (its index stage's choice,
+        `tune_nprobe`), at most `params.nprobe`; `params.nprobe` for a file written before the choice
+        (faiss's default, 1) or with `nprobe_tuned` off."""
+        own = int(getattr(self.index, "nprobe", 1))
+        return min(own, self.params.nprobe) if self.params.nprobe_tuned and own > 1 else self.params.nprobe
 
     @property
     def coarse(self) -> "Coarse":

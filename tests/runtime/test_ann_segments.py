@@ -365,3 +365,52 @@ def test_a_large_segment_rescores_more_candidates_and_a_small_one_the_floor(monk
     monkeypatch.setattr(seg, "_candidates", lambda q, n, nprobe: asked.append(n) or found(q, n, nprobe))
     scores, rows = seg.search(vecs[3], 10)
     assert asked == [512] and rows[np.argmax(scores)] == 3  # 8 x sqrt(4096)
+
+
+def test_each_segment_scans_the_fewest_lists_that_keep_its_held_out_recall(tmp_path):
+    """The index stage tunes each IVF's nprobe on held-out frames searched as new episodes' (their own
+    episode left out): the fewest lists reaching `tune_recall`, stored in the .ivf (faiss keeps
+    nprobe) and read back by a fresh segment; a segment that cannot reach it scans `nprobe`. The
+    held-out pass's top k is the brute-force one, and the chosen count keeps that recall through
+    the runtime's own search path."""
+    from dataclasses import replace
+
+    from lake.ann import NPROBE_STEPS, AnnParams, Query, Segment, held_out, write_segment
+
+    rng = np.random.default_rng(5)
+    _, rows = _scene(rng, 6000)
+    rows16 = rows.astype(np.float16)
+    eps, steps = [f"e{i // 25:04d}" for i in range(6000)], np.arange(6000) % 25
+    held = held_out(rows16, eps, 256, 0, 50)
+    stored = _unit(rows16.astype(np.float32))
+    codes = np.arange(6000) // 25
+    for row, top in zip(held.tuned, held.top):
+        scores = stored @ stored[row]
+        scores[codes == codes[row]] = -np.inf
+        assert set(top.tolist()) == set(np.argsort(-scores)[:50].tolist())
+    assert len(held.tuned) == 128 and set(held.tuned) <= set(held.picked)
+
+    params = AnnParams()
+    rec = write_segment(tmp_path, "seg", rows16, eps, steps, params)
+    seg = Segment.open(tmp_path, rec, params)
+    chosen = seg.index.nprobe
+    assert chosen in NPROBE_STEPS and chosen < params.nprobe and seg.nprobe == chosen
+    assert Segment.open(tmp_path, rec, replace(params, nprobe_tuned=False)).nprobe == params.nprobe
+    assert Segment.open(tmp_path, rec, replace(params, nprobe=4)).nprobe == 4  # never more than asked
+    hits = 0
+    for row, top in zip(held.tuned, held.top):
+        q = Query.of(stored[row])
+        found = seg._candidates(q, params.rescored(6000, 50) + 25, seg.nprobe)
+        found = np.sort(found[codes[found] != codes[row]][: params.rescored(6000, 50)])
+        scores, kept = seg._rescore(q, found)
+        hits += len(set(kept[np.argsort(-scores)[:50]].tolist()) & set(top.tolist()))
+    assert hits / held.top.size >= params.tune_recall - 0.01  # the runtime's coarse step, not faiss's quantizer
+    fewer = Segment.open(tmp_path, write_segment(tmp_path, "lower", rows16, eps, steps, replace(params, tune_recall=0.5)), params)
+    assert fewer.nprobe == NPROBE_STEPS[0] <= chosen
+
+    never = replace(params, tune_recall=1.01)
+    rec = write_segment(tmp_path, "never", rows16, eps, steps, never)
+    seg = Segment.open(tmp_path, rec, never)
+    assert seg.index.nprobe == 1 and seg.nprobe == params.nprobe  # faiss's default: no choice stored
+    one = held_out(rows16, ["e"] * 6000, 256, 0, 50)
+    assert len(one.picked) == 0 and len(one.top) == 0  # one episode: nothing held out, nothing tuned
