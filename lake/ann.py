@@ -115,7 +115,7 @@ class AnnParams:
     kmeans_iterations: int = 10
     nprobe: int = 32  # IVF lists scanned per query (at most: a segment's own, `tune_nprobe`, may be fewer)
     nprobe_tuned: bool = True  # a segment scans the lists its index stage chose (False: `nprobe` everywhere)
-    tune_recall: float = 0.97  # the held-out recall@50 a segment's chosen list count must reach (`tune_nprobe`)
+    tune_loss: float = 0.005  # the held-out recall@50 a segment's fewer lists may lose against nprobe's (`tune_nprobe`)
     probe_nprobe: int = 1  # lists of the probe that decides whether a segment is searched
     probe_candidates: int = 4  # its best codes, rescored: the probe's bound is their best exact score
     rescore: int = 320  # candidates rescored from the float16 vectors (>= k); 300 held 3M recall@50 at 0.9496
@@ -141,7 +141,7 @@ class AnnParams:
             return f"usearch-hnsw-f16|M{self.connectivity}|efc{self.expansion_add}|min{self.min_rows}"
         return (
             f"faiss-ivf-rabitq1-fastscan|lists{self.lists_per_sqrt:g}sqrt|it{self.kmeans_iterations}|seed{self.seed}"
-            f"|min{self.min_rows}|tune{self.tune_recall:g}of{self.nprobe}"
+            f"|min{self.min_rows}|tune{self.tune_loss:g}of{self.nprobe}"
         )
 
     def rescored(self, rows: int, k: int) -> int:
@@ -204,14 +204,15 @@ TUNE_K = 50  # the recall@k they measure: the bench's and the runtime's k
 
 
 def tune_nprobe(index, vectors, held: "HeldOut", params: AnnParams) -> Optional[int]:
-    """The fewest IVF lists (NPROBE_STEPS up to `params.nprobe`) whose leave-one-episode-out
-    recall@TUNE_K on the held-out frames reaches `params.tune_recall`, each frame searched as a new
-    episode's would be (its own episode's rows dropped from the candidates; rescoring the `rescored`
-    best exactly keeps every true top-k row among them); None when `params.nprobe` lists do not reach it (a search then scans
-    `nprobe`, whatever it is at search time), or with fewer than two episodes. Why
-    per segment: where a segment's lists are even (power-law spectrum) its top 50 lies in few of
-    them and half the lists keep recall; where a cluster fills a few giant lists (the bench's
-    isotropic clusters) fewer lists cost recall and save little (README "Open-X scale" (k))."""
+    """The fewest IVF lists (NPROBE_STEPS below `params.nprobe`) whose leave-one-episode-out
+    recall@TUNE_K on the held-out frames is within `params.tune_loss` of `params.nprobe` lists', each
+    frame searched as a new episode's would be (its own episode's rows dropped from the candidates;
+    rescoring the `rescored` best exactly keeps every true top-k row among them). None when no fewer
+    lists do (a search then scans `nprobe`, whatever it is at search time), or with fewer than two
+    episodes. Why per segment and relative: where a segment's top 50 lies in few lists (even lists,
+    or a tight dataset) half the lists or fewer keep its recall; where a cluster fills a few giant
+    lists (the bench's biggest isotropic segments) the curve is flat but low, and an absolute recall
+    target would never be met (README "Open-X scale" (k))."""
     import faiss
 
     cap = min(params.nprobe, int(index.nlist))
@@ -231,9 +232,8 @@ def tune_nprobe(index, vectors, held: "HeldOut", params: AnnParams) -> Optional[
         )
         return sum(found) / held.top.size
 
-    if recall(cap) < params.tune_recall:
-        return None
-    return next((s for s in NPROBE_STEPS if s < cap and recall(s) >= params.tune_recall), cap)
+    floor = recall(cap) - params.tune_loss
+    return next((s for s in NPROBE_STEPS if s < cap and recall(s) >= floor), None)
 
 
 def subcentroids(vectors: np.ndarray, seed: int, k: int = SUBCENTROIDS) -> np.ndarray:

@@ -369,10 +369,10 @@ def test_a_large_segment_rescores_more_candidates_and_a_small_one_the_floor(monk
 
 def test_each_segment_scans_the_fewest_lists_that_keep_its_held_out_recall(tmp_path):
     """The index stage tunes each IVF's nprobe on held-out frames searched as new episodes' (their own
-    episode left out): the fewest lists reaching `tune_recall`, stored in the .ivf (faiss keeps
-    nprobe) and read back by a fresh segment; a segment that cannot reach it scans `nprobe`. The
-    held-out pass's top k is the brute-force one, and the chosen count keeps that recall through
-    the runtime's own search path."""
+    episode left out): the fewest lists within `tune_loss` of nprobe's recall, stored in the .ivf
+    (faiss keeps nprobe) and read back by a fresh segment; a segment where only nprobe lists keep
+    it stores no choice and scans `nprobe`. The held-out pass's top k is the brute-force one, and
+    the chosen count keeps that recall through the runtime's own search path."""
     from dataclasses import replace
 
     from lake.ann import NPROBE_STEPS, AnnParams, Query, Segment, held_out, write_segment
@@ -397,18 +397,20 @@ def test_each_segment_scans_the_fewest_lists_that_keep_its_held_out_recall(tmp_p
     assert chosen in NPROBE_STEPS and chosen < params.nprobe and seg.nprobe == chosen
     assert Segment.open(tmp_path, rec, replace(params, nprobe_tuned=False)).nprobe == params.nprobe
     assert Segment.open(tmp_path, rec, replace(params, nprobe=4)).nprobe == 4  # never more than asked
-    hits = 0
-    for row, top in zip(held.tuned, held.top):
-        q = Query.of(stored[row])
-        found = seg._candidates(q, params.rescored(6000, 50) + 25, seg.nprobe)
-        found = np.sort(found[codes[found] != codes[row]][: params.rescored(6000, 50)])
-        scores, kept = seg._rescore(q, found)
-        hits += len(set(kept[np.argsort(-scores)[:50]].tolist()) & set(top.tolist()))
-    assert hits / held.top.size >= params.tune_recall - 0.01  # the runtime's coarse step, not faiss's quantizer
-    fewer = Segment.open(tmp_path, write_segment(tmp_path, "lower", rows16, eps, steps, replace(params, tune_recall=0.5)), params)
-    assert fewer.nprobe == NPROBE_STEPS[0] <= chosen
 
-    never = replace(params, tune_recall=1.01)
+    def held_out_recall(segment):  # through the runtime's own coarse step, candidates and rescoring
+        n, hits = params.rescored(6000, 50), 0
+        for row, top in zip(held.tuned, held.top):
+            q = Query.of(stored[row])
+            found = segment._candidates(q, n + 25, segment.nprobe)
+            scores, kept = segment._rescore(q, np.sort(found[codes[found] != codes[row]][:n]))
+            hits += len(set(kept[np.argsort(-scores)[:50]].tolist()) & set(top.tolist()))
+        return hits / held.top.size
+
+    full = Segment.open(tmp_path, rec, replace(params, nprobe_tuned=False))
+    assert held_out_recall(seg) >= held_out_recall(full) - params.tune_loss - 0.01 > 0.9
+
+    never = replace(params, tune_loss=-1.0)  # no fewer lists can gain recall: no choice is stored
     rec = write_segment(tmp_path, "never", rows16, eps, steps, never)
     seg = Segment.open(tmp_path, rec, never)
     assert seg.index.nprobe == 1 and seg.nprobe == params.nprobe  # faiss's default: no choice stored
