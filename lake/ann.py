@@ -14,9 +14,11 @@ A segment's files, beside each other under data/ann/<encoder>/dataset=<name>/:
     <camera>-<tag>.calib.npy    the confidence calibration (`calibration_scores`)
     <camera>-<tag>.ivf          kind "ivf-rabitq" (the default): a faiss IVF over 1-bit RaBitQ codes
                                 of the full vectors (~290 B a row in RAM) in faiss's fast-scan
-                                layout; a query scans `nprobe` lists with an 8-bit query, and the
-                                best `rescored` rows are rescored exactly from the mapped float16
-                                rows. A file in the plain layout (an older index) is read as well
+                                layout; a query scans the file's own nprobe lists (the fewest that
+                                kept its held-out recall, `tune_nprobe`; else `nprobe`) with an
+                                8-bit query, and the best `rescored` rows are rescored exactly from
+                                the mapped float16 rows. A file in the plain layout (an older
+                                index) is read as well
     <camera>-<tag>.usearch      kind "hnsw": usearch HNSW in float16 (~9 KB a row with its own copy
                                 of the vectors; the earlier default, kept as an option)
 
