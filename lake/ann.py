@@ -218,7 +218,7 @@ def tune_nprobe(index, vectors, held: "HeldOut", params: AnnParams) -> Optional[
     import faiss
 
     cap = min(params.nprobe, int(index.nlist))
-    if len(held.top) == 0 or held.top.shape[1] == 0 or cap <= 1:
+    if held.top.size == 0 or cap <= 1:
         return None
     q = _unit_rows(vectors[held.tuned])  # the held-out pass's queries, as the runtime's: unit float32
     n = params.rescored(len(vectors), held.top.shape[1])
@@ -299,16 +299,15 @@ def held_out(vectors: np.ndarray, episode_ids: Sequence[str], queries: int, seed
         best = np.maximum(best, scores.max(axis=1))
         if k:
             top_s, top_r = _merged_top(top_s, top_r, scores[tuned], start, k)
-    return HeldOut(codes, picked, best, picked[tuned], top_r if k else np.zeros((len(tuned), 0), np.int64))
+    return HeldOut(codes, picked, best, picked[tuned], top_r)
 
 
 def _merged_top(top_s: np.ndarray, top_r: np.ndarray, scores: np.ndarray, start: int, k: int):
     """The k best (scores, rows) per query of the best so far and a chunk's scores (rows from `start`)."""
-    part = np.argpartition(-scores, k - 1, axis=1)[:, :k] if scores.shape[1] > k else np.indices(scores.shape)[1]
-    s = np.concatenate([top_s, np.take_along_axis(scores, part, axis=1)], axis=1)
-    r = np.concatenate([top_r, part + start], axis=1)
+    s = np.concatenate([top_s, scores], axis=1)
     keep = np.argpartition(-s, k - 1, axis=1)[:, :k]
-    return np.take_along_axis(s, keep, axis=1), np.take_along_axis(r, keep, axis=1)
+    rows = np.where(keep < k, np.take_along_axis(top_r, np.minimum(keep, k - 1), axis=1), start + keep - k)
+    return np.take_along_axis(s, keep, axis=1), rows
 
 
 def _scan(vectors, q16: np.ndarray, k: int, random: bool = True) -> np.ndarray:
@@ -401,7 +400,7 @@ def write_segment(
         build_hnsw(v16, params).save(str(path))
         sums[f"{base}.usearch"] = (path.stat().st_size, file_sha256(path))
         info["index"] = f"{base}.usearch"
-    elif len(v16) >= params.min_rows:
+    elif indexed:
         import faiss
 
         with HashingFile(out_dir / f"{base}.ivf") as out:
@@ -680,13 +679,14 @@ class Segment:
         """A segment over arrays in this process (an index built here when `params` is given and the
         segment is large enough)."""
         v16 = np.ascontiguousarray(vectors, np.float16)
-        index = None
-        if params is not None and len(v16) >= params.min_rows:
-            if params.kind == "hnsw":
-                index = build_hnsw(v16, params)
-            else:
-                index = build_ivf(v16, params, held_out(v16, episode_ids, params.calibration_queries, params.seed, TUNE_K))
-        return cls(v16, params or AnnParams(), ids=(list(episode_ids), np.asarray(step_ids)), index=index)
+        index, calibration = None, None
+        if params is not None and len(v16) >= params.min_rows and params.kind == "hnsw":
+            index = build_hnsw(v16, params)
+        elif params is not None and len(v16) >= params.min_rows:  # one held-out pass: nprobe and calibration
+            held = held_out(v16, episode_ids, params.calibration_queries, params.seed, TUNE_K)
+            index, calibration = build_ivf(v16, params, held), np.sort(held.best).astype(np.float32)
+        ids = (list(episode_ids), np.asarray(step_ids))
+        return cls(v16, params or AnnParams(), ids=ids, index=index, calibration=calibration)
 
     def __len__(self) -> int:
         return int(self.vectors.shape[0])
