@@ -6,7 +6,8 @@ opened by a fresh process that measures what a controller that restarts waits fo
 
     .venv/bin/python bench/retrieval.py [--sizes 100000,1000000,3000000] [--datasets 20] [--queries 200]
                                         [--recall-queries 50] [--sample-size 5000] [--m 3] [--keep DIR] [--json]
-                                        [--evict] [--no-reindex] [--no-warm] [--spectrum clusters|powerlaw]
+                                        [--evict] [--settle-max-s 300] [--no-reindex] [--no-warm]
+                                        [--spectrum clusters|powerlaw]
 
 Printed per size, all measured in one run: build (lake write, index stage) and disk (in all, the
 embeddings, the ANN files, the samples: the local index and its sidecars, a fixed cost per dataset
@@ -25,6 +26,9 @@ held-out frames drawn like the memory (a dataset chosen in proportion to its siz
 fits in RAM reads its segments' rows into the page cache in the background from its first query,
 the ones searched first (lake/warm.py): `warmed_gb_first_pass` is what it had read by the end of the
 first pass, `warmed_s_after_first_query` when it had read all; `--no-warm` serves without.
+With `--evict` the lake is first left to settle (`settle`: a lake just written stalls a cold query's
+reads for a minute or more while the disk absorbs it): `disk_settle_s` is the wait, and
+`disk_burst_max_ms_first` / `_last` the slowest probe burst before and after it.
 `memory_read_gb_s_before_warm` / `_after_whole`: one thread's memory read speed at those moments
 (`memory_read_gb_s`), the machine's speed the warm figures were measured at."""
 
@@ -214,6 +218,59 @@ def evict(root: Path) -> int:
                 os.posix_fadvise(f.fileno(), 0, 0, os.POSIX_FADV_DONTNEED)
             total += path.stat().st_size
     return total
+
+
+PROBE_ROWS, PROBE_BURSTS, PROBE_GAP_S = 344, 40, 10.0  # a 3M query's rescored rows, read together
+
+
+def disk_burst_ms(root: Path, seed: int, bursts: int = PROBE_BURSTS) -> list[float]:
+    """What a cold query's gather waits for on this disk now: `bursts` times, PROBE_ROWS random rows
+    (2176 float16, 4,352 B) of the lake's largest embeddings file, their reads queued together
+    (posix_fadvise WILLNEED each, as lake/vectors.py `prefetch` does) and then read; the ms each
+    burst took. The rows' pages are dropped again after each burst."""
+    files = sorted((root / "lake" / "data" / "embeddings").rglob("*.parquet"), key=lambda f: f.stat().st_size)
+    if not files:
+        return []
+    row, rng, out = DIM * 2, np.random.default_rng(seed), []
+    fd = os.open(files[-1], os.O_RDONLY)
+    try:
+        rows = max(1, os.fstat(fd).st_size // row)
+        for _ in range(bursts):
+            offsets = np.sort(rng.choice(rows, min(PROBE_ROWS, rows), replace=False)) * row
+            t = time.perf_counter()
+            for off in offsets.tolist():
+                os.posix_fadvise(fd, off, row, os.POSIX_FADV_WILLNEED)
+            for off in offsets.tolist():
+                os.pread(fd, row, off)
+            out.append((time.perf_counter() - t) * 1e3)
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+            time.sleep(0.005)
+    finally:
+        os.close(fd)
+    return out
+
+
+def settle(root: Path, max_s: float, seed: int, limit_ms: float = 20.0) -> dict:
+    """Wait, up to `max_s` seconds, until the disk serves a cold query's reads without stalling: a
+    lake just written (~15 GB at 3M, fsynced) is still being absorbed below this machine, and for
+    ~1-1.5 minutes after 10 GB were written and fsynced, bursts like a query's stalled for 95-264 ms
+    (README "Open-X scale" (l)): the figures a serving process measures then are the disk's write-back,
+    not a memory's. Settled: two probes in a row (PROBE_BURSTS bursts each, PROBE_GAP_S apart) whose
+    slowest burst is under `limit_ms`. Returns the wait and the first and last probes' slowest bursts."""
+    os.sync()
+    t0, calm, probes = time.perf_counter(), 0, []
+    while True:
+        probes.append(max(disk_burst_ms(root, seed + len(probes)), default=0.0))
+        calm = calm + 1 if probes[-1] < limit_ms else 0
+        if calm >= 2 or time.perf_counter() - t0 >= max_s:
+            break
+        time.sleep(PROBE_GAP_S)
+    return {
+        "disk_settle_s": round(time.perf_counter() - t0, 1),
+        "disk_settled": calm >= 2,
+        "disk_burst_max_ms_first": round(probes[0], 1),
+        "disk_burst_max_ms_last": round(probes[-1], 1),
+    }
 
 
 def build_lake(
@@ -412,6 +469,12 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--spectrum", default="clusters", choices=SPECTRA, help="what the synthetic vectors assume (Spectrum)")
     p.add_argument("--evict", action="store_true", help="drop the lake's pages from the page cache before serving")
+    p.add_argument(
+        "--settle-max-s",
+        type=float,
+        default=300.0,
+        help="with --evict: wait up to this long for the disk to absorb the lake's writes before serving (0: serve at once)",
+    )
     p.add_argument("--keep", default=None, help="keep each size's lake under DIR/<size>")
     p.add_argument("--no-reindex", action="store_true", help="serve a lake kept by an earlier --keep run with its index as it is")
     p.add_argument(
@@ -434,6 +497,8 @@ def main(argv=None) -> int:
                 "spectrum": a.spectrum,
                 **build_lake(work, size, a.datasets, a.seed, a.sample_size, a.spectrum, not a.no_reindex),
             }
+            if a.evict and a.settle_max_s > 0:
+                row.update(settle(work, a.settle_max_s, a.seed))
             if a.evict:
                 row["evicted_gb"] = round(evict(work) / 1e9, 2)
             child = subprocess.run(
