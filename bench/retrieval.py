@@ -220,34 +220,16 @@ def evict(root: Path) -> int:
     return total
 
 
-PROBE_ROWS, PROBE_BURSTS, PROBE_GAP_S = 344, 40, 10.0  # a 3M query's rescored rows, read together
+PROBE_BURSTS, PROBE_GAP_S = 40, 10.0  # a settle probe: bursts of a cold query's reads, and the wait between probes
 
 
 def disk_burst_ms(root: Path, seed: int, bursts: int = PROBE_BURSTS) -> list[float]:
-    """What a cold query's gather waits for on this disk now: `bursts` times, PROBE_ROWS random rows
-    (2176 float16, 4,352 B) of the lake's largest embeddings file, their reads queued together
-    (posix_fadvise WILLNEED each, as lake/vectors.py `prefetch` does) and then read; the ms each
-    burst took. The rows' pages are dropped again after each burst."""
+    """What a cold query's gather waits for on this disk now (bench/disk.py `burst_ms`): bursts of a
+    3M query's rescored rows, read together from the lake's largest embeddings file."""
+    from bench.disk import burst_ms
+
     files = sorted((root / "lake" / "data" / "embeddings").rglob("*.parquet"), key=lambda f: f.stat().st_size)
-    if not files:
-        return []
-    row, rng, out = DIM * 2, np.random.default_rng(seed), []
-    fd = os.open(files[-1], os.O_RDONLY)
-    try:
-        rows = max(1, os.fstat(fd).st_size // row)
-        for _ in range(bursts):
-            offsets = np.sort(rng.choice(rows, min(PROBE_ROWS, rows), replace=False)) * row
-            t = time.perf_counter()
-            for off in offsets.tolist():
-                os.posix_fadvise(fd, off, row, os.POSIX_FADV_WILLNEED)
-            for off in offsets.tolist():
-                os.pread(fd, row, off)
-            out.append((time.perf_counter() - t) * 1e3)
-            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
-            time.sleep(0.005)
-    finally:
-        os.close(fd)
-    return out
+    return burst_ms(files[-1], seed, bursts) if files else []
 
 
 def settle(root: Path, max_s: float, seed: int, limit_ms: float = 20.0) -> dict:

@@ -1,0 +1,104 @@
+"""The disk a cold query reads from: a query's burst of row reads, at rest and after a large write.
+
+    .venv/bin/python bench/disk.py [--dir DIR] [--write-gb 10] [--probes 10] [--gap-s 15] [--bursts 300]
+
+A cold 3M query rescores ~344 rows of 2176 float16 (4,352 B) scattered over its segment's embeddings
+file, their reads queued together (lake/vectors.py `prefetch`). `burst_ms` times such bursts on a
+file whose pages it drops before and after. This bench writes `--write-gb` of random bytes to a file
+under DIR (fsynced, its pages dropped), then probes that file `--probes` times, `--gap-s` apart, each
+probe `--bursts` bursts 5 ms apart, and prints per probe the seconds since the write ended and a
+burst's p50 / p99 / max ms and how many took over 20 ms: whether a lake just written stalls a
+serving process's first queries, and for how long (README "Open-X scale" (l); bench/retrieval.py
+`settle` waits for it). The file is removed at the end."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROW = 2176 * 2  # one float16 embedding row
+BURST_ROWS = 344  # a 3M query's rescored rows
+
+
+def burst_ms(path: Path, seed: int, bursts: int, rows: int = BURST_ROWS, gap_s: float = 0.005) -> list[float]:
+    """`bursts` times, `rows` random ROW-sized rows of `path`, their reads queued together (posix_fadvise
+    WILLNEED each) and then read: the ms each burst took. The file's pages are dropped before each."""
+    rng, out = np.random.default_rng(seed), []
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        count = max(1, os.fstat(fd).st_size // ROW)
+        for _ in range(bursts):
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+            offsets = (np.sort(rng.choice(count, min(rows, count), replace=False)) * ROW).tolist()
+            t = time.perf_counter()
+            for off in offsets:
+                os.posix_fadvise(fd, off, ROW, os.POSIX_FADV_WILLNEED)
+            for off in offsets:
+                os.pread(fd, ROW, off)
+            out.append((time.perf_counter() - t) * 1e3)
+            time.sleep(gap_s)
+        os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+    finally:
+        os.close(fd)
+    return out
+
+
+def summary(ms: list[float]) -> dict:
+    """A probe's bursts: p50 / p99 / max ms and the count over 20 ms."""
+    a = np.asarray(ms, float)
+    return {
+        "p50_ms": round(float(np.percentile(a, 50)), 1),
+        "p99_ms": round(float(np.percentile(a, 99)), 1),
+        "max_ms": round(float(a.max()), 1),
+        "over_20ms": int((a > 20).sum()),
+    }
+
+
+def write_random(path: Path, gb: float, seed: int) -> float:
+    """`gb` of random bytes (64 MB blocks, each distinct) written to `path` and fsynced, its pages
+    dropped; returns the seconds it took."""
+    block = bytearray(np.random.default_rng(seed).bytes(64 << 20))
+    t = time.perf_counter()
+    with open(path, "wb") as f:
+        for i in range(max(1, int(gb * 1e9) // len(block))):
+            block[:8] = i.to_bytes(8, "little")
+            f.write(block)
+        f.flush()
+        os.fsync(f.fileno())
+        os.posix_fadvise(f.fileno(), 0, 0, os.POSIX_FADV_DONTNEED)
+    return time.perf_counter() - t
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("--dir", default=None, help="where to write the file (default: the temp dir)")
+    p.add_argument("--write-gb", type=float, default=10.0)
+    p.add_argument("--probes", type=int, default=10)
+    p.add_argument("--gap-s", type=float, default=15.0)
+    p.add_argument("--bursts", type=int, default=300)
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args(argv)
+    fd, name = tempfile.mkstemp(prefix="rtcache-disk-", dir=a.dir)
+    os.close(fd)
+    path = Path(name)
+    try:
+        print(json.dumps({"wrote_gb": a.write_gb, "write_s": round(write_random(path, a.write_gb, a.seed), 1)}), flush=True)
+        ended = time.monotonic()
+        for i in range(a.probes):
+            since = round(time.monotonic() - ended, 1)
+            print(json.dumps({"since_write_s": since, **summary(burst_ms(path, a.seed + i, a.bursts))}), flush=True)
+            time.sleep(a.gap_s)
+    finally:
+        path.unlink(missing_ok=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
