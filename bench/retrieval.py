@@ -234,9 +234,9 @@ def disk_burst_ms(root: Path, seed: int, bursts: int = PROBE_BURSTS) -> list[flo
 
 def settle(root: Path, max_s: float, seed: int, limit_ms: float = 20.0) -> dict:
     """Wait, up to `max_s` seconds, until the disk serves a cold query's reads without stalling: a
-    lake just written (~15 GB at 3M, fsynced) is still being absorbed below this machine, and for
-    ~1-1.5 minutes after 10 GB were written and fsynced, bursts like a query's stalled for 95-264 ms
-    (README "Open-X scale" (l)): the figures a serving process measures then are the disk's write-back,
+    lake just written (~15 GB at 3M, fsynced) is still being absorbed below this machine: for 20-70 s
+    after 10 GB were written and fsynced, bursts like a query's stalled for 70-264 ms (bench/disk.py,
+    README "Open-X scale" (l)), on any file: the figures a serving process measures then are the disk's write-back,
     not a memory's. Settled: two probes in a row (PROBE_BURSTS bursts each, PROBE_GAP_S apart) whose
     slowest burst is under `limit_ms`. Returns the wait and the first and last probes' slowest bursts."""
     os.sync()
