@@ -30,7 +30,9 @@ With `--evict` the lake is first left to settle (`settle`: a lake just written s
 reads for a minute or more while the disk absorbs it): `disk_settle_s` is the wait, and
 `disk_burst_max_ms_first` / `_last` the slowest probe burst before and after it.
 `memory_read_gb_s_before_warm` / `_after_whole`: one thread's memory read speed at those moments
-(`memory_read_gb_s`), the machine's speed the warm figures were measured at."""
+(`memory_read_gb_s`), the machine's speed the warm figures were measured at; `cpu_steal_ms_first_pass`,
+`_after_100` and `_warm`: the vCPU time the hypervisor took during those queries (/proc/stat), a
+tail's other cause beside the disk."""
 
 from __future__ import annotations
 
@@ -175,6 +177,17 @@ def rss_gb() -> float:
     reported that builder's 7.1 GB as its own."""
     peak = proc_status_gb().get("VmHWM")
     return peak if peak is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
+
+
+def steal_ms() -> float:
+    """The CPU time the hypervisor has taken from this VM's vCPUs since boot (/proc/stat `steal`, all
+    CPUs), in ms; 0.0 where there is no such field. A query slow while it rose waited for a vCPU."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        return int(fields[8]) * 1000.0 / os.sysconf("SC_CLK_TCK") if len(fields) > 8 else 0.0
+    except (OSError, ValueError):
+        return 0.0
 
 
 def memory_read_gb_s(mb: int = 64, repeats: int = 9) -> float:
@@ -328,11 +341,16 @@ def serve(
     first_s = time.perf_counter() - t0
     samples.append(memory_split())
     out: dict = {"open_s": round(open_s, 3), "open_plus_first_filtered_s": round(first_s, 3)}
-    index_ms, filtered = [], []
-    for q in qs:
+    index_ms, filtered, stolen = [], [], [steal_ms()]
+    for i, q in enumerate(qs):
+        if i == 100:
+            stolen.append(steal_ms())
         got, timing = mem.search(q, k=50, m=m, mode="filtered", camera="front")
         index_ms.append(timing["knn"])
         filtered.append([(x.dataset, x.episode_id, x.step_id) for x in got])
+    stolen.append(steal_ms())
+    out["cpu_steal_ms_first_pass"] = round(stolen[-1] - stolen[0], 1)  # the hypervisor's share of the wait
+    out["cpu_steal_ms_after_100"] = round(stolen[-1] - stolen[-2], 1) if len(stolen) == 3 else None
     samples.append(memory_split())
     out["warmed_gb_first_pass"] = round(mem.warmer.bytes_read / 1e9, 2) if mem.warmer else 0.0
     if mem.warmer is not None:  # the warm passes measure the memory warmed: a controller after its first seconds
@@ -340,9 +358,10 @@ def serve(
         done = mem.warmer.finished_at  # None: it was given nothing to read
         out["warmed_s_after_first_query"] = round(done - first_at, 2) if done is not None else 0.0
     out["memory_read_gb_s_before_warm"] = memory_read_gb_s()
-    warm_ms = []
+    warm_ms, stolen = [], steal_ms()
     for q in qs:  # again, every page these queries touch now mapped into the process
         warm_ms.append(mem.search(q, k=50, m=m, mode="filtered", camera="front")[1]["knn"])
+    out["cpu_steal_ms_warm"] = round(steal_ms() - stolen, 1)
     samples.append(memory_split())
     paced_ms = []
     for q in qs[:PACED_QUERIES]:  # warm again, at a robot's rate: a pause before each query
