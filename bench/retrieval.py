@@ -27,7 +27,7 @@ fits in RAM reads its segments' rows into the page cache in the background from 
 the ones searched first (lake/warm.py): `warmed_gb_first_pass` is what it had read by the end of the
 first pass, `warmed_s_after_first_query` when it had read all; `--no-warm` serves without.
 With `--evict` the lake is first left to settle (`settle`: a lake just written stalls a cold query's
-reads for a minute or more while the disk absorbs it): `disk_settle_s` is the wait, and
+reads for up to a minute while the disk absorbs it): `disk_settle_s` is the wait, and
 `disk_burst_max_ms_first` / `_last` the slowest probe burst before and after it.
 `memory_read_gb_s_before_warm` / `_after_whole`: one thread's memory read speed at those moments
 (`memory_read_gb_s`), the machine's speed the warm figures were measured at; `cpu_steal_ms_first_pass`,
@@ -247,10 +247,9 @@ def disk_burst_ms(root: Path, seed: int, bursts: int = PROBE_BURSTS) -> list[flo
 
 def settle(root: Path, max_s: float, seed: int, limit_ms: float = 20.0) -> dict:
     """Wait, up to `max_s` seconds, until the disk serves a cold query's reads without stalling: a
-    lake just written (~15 GB at 3M, fsynced) is still being absorbed below this machine: for 20-70 s
-    after 10 GB were written and fsynced, bursts like a query's stalled for 70-264 ms (bench/disk.py,
-    README "Open-X scale" (l)), on any file: the figures a serving process measures then are the disk's write-back,
-    not a memory's. Settled: two probes in a row (PROBE_BURSTS bursts each, PROBE_GAP_S apart) whose
+    lake just written (~15 GB at 3M, fsynced) is still being absorbed below this machine. For 20-70 s
+    after 10 GB were written and fsynced, bursts like a query's stalled for 70-264 ms on any file
+    (bench/disk.py, README "Open-X scale" (l)): a serving process would measure the disk's write-back. Settled: two probes in a row (PROBE_BURSTS bursts each, PROBE_GAP_S apart) whose
     slowest burst is under `limit_ms`. Returns the wait and the first and last probes' slowest bursts."""
     os.sync()
     t0, calm, probes = time.perf_counter(), 0, []
@@ -341,16 +340,16 @@ def serve(
     first_s = time.perf_counter() - t0
     samples.append(memory_split())
     out: dict = {"open_s": round(open_s, 3), "open_plus_first_filtered_s": round(first_s, 3)}
-    index_ms, filtered, stolen = [], [], [steal_ms()]
+    index_ms, filtered, stolen_at_start, stolen_at_100 = [], [], steal_ms(), None
     for i, q in enumerate(qs):
         if i == 100:
-            stolen.append(steal_ms())
+            stolen_at_100 = steal_ms()
         got, timing = mem.search(q, k=50, m=m, mode="filtered", camera="front")
         index_ms.append(timing["knn"])
         filtered.append([(x.dataset, x.episode_id, x.step_id) for x in got])
-    stolen.append(steal_ms())
-    out["cpu_steal_ms_first_pass"] = round(stolen[-1] - stolen[0], 1)  # the hypervisor's share of the wait
-    out["cpu_steal_ms_after_100"] = round(stolen[-1] - stolen[-2], 1) if len(stolen) == 3 else None
+    stolen = steal_ms()
+    out["cpu_steal_ms_first_pass"] = round(stolen - stolen_at_start, 1)  # the hypervisor's share of the wait
+    out["cpu_steal_ms_after_100"] = round(stolen - stolen_at_100, 1) if stolen_at_100 is not None else None
     samples.append(memory_split())
     out["warmed_gb_first_pass"] = round(mem.warmer.bytes_read / 1e9, 2) if mem.warmer else 0.0
     if mem.warmer is not None:  # the warm passes measure the memory warmed: a controller after its first seconds

@@ -263,7 +263,7 @@ def calibration_scores(vectors: np.ndarray, episode_ids: Sequence[str], queries:
     seeded frames, the best cosine to a frame of *another* episode (leave one episode out), sorted.
     A query's best score below most of these says it is unlike this memory's own data
     (runtime/confidence.py). Empty with fewer than two episodes (`held_out`)."""
-    return np.sort(held_out(vectors, episode_ids, queries, seed).best).astype(np.float32)
+    return held_out(vectors, episode_ids, queries, seed).calibration
 
 
 @dataclass(frozen=True)
@@ -276,6 +276,11 @@ class HeldOut:
     best: np.ndarray  # each picked row's best cosine to another episode's row
     tuned: np.ndarray  # the picked rows that tune nprobe (every other one: TUNE_QUERIES of 256)
     top: np.ndarray  # [len(tuned), k] their k best other-episode rows (empty when k is 0)
+
+    @property
+    def calibration(self) -> np.ndarray:
+        """The best scores sorted, float32: what a segment stores as its confidence calibration."""
+        return np.sort(self.best).astype(np.float32)
 
 
 def held_out(vectors: np.ndarray, episode_ids: Sequence[str], queries: int, seed: int, k: int = 0) -> HeldOut:
@@ -392,7 +397,7 @@ def write_segment(
     indexed = len(v16) >= params.min_rows and params.kind != "hnsw"
     held = held_out(v16, episode_ids, params.calibration_queries, params.seed, TUNE_K if indexed else 0)
     with HashingFile(out_dir / f"{base}.calib.npy") as out:
-        np.save(out, np.sort(held.best).astype(np.float32))
+        np.save(out, held.calibration)
     sums[f"{base}.calib.npy"] = (out.size, out.digest)
     info["calibration"] = f"{base}.calib.npy"
     if len(v16) >= params.min_rows and params.kind == "hnsw":
@@ -680,11 +685,12 @@ class Segment:
         segment is large enough)."""
         v16 = np.ascontiguousarray(vectors, np.float16)
         index, calibration = None, None
-        if params is not None and len(v16) >= params.min_rows and params.kind == "hnsw":
+        indexed = params is not None and len(v16) >= params.min_rows
+        if indexed and params.kind == "hnsw":
             index = build_hnsw(v16, params)
-        elif params is not None and len(v16) >= params.min_rows:  # one held-out pass: nprobe and calibration
+        elif indexed:  # one held-out pass: nprobe and calibration
             held = held_out(v16, episode_ids, params.calibration_queries, params.seed, TUNE_K)
-            index, calibration = build_ivf(v16, params, held), np.sort(held.best).astype(np.float32)
+            index, calibration = build_ivf(v16, params, held), held.calibration
         ids = (list(episode_ids), np.asarray(step_ids))
         return cls(v16, params or AnnParams(), ids=ids, index=index, calibration=calibration)
 
