@@ -1,13 +1,14 @@
 """The disk a cold query reads from: a query's burst of row reads, at rest and after a large write.
 
-    .venv/bin/python bench/disk.py [--dir DIR] [--write-gb 10] [--probes 10] [--gap-s 15] [--bursts 300]
+    .venv/bin/python bench/disk.py [--dir DIR] [--write-gb 10] [--probes 10] [--gap-s 15] [--bursts 300] [--json]
 
 A cold 3M query rescores ~344 rows of 2176 float16 (4,352 B) scattered over its segment's embeddings
 file, their reads queued together (lake/vectors.py `prefetch`). `burst_ms` times such bursts on a
 file whose pages it drops before and after. This bench writes `--write-gb` of random bytes to a file
 under DIR (fsynced, its pages dropped), then probes that file `--probes` times, `--gap-s` apart, each
-probe `--bursts` bursts 5 ms apart, and prints per probe the seconds since the write ended and a
-burst's p50 / p99 / max ms and how many took over 20 ms: whether a lake just written stalls a
+probe `--bursts` bursts 5 ms apart, and prints per probe (one line as each ends; with --json one
+object at the end, the probes in its `probes`) the seconds since the write ended and a burst's
+p50 / p99 / max ms and how many took over 20 ms: whether a lake just written stalls a
 serving process's first queries, and for how long (README "Open-X scale" (l); bench/retrieval.py
 `settle` waits for it). The file is removed at the end."""
 
@@ -84,20 +85,31 @@ def main(argv=None) -> int:
     p.add_argument("--gap-s", type=float, default=15.0)
     p.add_argument("--bursts", type=int, default=300)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     fd, name = tempfile.mkstemp(prefix="rtcache-disk-", dir=a.dir)
     os.close(fd)
     path = Path(name)
     try:
-        print(json.dumps({"wrote_gb": a.write_gb, "write_s": round(write_random(path, a.write_gb, a.seed), 1)}), flush=True)
+        result = {"wrote_gb": a.write_gb, "write_s": round(write_random(path, a.write_gb, a.seed), 1), "probes": []}
+        _say(a.json, {k: result[k] for k in ("wrote_gb", "write_s")})
         ended = time.monotonic()
         for i in range(a.probes):
             since = round(time.monotonic() - ended, 1)
-            print(json.dumps({"since_write_s": since, **summary(burst_ms(path, a.seed + i, a.bursts))}), flush=True)
+            result["probes"].append({"since_write_s": since, **summary(burst_ms(path, a.seed + i, a.bursts))})
+            _say(a.json, result["probes"][-1])
             time.sleep(a.gap_s)
     finally:
         path.unlink(missing_ok=True)
+    if a.json:
+        print(json.dumps(result))
     return 0
+
+
+def _say(quiet: bool, row: dict) -> None:
+    """One line as a step ends, unless the whole result is printed as one JSON object at the end."""
+    if not quiet:
+        print("  ".join(f"{k}={v}" for k, v in row.items()), flush=True)
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ BENCHES = {
     "serve": (["--frames", "5000", "--datasets", "3", "--queries", "30"], "vector_overhead_p50_ms_warm"),
     "cli": (["--episodes", "1", "--repeats", "1"], "noop_ingest_s"),
     "control": (["--encoder", "pixels", "--trials", "1", "--horizon", "1"], "rtcache_decisions_per_episode"),
+    "disk": (["--write-gb", "0.07", "--probes", "2", "--gap-s", "0", "--bursts", "3"], "probes"),
     "sim_routing": (["--trials", "1"], None),
     "sim_key": (["--trials", "1", "--views", "wrist", "--protocols", "few-shot", "--weights", "1", "--keys", "image"], None),
     "sim_br": (["--trials", "1", "--views", "wrist", "--protocols", "few-shot", "--variants", "default,latent=2"], "rows"),
