@@ -7,7 +7,7 @@ opened by a fresh process that measures what a controller that restarts waits fo
     .venv/bin/python bench/retrieval.py [--sizes 100000,1000000,3000000] [--datasets 20] [--queries 200]
                                         [--recall-queries 50] [--sample-size 5000] [--m 3] [--keep DIR] [--json]
                                         [--evict] [--settle-max-s 300] [--no-reindex] [--no-warm]
-                                        [--spectrum clusters|powerlaw]
+                                        [--cold-wait-ms MS] [--spectrum clusters|powerlaw]
 
 Printed per size, all measured in one run: build (lake write, index stage) and disk (in all, the
 embeddings, the ANN files, the samples: the local index and its sidecars, a fixed cost per dataset
@@ -32,7 +32,11 @@ reads for up to a minute while the disk absorbs it): `disk_settle_s` is the wait
 `memory_read_gb_s_before_warm` / `_after_whole`: one thread's memory read speed at those moments
 (`memory_read_gb_s`), the machine's speed the warm figures were measured at; `cpu_steal_ms_first_pass`,
 `_after_100` and `_warm`: the vCPU time the hypervisor took during those queries (/proc/stat), a
-tail's other cause beside the disk."""
+tail's other cause beside the disk. `--cold-wait-ms MS` serves with the memory's `cold_wait_ms` (a
+query waits at most MS for rows the disk has not read and ranks those by their codes' estimates:
+lake/ann.py `query_deadline`): `late_rows_first_pass`, `late_queries_first_pass` and
+`late_rows_after_100` count them, and the recall figures (measured on the first pass's first
+queries, the coldest) include their effect."""
 
 from __future__ import annotations
 
@@ -317,6 +321,7 @@ def serve(
     m: int,
     spectrum: str = "clusters",
     warm: bool = True,
+    cold_wait_ms: float | None = None,
 ) -> dict:
     """The fresh process: open, first query, then the per-query figures."""
     t0 = time.perf_counter()
@@ -327,6 +332,7 @@ def serve(
 
     mem = Memory.open(root, ENCODER)
     mem.warm_segments = warm
+    mem.cold_wait_ms = cold_wait_ms
     open_s = time.perf_counter() - t0
     samples = [memory_split()]  # heap and mapped file pages at each phase's end: which one peaks
     shape = Spectrum(spectrum, seed)
@@ -336,7 +342,7 @@ def serve(
     owner = qrng.choice(len(spec), queries, p=weights / weights.sum())
     qs = [frames(qrng, spec[d][2], 1, spectrum=shape)[0] for d in owner]
     first_at = time.monotonic()
-    mem.search(qs[0], k=50, m=m, mode="filtered", camera="front")
+    late = [mem.search(qs[0], k=50, m=m, mode="filtered", camera="front")[1].get("late_rows", 0.0)]
     first_s = time.perf_counter() - t0
     samples.append(memory_split())
     out: dict = {"open_s": round(open_s, 3), "open_plus_first_filtered_s": round(first_s, 3)}
@@ -346,10 +352,16 @@ def serve(
             stolen_at_100 = steal_ms()
         got, timing = mem.search(q, k=50, m=m, mode="filtered", camera="front")
         index_ms.append(timing["knn"])
+        late.append(timing.get("late_rows", 0.0))
         filtered.append([(x.dataset, x.episode_id, x.step_id) for x in got])
     stolen = steal_ms()
     out["cpu_steal_ms_first_pass"] = round(stolen - stolen_at_start, 1)  # the hypervisor's share of the wait
     out["cpu_steal_ms_after_100"] = round(stolen - stolen_at_100, 1) if stolen_at_100 is not None else None
+    if cold_wait_ms is not None:  # rows ranked by their codes past the deadline (the first query's included)
+        out["cold_wait_ms"] = cold_wait_ms
+        out["late_rows_first_pass"] = int(sum(late))
+        out["late_queries_first_pass"] = int(sum(x > 0 for x in late))
+        out["late_rows_after_100"] = int(sum(late[101:]))
     samples.append(memory_split())
     out["warmed_gb_first_pass"] = round(mem.warmer.bytes_read / 1e9, 2) if mem.warmer else 0.0
     if mem.warmer is not None:  # the warm passes measure the memory warmed: a controller after its first seconds
@@ -480,12 +492,19 @@ def main(argv=None) -> int:
     p.add_argument(
         "--no-warm", action="store_true", help="serve without reading the segments' rows into the page cache (lake/warm.py)"
     )
+    p.add_argument(
+        "--cold-wait-ms",
+        type=float,
+        default=None,
+        help="a query waits at most this long for rows the disk has not read, then ranks them by their codes (default: waits)",
+    )
     p.add_argument("--serve", default=None, help=argparse.SUPPRESS)  # the fresh process
     p.add_argument("--n", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     if a.serve:
-        print(json.dumps(serve(a.serve, a.n, a.datasets, a.seed, a.queries, a.recall_queries, a.m, a.spectrum, not a.no_warm)))
+        out = serve(a.serve, a.n, a.datasets, a.seed, a.queries, a.recall_queries, a.m, a.spectrum, not a.no_warm, a.cold_wait_ms)
+        print(json.dumps(out))
         return 0
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "ERROR")
     results = []
@@ -522,6 +541,7 @@ def main(argv=None) -> int:
                     "--spectrum",
                     a.spectrum,
                     *(["--no-warm"] if a.no_warm else []),
+                    *(["--cold-wait-ms", str(a.cold_wait_ms)] if a.cold_wait_ms is not None else []),
                 ],
                 capture_output=True,
                 text=True,

@@ -43,6 +43,7 @@ import contextlib
 import functools
 import hashlib
 import threading
+import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Optional, Sequence
@@ -57,6 +58,7 @@ from lake.vectors import (
     map_runs,
     prefetch,
     random_access,
+    read_cached,
     read_runs,
     runs_json,
     sequential,
@@ -786,20 +788,28 @@ class Segment:
         if self.params.kind == "hnsw":
             m = index.search(q.f16, min(k, len(self)), threads=1)
             return 1.0 - np.asarray(m.distances, np.float32), np.asarray(m.keys, np.int64)
-        rows = np.sort(self._candidates(q, self.params.rescored(len(self), k), self.nprobe))
+        keys, estimates = self._candidates(q, self.params.rescored(len(self), k), self.nprobe)
+        order = np.argsort(keys, kind="stable")
+        rows, estimates = keys[order], estimates[order]
         if len(rows) <= k:
-            return self._rescore(q, rows)
+            return self._rescore(q, rows, estimates)
+        block, late = self._gather(rows, late_ok=True)
+        if late is not None:  # past the query's deadline: the rows not read yet ranked by their codes
+            scores = _with_estimates(_scores(block, q), estimates, late)
+            kept = np.sort(np.argpartition(-scores, k - 1)[:k])
+            return scores[kept], rows[kept]
         from usearch.index import MetricKind, search
 
         # ranked by usearch's SIMD float16 scan of the gathered rows (4x numpy's float32 conversion),
         # the k kept scored in float32 like exact mode's (from the rows gathered, not read again)
-        block = np.ascontiguousarray(self._gather(rows))
+        block = np.ascontiguousarray(block)
         m = search(block, q.f16, k, MetricKind.IP, exact=True, threads=1)
         kept = np.sort(np.asarray(m.keys, np.int64))
         return _scores(block[kept], q), rows[kept]
 
-    def _candidates(self, q, n: int, nprobe: int) -> np.ndarray:
-        """Rows of the n best codes over the `nprobe` lists nearest q (a vector or its `Query`)."""
+    def _candidates(self, q, n: int, nprobe: int) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, estimated scores) of the n best codes over the `nprobe` lists nearest q (a vector or
+        its `Query`), best first: the IVF's estimates of the inner products, the scale `_scores` gives."""
         import faiss
 
         q = Query.of(q)
@@ -814,7 +824,8 @@ class Segment:
         ptr = faiss.swig_ptr  # the C call: faiss's Python wrapper of search_preassigned takes no params
         with omp_threads(_scan_threads()):
             self.index.search_preassigned_c(1, ptr(q.f32), k, ptr(lists), ptr(dis), ptr(scores), ptr(keys), False, params)
-        return keys[keys >= 0]
+        found = keys >= 0
+        return keys[found], scores[found]
 
     @property
     def nprobe(self) -> int:
@@ -842,8 +853,8 @@ class Segment:
         if index is None:
             return float("inf")
         if self.params.kind != "hnsw":
-            rows = self._candidates(q, self.params.probe_candidates, self.params.probe_nprobe)
-            return float(self._rescore(q, rows)[0].max()) if len(rows) else float("-inf")
+            rows, estimates = self._candidates(q, self.params.probe_candidates, self.params.probe_nprobe)
+            return float(self._rescore(q, rows, estimates)[0].max()) if len(rows) else float("-inf")
         index.expansion_search = self.params.probe_expansion
         try:
             m = index.search(q.f16, 1, threads=1)
@@ -851,30 +862,102 @@ class Segment:
             index.expansion_search = self.params.expansion_search
         return float(1.0 - np.asarray(m.distances, np.float32).reshape(-1)[0]) if len(m.keys) else float("-inf")
 
-    def _rescore(self, q: Query, keys) -> tuple[np.ndarray, np.ndarray]:
+    def _rescore(self, q: Query, keys, estimates: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray]:
         """Scores of the found rows in float32 (the stored float16 vectors, renormalised, against the
-        float32 query): exact mode's scores equal a float32 scan's."""
-        rows = np.sort(np.asarray(keys, np.int64))  # ascending: one forward pass over the mapped file
-        return _scores(self._gather(rows), q), rows
+        float32 query): exact mode's scores equal a float32 scan's. With the rows' `estimates` (their
+        codes'), a row not read by the query's deadline (`query_deadline`) keeps its estimate."""
+        keys = np.asarray(keys, np.int64)
+        order = np.argsort(keys, kind="stable")  # ascending: one forward pass over the mapped file
+        rows = keys[order]
+        block, late = self._gather(rows, late_ok=estimates is not None)
+        scores = _scores(block, q)
+        if late is not None:
+            scores = _with_estimates(scores, np.asarray(estimates, np.float32)[order], late)
+        return scores, rows
 
-    def _gather(self, rows: np.ndarray) -> np.ndarray:
-        """The rows (ascending). Until the memory's warmer has read its whole queue, or always in a
-        memory larger than RAM, the reads of the rows no earlier gather took are queued together
-        first (lake/vectors.py `prefetch`): a cold query's ~350 rows then wait on the disk once, not
-        one fault after another, and a row gathered before (mapped since) costs no call (README
-        "Open-X scale" (g), (h))."""
-        if self._touched is not None:
-            if self._warmer is not None and self._warmer.finished:
-                self._touched = None  # all of it in the page cache: nothing more to track
-            else:
-                fresh = rows[~self._touched[rows]]
-                self._touched[fresh] = True
-                prefetch(self.vectors, fresh)
-        return self.vectors[rows]
+    def _gather(self, rows: np.ndarray, late_ok: bool = False) -> tuple[np.ndarray, Optional[np.ndarray]]:
+        """(the rows (ascending), None) or, when `late_ok` and the query has a deadline
+        (`query_deadline`), (the rows, a mask of those not read by then: zeros in the block). Until
+        the memory's warmer has read its whole queue, or always in a memory larger than RAM, the
+        reads of the rows no earlier gather took are queued together first (lake/vectors.py
+        `prefetch`): a cold query's ~350 rows then wait on the disk once, not one fault after
+        another, and a row gathered before (mapped since) costs no call (README "Open-X scale" (g),
+        (h)). With a deadline those fresh rows are read without waiting (`read_cached`), again every
+        COLD_POLL_S, until all are read or the deadline passes; a row still unread is counted late
+        and asked for again by the next gather that needs it."""
+        budget = getattr(_QUERY, "budget", None) if late_ok else None
+        if self._touched is None:
+            return self.vectors[rows], None
+        if self._warmer is not None and self._warmer.finished:
+            self._touched = None  # all of it in the page cache: nothing more to track
+            return self.vectors[rows], None
+        fresh = ~self._touched[rows]
+        self._touched[rows[fresh]] = True
+        prefetch(self.vectors, rows[fresh])
+        if budget is None or not fresh.any():
+            return self.vectors[rows], None
+        return self._gather_by(rows, fresh, budget)
+
+    def _gather_by(self, rows: np.ndarray, fresh: np.ndarray, budget: "ColdBudget") -> tuple[np.ndarray, Optional[np.ndarray]]:
+        block = np.empty((len(rows), self.vectors.shape[1]), np.float16)
+        if not fresh.all():
+            block[~fresh] = self.vectors[rows[~fresh]]
+        late = fresh.copy()
+        while True:
+            read_cached(self.vectors, rows, block, late)
+            if not late.any() or time.monotonic() >= budget.deadline:
+                break
+            time.sleep(COLD_POLL_S)
+        if not late.any():
+            return block, None
+        block[late] = 0
+        self._touched[rows[late]] = False  # queued, not read: the next gather asks again
+        budget.late_rows += int(late.sum())
+        return block, late
+
+
+def _with_estimates(scores: np.ndarray, estimates: np.ndarray, late: np.ndarray) -> np.ndarray:
+    """`scores` with each late row's replaced by its estimate less the median amount the rows read
+    were over-estimated: the best of n noisy estimates run high (0.03 over the exact among a 20k-row
+    segment's 320 best here), and a late row ranked by its raw estimate would push out rows scored
+    exactly."""
+    read = ~late
+    shift = float(np.median(estimates[read] - scores[read])) if read.any() else 0.0
+    scores[late] = estimates[late] - shift
+    return scores
+
+
+COLD_POLL_S = 0.0005  # how often a cold gather with a deadline looks again for its rows
+
+
+@dataclass
+class ColdBudget:
+    """A query's deadline for its rows' reads (time.monotonic) and the rows scored by their codes'
+    estimates because the disk had not read them by then (`Segment._gather`)."""
+
+    deadline: float
+    late_rows: int = 0
+
+
+@contextlib.contextmanager
+def query_deadline(seconds: Optional[float]):
+    """Every gather of this thread's segments while it holds the context waits at most until
+    `seconds` from now for rows the disk has not read yet (None: waits as long as the disk takes);
+    yields the `ColdBudget` (None without a deadline), whose `late_rows` count the rows scored by
+    their codes' estimates instead. A memory holds it for each query when its `cold_wait_ms` is set
+    (runtime/memory.py). Why: on this machine's disk a burst of reads stalls 100-260 ms now and then
+    (README "Open-X scale" (l)), and a robot at 10 Hz would rather act on a few estimated scores than
+    wait; a warm memory's rows are all cached, so it never applies there."""
+    before = getattr(_QUERY, "budget", None)
+    _QUERY.budget = ColdBudget(time.monotonic() + seconds) if seconds is not None else None
+    try:
+        yield _QUERY.budget
+    finally:
+        _QUERY.budget = before
 
 
 SPLIT_WITHIN_S = 0.01  # a query's scans split their lists over threads only this soon after the last query
-_QUERY = threading.local()  # the OpenMP threads of the current query's scans (`query_threads`)
+_QUERY = threading.local()  # the current query's scan threads (`query_threads`) and deadline (`query_deadline`)
 
 
 @contextlib.contextmanager

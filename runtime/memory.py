@@ -29,7 +29,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from catalog.artifacts import AnnArtifact, IndexArtifact
-from lake.ann import SPLIT_WITHIN_S, AnnParams, Query, Segment, query_threads, random_reads, subcentroids
+from lake.ann import SPLIT_WITHIN_S, AnnParams, Query, Segment, query_deadline, query_threads, random_reads, subcentroids
 from lake.threads import one_blas_thread
 from lake.vectors import Run, map_runs
 from lake.warm import Warmer
@@ -70,6 +70,10 @@ class Memory:
     # query, the ones searched first, when the memory's vectors fit in RAM (lake/warm.py;
     # bench/retrieval.py --no-warm measures without)
     warm_segments = True
+    # filtered: a query waits at most this long (ms from its k-NN's start) for rows the disk
+    # has not read yet, and ranks those by their codes' estimates (lake/ann.py `query_deadline`;
+    # the count in the timing's `late_rows`); None: it waits for the disk (bench/retrieval.py --cold-wait-ms)
+    cold_wait_ms: Optional[float] = None
 
     def __init__(
         self,
@@ -382,24 +386,26 @@ class Memory:
                 )
         return _pool(parts, k)
 
-    def _knn_segments(self, keys: list[tuple[str, str]], q: np.ndarray, k: int, ann: bool) -> list[Neighbour]:
+    def _knn_segments(self, keys: list[tuple[str, str]], q: np.ndarray, k: int, ann: bool) -> tuple[list[Neighbour], int]:
         """The k best over the segments of `keys` (the router's order). Through the graphs (`ann`),
         the first dataset's segments are searched in full; every other segment is probed first
         (Segment.best_score: its nearest IVF list, ~0.2-0.4 ms in a 474k-row segment whose nearest list is
         a dense one, against ~3 ms for its full search) and skipped when its best is below the k-th
         score already found: nothing it holds could enter the result, up to the
         probe's own error, which recall@k against exact measures (bench/retrieval.py). Routed
-        datasets rarely all hold neighbours, so most queries make one full search instead of m."""
+        datasets rarely all hold neighbours, so most queries make one full search instead of m.
+        Returns the neighbours and the rows scored by their estimates past `cold_wait_ms`."""
         segments = self._all_segments()
         # split over faiss's threads only while they still spin, and never while the warmer reads:
         # it runs on the core no query thread wants (lake/warm.py `idle_cpu`), so a split would leave
         # it none (the 1M bench's first pass: 0.40-0.53 GB warmed splitting, 1.39-1.58 GB not)
         warming = self.warmer is not None and not self.warmer.finished
         awake = not warming and time.monotonic() - self._last_knn < SPLIT_WITHIN_S
-        with query_threads(0 if awake else 1):
+        wait = None if self.cold_wait_ms is None else self.cold_wait_ms / 1e3
+        with query_threads(0 if awake else 1), query_deadline(wait) as budget:
             found = self._knn_of(segments, keys, q, k, ann)
         self._last_knn = time.monotonic()
-        return found
+        return found, (budget.late_rows if budget else 0)
 
     def _knn_of(self, segments, keys: list[tuple[str, str]], q: np.ndarray, k: int, ann: bool) -> list[Neighbour]:
         todo = [(ds, cam, seg) for ds, cam in keys for seg in segments.get((ds, cam), []) if len(seg)]
@@ -470,8 +476,10 @@ class Memory:
             result = [Neighbour(s, p["dataset"], p["episode_id"], int(p["step_id"]), p["camera"]) for s, p in hits]
             timing["qdrant_knn"] = (time.perf_counter() - started) * 1e3
         else:
-            result = self._knn_segments(self._keys(datasets, camera), q, k, ann=(mode == "filtered"))
+            result, late = self._knn_segments(self._keys(datasets, camera), q, k, ann=(mode == "filtered"))
             timing["knn"] = (time.perf_counter() - started) * 1e3
+            if self.cold_wait_ms is not None:
+                timing["late_rows"] = float(late)
         return result, timing
 
 

@@ -197,7 +197,7 @@ def test_the_coarse_step_picks_the_lists_and_centre_scores_faiss_own_quantizer_p
         params = faiss.IVFSearchParameters()
         params.nprobe = 32
         _, want = seg.index.search(q[None], 300, params=params)
-        assert set(seg._candidates(q, 300, 32).tolist()) == set(want[0][want[0] >= 0].tolist())
+        assert set(seg._candidates(q, 300, 32)[0].tolist()) == set(want[0][want[0] >= 0].tolist())
 
 
 def test_a_query_is_made_once_in_every_form_a_segment_reads():
@@ -402,7 +402,7 @@ def test_each_segment_scans_the_fewest_lists_that_keep_its_held_out_recall(tmp_p
         n, hits = params.rescored(6000, 50), 0
         for row, top in zip(held.tuned, held.top):
             q = Query.of(stored[row])
-            found = segment._candidates(q, n + 25, segment.nprobe)
+            found = segment._candidates(q, n + 25, segment.nprobe)[0]
             scores, kept = segment._rescore(q, np.sort(found[codes[found] != codes[row]][:n]))
             hits += len(set(kept[np.argsort(-scores)[:50]].tolist()) & set(top.tolist()))
         return hits / held.top.size

@@ -230,3 +230,105 @@ def test_a_memory_warms_its_segments_from_its_first_query_only_when_they_fit_in_
     assert sum(prefetched) > 0  # another query's rows, not gathered before
     large.search(big[0], k=10, mode="exact", camera="front")
     assert _advised_random(large._all_segments()[("big", "front")][0].vectors)
+
+
+def test_a_read_that_must_not_wait_takes_the_cached_rows_and_leaves_the_others(cold_file):
+    """lake/vectors.py `read_cached`: RWF_NOWAIT reads copy the rows whose pages are cached and leave
+    the others missing; once they are read, a second call fills them, row for row as the map."""
+    from lake.vectors import MappedRows, read_cached
+
+    dim, rows = 1024, np.array([3, 700, 2500, 5000])  # 2 KB rows: 12 MB in two maps of 6 MB
+    m = np.memmap(cold_file, np.uint8, mode="r")
+    parts = [m[o : o + 6 * MB].view(np.float16).reshape(-1, dim) for o in (2 * MB, 12 * MB)]
+    both = MappedRows(parts, dim)
+    fd = os.open(cold_file, os.O_RDONLY)
+    try:
+        os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_RANDOM)  # no readahead: only the two rows' pages
+        for off in (2 * MB + 3 * 2048, 12 * MB + (5000 - 3072) * 2048):
+            os.pread(fd, 2048, off)
+    finally:
+        os.close(fd)
+    out, missing = np.zeros((4, dim), np.float16), np.ones(4, bool)
+    read_cached(both, rows, out, missing)
+    assert missing.tolist()[:2] == [False, True] and not missing[3]  # row 2500's page was never read either
+    want = np.asarray(both[rows]).view(np.uint16)  # every row read now, waiting (as bits: random bytes hold NaNs)
+    assert np.array_equal(out.view(np.uint16)[~missing], want[~missing]) and not out[1].any()
+    read_cached(both, rows, out, missing)
+    assert not missing.any() and np.array_equal(out.view(np.uint16), want)
+
+
+def _cold_segment(rows: np.ndarray):
+    """A segment over in-process rows that gathers as a cold one does (its rows tracked, fresh ones
+    read by `read_cached`)."""
+    from lake.ann import AnnParams, Segment
+
+    built = Segment.in_memory(
+        rows, [f"e{i // 30}" for i in range(len(rows))], np.arange(len(rows)) % 30, AnnParams(min_rows=1000)
+    )
+    return Segment(built.vectors, built.params, ids=built._ids, index=built.index, cold=True)
+
+
+def _unit(x):
+    return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
+
+
+def test_a_cold_query_past_its_deadline_ranks_its_unread_rows_by_their_codes(monkeypatch):
+    """With a deadline (lake/ann.py `query_deadline`), a gather's fresh rows that the disk has not
+    read (here: a disk that never reads two chosen rows) are scored by their codes' estimates, less
+    the over-estimate the rows read show; the rest exactly. The late rows are counted and asked for
+    again: the same query afterwards, rows all read, answers as a segment that never waited."""
+    import lake.ann as ann_module
+    from lake.ann import _scores, query_deadline
+    from lake.vectors import read_cached
+
+    rng = np.random.default_rng(4)
+    centres = rng.normal(0, 1, (12, 128))
+    rows = _unit(centres[rng.integers(0, 12, 6000)] + rng.normal(0, 0.8, (6000, 128)))
+    q = _unit((rows[17] + rng.normal(0, 0.2, 128))[None])[0]
+    patient = _cold_segment(rows)
+    want_scores, want_rows = patient.search(q, 20)
+    slow = set(want_rows[np.argsort(-want_scores)][:2].tolist())  # the true best two: the disk has not read them
+
+    def disk(array, asked, out, missing):
+        keep = missing & np.isin(asked, list(slow))
+        read_cached(array, asked, out, missing & ~keep)
+        missing[:] = keep
+
+    monkeypatch.setattr(ann_module, "read_cached", disk)
+    seg = _cold_segment(rows)
+    with query_deadline(0.002) as budget:
+        scores, found = seg.search(q, 20)
+    assert budget.late_rows == 2 and slow <= set(found.tolist())  # ranked by estimates, they still make the top 20
+    exact = dict(zip(found.tolist(), _scores(np.asarray(seg.vectors)[found], q).tolist()))
+    for row, score in zip(found.tolist(), scores.tolist()):
+        if row in slow:
+            assert score != exact[row] and abs(score - exact[row]) < 0.1
+        else:
+            assert score == exact[row]
+    assert not seg._touched[list(slow)].any()  # queued, not read: the next gather asks again
+    monkeypatch.setattr(ann_module, "read_cached", read_cached)
+    with query_deadline(0.002) as budget:
+        again = seg.search(q, 20)
+    assert budget.late_rows == 0 and np.array_equal(again[1], want_rows) and np.array_equal(again[0], want_scores)
+    assert seg._touched[list(slow)].all()
+
+
+def test_a_memory_with_a_cold_wait_reports_its_late_rows(monkeypatch):
+    import lake.ann as ann_module
+    from runtime.memory import Block, Memory
+
+    rng = np.random.default_rng(5)
+    rows = _unit(rng.normal(0, 1, (3000, 64)))
+    mem = Memory.from_blocks(
+        "synthetic", [Block("a", "front", [f"e{i // 30}" for i in range(3000)], np.arange(3000) % 30, rows)], []
+    )
+    _, timing = mem.search(rows[9], k=10, m=1, mode="filtered", camera="front")
+    assert "late_rows" not in timing  # no deadline: a query waits for the disk
+    for seg in mem._all_segments()[("a", "front")]:
+        seg._touched = np.zeros(len(seg), bool)  # as a memory whose warmer has not finished
+    monkeypatch.setattr(ann_module, "read_cached", lambda array, asked, out, missing: None)  # a disk that reads nothing
+    mem.cold_wait_ms = 1.0
+    got, timing = mem.search(rows[9], k=10, m=1, mode="filtered", camera="front")
+    assert timing["late_rows"] >= 10 and len(got) == 10
+    _, timing = mem.search(rows[9], k=10, m=1, mode="filtered", camera="front")
+    assert timing["late_rows"] >= 10  # still unread: asked again, late again
