@@ -1011,6 +1011,7 @@ def cmd_serve(args) -> int:
         args.device,
         load_model=not args.no_encoder,
         default_mode=args.mode,
+        cold_wait_ms=args.cold_wait_ms,
     )
     return 0
 
@@ -1386,6 +1387,13 @@ def build_parser() -> argparse.ArgumentParser:
     serve_cmd.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
     serve_cmd.add_argument("--mode", default=None, help="the search mode of a request that names none (default: search's own)")
     serve_cmd.add_argument("--no-encoder", action="store_true", help="load no model: answer vector queries only")
+    serve_cmd.add_argument(
+        "--cold-wait-ms",
+        type=float,
+        default=None,
+        help="a query waits at most this long for rows the disk has not read, then ranks them by their codes "
+        "(the answer's late_rows; default: waits for the disk)",
+    )
     serve_cmd.set_defaults(func=cmd_serve)
 
     models_cmd = sub.add_parser("models", help="model utilities")

@@ -99,6 +99,7 @@ def search_vector(
     with_state = params.key == "image+state"
     pool = params.k * defaults.STATE_POOL if with_state else params.k
     neighbours, timing = memory.search(vector, pool, params.m, params.mode, params.camera, qdrant, params.router)
+    late = timing.pop("late_rows", None)  # a count, not a stage's ms: the result's own field
     if not neighbours:
         raise RTCacheError(f"no stored frames match (mode {params.mode}, camera {params.camera or 'any'})")
     started = time.perf_counter()
@@ -131,6 +132,7 @@ def search_vector(
         ],
         "snippet": chosen.tolist(),
         "timing_ms": {name: round(ms, 3) for name, ms in timing.items()},
+        **({"late_rows": int(late)} if late is not None else {}),
         "version": memory.version.id,
         "mode": params.mode,
         "key": params.key,

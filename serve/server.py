@@ -94,6 +94,7 @@ class MemoryService:
         self.stage_ms: dict[str, collections.deque] = collections.defaultdict(lambda: collections.deque(maxlen=2000))
         self.requests: collections.Counter = collections.Counter()
         self.default_mode: Optional[str] = None  # `rtcache serve --mode`: a search request's mode when it names none
+        self.cold_wait_ms: Optional[float] = None  # `rtcache serve --cold-wait-ms`: every opened memory's (runtime/memory.py)
         self.current = self._open(None, frozenset())
 
     # --- versions --------------------------------------------------------------------------------
@@ -104,6 +105,7 @@ class MemoryService:
         t0 = time.perf_counter()
         memory = Memory.open(self.root, self.encoder_name, version)
         memory.check_weights(self.weights_hash, self.where)
+        memory.cold_wait_ms = self.cold_wait_ms
         if exclude:
             memory.exclude_datasets(set(exclude))
         return Opened(memory, make_record_store(self.root, memory.version.id), time.perf_counter() - t0)
@@ -263,6 +265,7 @@ class MemoryService:
             "latency_ms": lat,
             "stage_p50_ms": {k: round(statistics.median(v), 3) for k, v in self.stage_ms.items() if v},
             "open_s": round(self.current.opened_s, 3),
+            "cold_wait_ms": self.cold_wait_ms,
             "reload_error": self.reload_error,
             "pinned": [v for v, _ in self.pinned],
         }
@@ -394,6 +397,7 @@ def serve_root(
     device: str = "auto",
     load_model: bool = True,
     default_mode: Optional[str] = None,
+    cold_wait_ms: Optional[float] = None,
 ) -> None:
     """Open ROOT's memory and the encoder (none with `load_model` False: vector queries only), then
     serve until SIGTERM or Ctrl-C."""
@@ -405,6 +409,8 @@ def serve_root(
 
     if default_mode is not None:
         check_choice("--mode", default_mode, MODES)
+    if cold_wait_ms is not None and not cold_wait_ms >= 0:
+        raise RTCacheError(f"--cold-wait-ms must be a number of ms >= 0 (got {cold_wait_ms})")
     token = os.environ.get(TOKEN_ENV) or None
     if not is_loopback(host) and not token:
         raise RTCacheError(f"--host {host}: serving beyond this machine needs ${TOKEN_ENV} (a shared secret every client sends)")
@@ -422,6 +428,7 @@ def serve_root(
             root, name, None, version.artifacts.embeddings[name].weights_hash if name in version.artifacts.embeddings else ""
         )
     service.default_mode = default_mode
+    service.cold_wait_ms = service.current.memory.cold_wait_ms = cold_wait_ms  # (the first version opened already)
     server = Server(service, token)
 
     def ready(bound: int) -> None:

@@ -117,6 +117,7 @@ def test_search_through_the_server_equals_the_in_process_search(server):
     image, meta = _frame(root)
     client = ServeClient(srv.url)
     remote = client.search(image=image, params={"k": 10, "m": 2, "camera": "front", "mode": "filtered"})
+    assert "late_rows" not in remote  # no --cold-wait-ms: a query waits for the disk
     memory = Memory.open(str(root), "pixels")
     vector = load_encoder(resolve_encoder("pixels"), "cpu").embed([image])[0]
     local = search_vector(
@@ -138,6 +139,29 @@ def test_search_through_the_server_equals_the_in_process_search(server):
             > 0.999
         )
     client.close()
+
+
+def test_a_server_with_a_cold_wait_says_how_many_rows_each_answer_ranked_by_their_codes(served_root, tmp_path):
+    """`rtcache serve --cold-wait-ms`: every memory it opens bounds a cold query's wait on the disk
+    (lake/ann.py `query_deadline`), and each answer carries `late_rows` (0 here: a small memory's
+    segments are scanned whole); without the flag an answer has no such field. A negative wait is
+    a one-line error."""
+    from serve.client import ServeClient
+
+    root = tmp_path / "root"
+    shutil.copytree(served_root, root)
+    image, _ = _frame(root)
+    srv = ServerProcess(root, "--cold-wait-ms", "10")
+    try:
+        client = ServeClient(srv.url)
+        got = client.search(image=image, params={"k": 5, "camera": "front", "mode": "filtered"})
+        assert got["late_rows"] == 0 and "late_rows" not in got["timing_ms"] and got["neighbours"]
+        assert srv.info()["cold_wait_ms"] == 10.0
+        client.close()
+    finally:
+        srv.stop()
+    code, _, err = run_cli(["serve", "--root", str(root), "--cold-wait-ms", "-1"])
+    assert code != 0 and "--cold-wait-ms" in err and len(err.strip().splitlines()) == 1
 
 
 def test_bad_requests_get_one_line_and_the_server_keeps_serving(server):
