@@ -33,8 +33,8 @@ reads for up to a minute while the disk absorbs it): `disk_settle_s` is the wait
 (`memory_read_gb_s`), the machine's speed the warm figures were measured at; `cpu_steal_ms_first_pass`,
 `_after_100` and `_warm`: the vCPU time the hypervisor took during those queries (/proc/stat), a
 tail's other cause beside the disk. `--cold-wait-ms MS` serves with the memory's `cold_wait_ms` (a
-query waits at most MS for rows the disk has not read and ranks those by their codes' estimates:
-lake/ann.py `query_deadline`): `late_rows_first_pass`, `late_queries_first_pass` and
+query waits at most MS in all for rows the disk has not read and ranks those by their codes' estimates:
+lake/ann.py `query_wait`): `late_rows_first_pass`, `late_queries_first_pass` and
 `late_rows_after_100` count them, and the recall figures (measured on the first pass's first
 queries, the coldest) include their effect."""
 
@@ -357,7 +357,7 @@ def serve(
     stolen = steal_ms()
     out["cpu_steal_ms_first_pass"] = round(stolen - stolen_at_start, 1)  # the hypervisor's share of the wait
     out["cpu_steal_ms_after_100"] = round(stolen - stolen_at_100, 1) if stolen_at_100 is not None else None
-    if cold_wait_ms is not None:  # rows ranked by their codes past the deadline (the first query's included)
+    if cold_wait_ms is not None:  # rows ranked by their codes, the wait spent (the first query's included)
         out["cold_wait_ms"] = cold_wait_ms
         out["late_rows_first_pass"] = int(sum(late))
         out["late_queries_first_pass"] = int(sum(x > 0 for x in late))

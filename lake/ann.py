@@ -794,7 +794,7 @@ class Segment:
         if len(rows) <= k:
             return self._rescore(q, rows, estimates)
         block, late = self._gather(rows, late_ok=True)
-        if late is not None:  # past the query's deadline: the rows not read yet ranked by their codes
+        if late is not None:  # the query's wait spent: the rows not read yet ranked by their codes
             scores = _with_estimates(_scores(block, q), estimates, late)
             kept = np.sort(np.argpartition(-scores, k - 1)[:k])
             return scores[kept], rows[kept]
@@ -865,7 +865,7 @@ class Segment:
     def _rescore(self, q: Query, keys, estimates: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray]:
         """Scores of the found rows in float32 (the stored float16 vectors, renormalised, against the
         float32 query): exact mode's scores equal a float32 scan's. With the rows' `estimates` (their
-        codes'), a row not read by the query's deadline (`query_deadline`) keeps its estimate."""
+        codes'), a row not read when the query's wait was spent (`query_wait`) keeps its estimate."""
         keys = np.asarray(keys, np.int64)
         order = np.argsort(keys, kind="stable")  # ascending: one forward pass over the mapped file
         rows = keys[order]
@@ -876,15 +876,15 @@ class Segment:
         return scores, rows
 
     def _gather(self, rows: np.ndarray, late_ok: bool = False) -> tuple[np.ndarray, Optional[np.ndarray]]:
-        """(the rows (ascending), None) or, when `late_ok` and the query has a deadline
-        (`query_deadline`), (the rows, a mask of those not read by then: zeros in the block). Until
+        """(the rows (ascending), None) or, when `late_ok` and the query has a wait budget
+        (`query_wait`), (the rows, a mask of those not read when it ran out: zeros in the block). Until
         the memory's warmer has read its whole queue, or always in a memory larger than RAM, the
         reads of the rows no earlier gather took are queued together first (lake/vectors.py
         `prefetch`): a cold query's ~350 rows then wait on the disk once, not one fault after
         another, and a row gathered before (mapped since) costs no call (README "Open-X scale" (g),
-        (h)). With a deadline those fresh rows are read without waiting (`read_cached`), again every
-        COLD_POLL_S, until all are read or the deadline passes; a row still unread is counted late
-        and asked for again by the next gather that needs it."""
+        (h)). With a wait budget those fresh rows are read without waiting (`read_cached`), again
+        every COLD_POLL_S, until all are read or the budget is spent; a row still unread is counted
+        late and asked for again by the next gather that needs it."""
         budget = getattr(_QUERY, "budget", None) if late_ok else None
         if self._touched is None:
             return self.vectors[rows], None
@@ -900,14 +900,16 @@ class Segment:
 
     def _gather_by(self, rows: np.ndarray, fresh: np.ndarray, budget: "ColdBudget") -> tuple[np.ndarray, Optional[np.ndarray]]:
         block = np.empty((len(rows), self.vectors.shape[1]), np.float16)
-        if not fresh.all():
-            block[~fresh] = self.vectors[rows[~fresh]]
-        late = fresh.copy()
+        late, started = fresh.copy(), time.monotonic()
         while True:
             read_cached(self.vectors, rows, block, late)
-            if not late.any() or time.monotonic() >= budget.deadline:
+            waited = time.monotonic() - started
+            if not late.any() or waited >= budget.wait_s:
                 break
             time.sleep(COLD_POLL_S)
+        budget.wait_s = max(0.0, budget.wait_s - waited)
+        read = ~late  # gathered through the map, cached now: a pread copies without mapping the
+        block[read] = self.vectors[rows[read]]  # pages, and the next query touching them faulted instead (+1.2-1.9 ms)
         if not late.any():
             return block, None
         block[late] = 0
@@ -927,29 +929,31 @@ def _with_estimates(scores: np.ndarray, estimates: np.ndarray, late: np.ndarray)
     return scores
 
 
-COLD_POLL_S = 0.0005  # how often a cold gather with a deadline looks again for its rows
+COLD_POLL_S = 0.0005  # how often a cold gather with a wait budget looks again for its rows
 
 
 @dataclass
 class ColdBudget:
-    """A query's deadline for its rows' reads (time.monotonic) and the rows scored by their codes'
-    estimates because the disk had not read them by then (`Segment._gather`)."""
+    """What is left of a query's time to wait on the disk for its rows (seconds, spent by each of
+    its gathers' waits), and the rows scored by their codes' estimates because the disk had not read
+    them when it ran out (`Segment._gather`)."""
 
-    deadline: float
+    wait_s: float
     late_rows: int = 0
 
 
 @contextlib.contextmanager
-def query_deadline(seconds: Optional[float]):
-    """Every gather of this thread's segments while it holds the context waits at most until
-    `seconds` from now for rows the disk has not read yet (None: waits as long as the disk takes);
-    yields the `ColdBudget` (None without a deadline), whose `late_rows` count the rows scored by
-    their codes' estimates instead. A memory holds it for each query when its `cold_wait_ms` is set
-    (runtime/memory.py). Why: on this machine's disk a burst of reads stalls 100-260 ms now and then
-    (README "Open-X scale" (l)), and a robot at 10 Hz would rather act on a few estimated scores than
-    wait; a warm memory's rows are all cached, so it never applies there."""
+def query_wait(seconds: Optional[float]):
+    """The gathers of this thread's segments while it holds the context wait, all together, at most
+    `seconds` for rows the disk has not read yet (None: as long as the disk takes); yields the
+    `ColdBudget` (None without one), whose `late_rows` count the rows scored by their codes'
+    estimates instead. Only waiting for rows spends it, not reading a segment's index on first use.
+    A memory holds it for each query when its `cold_wait_ms` is set (runtime/memory.py). Why: on
+    this machine's disk a burst of reads stalls 100-260 ms now and then (README "Open-X scale" (l)),
+    and a robot at 10 Hz would rather act on a few estimated scores than wait; a warm memory's rows
+    are all cached, so it never applies there."""
     before = getattr(_QUERY, "budget", None)
-    _QUERY.budget = ColdBudget(time.monotonic() + seconds) if seconds is not None else None
+    _QUERY.budget = ColdBudget(seconds) if seconds is not None else None
     try:
         yield _QUERY.budget
     finally:
@@ -957,7 +961,7 @@ def query_deadline(seconds: Optional[float]):
 
 
 SPLIT_WITHIN_S = 0.01  # a query's scans split their lists over threads only this soon after the last query
-_QUERY = threading.local()  # the current query's scan threads (`query_threads`) and deadline (`query_deadline`)
+_QUERY = threading.local()  # the current query's scan threads (`query_threads`) and wait budget (`query_wait`)
 
 
 @contextlib.contextmanager

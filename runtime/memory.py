@@ -29,7 +29,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from catalog.artifacts import AnnArtifact, IndexArtifact
-from lake.ann import SPLIT_WITHIN_S, AnnParams, Query, Segment, query_deadline, query_threads, random_reads, subcentroids
+from lake.ann import SPLIT_WITHIN_S, AnnParams, Query, Segment, query_threads, query_wait, random_reads, subcentroids
 from lake.threads import one_blas_thread
 from lake.vectors import Run, map_runs
 from lake.warm import Warmer
@@ -70,8 +70,8 @@ class Memory:
     # query, the ones searched first, when the memory's vectors fit in RAM (lake/warm.py;
     # bench/retrieval.py --no-warm measures without)
     warm_segments = True
-    # filtered: a query waits at most this long (ms from its k-NN's start) for rows the disk
-    # has not read yet, and ranks those by their codes' estimates (lake/ann.py `query_deadline`;
+    # filtered: a query waits at most this long in all (ms) for rows the disk has not read
+    # yet, and ranks those by their codes' estimates (lake/ann.py `query_wait`;
     # the count in the timing's `late_rows`); None: it waits for the disk (bench/retrieval.py --cold-wait-ms)
     cold_wait_ms: Optional[float] = None
 
@@ -402,7 +402,7 @@ class Memory:
         warming = self.warmer is not None and not self.warmer.finished
         awake = not warming and time.monotonic() - self._last_knn < SPLIT_WITHIN_S
         wait = None if self.cold_wait_ms is None else self.cold_wait_ms / 1e3
-        with query_threads(0 if awake else 1), query_deadline(wait) as budget:
+        with query_threads(0 if awake else 1), query_wait(wait) as budget:
             found = self._knn_of(segments, keys, q, k, ann)
         self._last_knn = time.monotonic()
         return found, (budget.late_rows if budget else 0)

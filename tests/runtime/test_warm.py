@@ -272,13 +272,13 @@ def _unit(x):
     return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
 
 
-def test_a_cold_query_past_its_deadline_ranks_its_unread_rows_by_their_codes(monkeypatch):
-    """With a deadline (lake/ann.py `query_deadline`), a gather's fresh rows that the disk has not
-    read (here: a disk that never reads two chosen rows) are scored by their codes' estimates, less
+def test_a_cold_query_whose_wait_is_spent_ranks_its_unread_rows_by_their_codes(monkeypatch):
+    """With a wait budget (lake/ann.py `query_wait`), a gather's fresh rows that the disk has not
+    read when it is spent (here: a disk that never reads two chosen rows) are scored by their codes' estimates, less
     the over-estimate the rows read show; the rest exactly. The late rows are counted and asked for
     again: the same query afterwards, rows all read, answers as a segment that never waited."""
     import lake.ann as ann_module
-    from lake.ann import _scores, query_deadline
+    from lake.ann import _scores, query_wait
     from lake.vectors import read_cached
 
     rng = np.random.default_rng(4)
@@ -296,9 +296,10 @@ def test_a_cold_query_past_its_deadline_ranks_its_unread_rows_by_their_codes(mon
 
     monkeypatch.setattr(ann_module, "read_cached", disk)
     seg = _cold_segment(rows)
-    with query_deadline(0.002) as budget:
+    with query_wait(0.002) as budget:
         scores, found = seg.search(q, 20)
     assert budget.late_rows == 2 and slow <= set(found.tolist())  # ranked by estimates, they still make the top 20
+    assert budget.wait_s == 0.0  # spent waiting for them
     exact = dict(zip(found.tolist(), _scores(np.asarray(seg.vectors)[found], q).tolist()))
     for row, score in zip(found.tolist(), scores.tolist()):
         if row in slow:
@@ -307,9 +308,10 @@ def test_a_cold_query_past_its_deadline_ranks_its_unread_rows_by_their_codes(mon
             assert score == exact[row]
     assert not seg._touched[list(slow)].any()  # queued, not read: the next gather asks again
     monkeypatch.setattr(ann_module, "read_cached", read_cached)
-    with query_deadline(0.002) as budget:
+    with query_wait(0.002) as budget:
         again = seg.search(q, 20)
     assert budget.late_rows == 0 and np.array_equal(again[1], want_rows) and np.array_equal(again[0], want_scores)
+    assert 0.0 < budget.wait_s <= 0.002  # read at the first look: next to nothing spent
     assert seg._touched[list(slow)].all()
 
 
@@ -323,7 +325,7 @@ def test_a_memory_with_a_cold_wait_reports_its_late_rows(monkeypatch):
         "synthetic", [Block("a", "front", [f"e{i // 30}" for i in range(3000)], np.arange(3000) % 30, rows)], []
     )
     _, timing = mem.search(rows[9], k=10, m=1, mode="filtered", camera="front")
-    assert "late_rows" not in timing  # no deadline: a query waits for the disk
+    assert "late_rows" not in timing  # no wait budget: a query waits for the disk
     for seg in mem._all_segments()[("a", "front")]:
         seg._touched = np.zeros(len(seg), bool)  # as a memory whose warmer has not finished
     monkeypatch.setattr(ann_module, "read_cached", lambda array, asked, out, missing: None)  # a disk that reads nothing
