@@ -50,6 +50,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from lake.cold import ADVISOR, read_cached
 from lake.threads import omp_threads, one_blas_thread
 from lake.vectors import (
     MappedRows,
@@ -58,7 +59,6 @@ from lake.vectors import (
     map_runs,
     prefetch,
     random_access,
-    read_cached,
     read_runs,
     runs_json,
     sequential,
@@ -882,9 +882,10 @@ class Segment:
         reads of the rows no earlier gather took are queued together first (lake/vectors.py
         `prefetch`): a cold query's ~350 rows then wait on the disk once, not one fault after
         another, and a row gathered before (mapped since) costs no call (README "Open-X scale" (g),
-        (h)). With a wait budget those fresh rows are read without waiting (`read_cached`), again
-        every COLD_POLL_S, until all are read or the budget is spent; a row still unread is counted
-        late and asked for again by the next gather that needs it."""
+        (h)). With a wait budget, the fresh rows' reads are queued by a background thread instead
+        and the rows read as they land without waiting (lake/cold.py), looked for again every
+        COLD_POLL_S until all are read or the budget is spent; a row still unread is counted late
+        and asked for again by the next gather that needs it."""
         budget = getattr(_QUERY, "budget", None) if late_ok else None
         if self._touched is None:
             return self.vectors[rows], None
@@ -893,18 +894,22 @@ class Segment:
             return self.vectors[rows], None
         fresh = ~self._touched[rows]
         self._touched[rows[fresh]] = True
-        prefetch(self.vectors, rows[fresh])
         if budget is None or not fresh.any():
+            prefetch(self.vectors, rows[fresh])
             return self.vectors[rows], None
         return self._gather_by(rows, fresh, budget)
 
     def _gather_by(self, rows: np.ndarray, fresh: np.ndarray, budget: "ColdBudget") -> tuple[np.ndarray, Optional[np.ndarray]]:
         block = np.empty((len(rows), self.vectors.shape[1]), np.float16)
         late, started = fresh.copy(), time.monotonic()
+        ticket, total = ADVISOR.advise(self.vectors, rows, np.flatnonzero(fresh)), int(fresh.sum())  # lake/cold.py
         while True:
-            read_cached(self.vectors, rows, block, late)
             waited = time.monotonic() - started
-            if not late.any() or waited >= budget.wait_s:
+            spent = waited >= budget.wait_s
+            if ticket.done >= total or spent:  # the rows land together: looked for once all are
+                # advised (looking as they were advised was no faster: 5.8-8.2 ms for 344 cold rows either way)
+                late &= ~read_cached(self.vectors, rows, block, late & ticket.ready(len(rows)))
+            if not late.any() or spent:
                 break
             time.sleep(COLD_POLL_S)
         budget.wait_s = max(0.0, budget.wait_s - waited)

@@ -17,10 +17,8 @@ changes. A row group of 16,384 rows (71 MB at 2176-d) is one page that readers d
 from __future__ import annotations
 
 import contextlib
-import errno
 import json
 import mmap
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence
@@ -212,45 +210,13 @@ def _willneed(part, rows: np.ndarray) -> int:
     return len(rows)
 
 
-def read_cached(array, rows: np.ndarray, out: np.ndarray, missing: np.ndarray) -> None:
-    """Each row `rows[i]` of `array` (a view of a np.memmap, or a MappedRows) with `missing[i]` set
-    whose bytes are all in the page cache, copied into `out[i]` without waiting on the disk, and its
-    `missing[i]` cleared: pread with RWF_NOWAIT, which fails at once (EAGAIN) instead of waiting for
-    a page not read yet, or returns short. ~2 us a row here. Rows of an array that is not a file map,
-    or on a kernel or file system without RWF_NOWAIT, are read the ordinary way (waiting). A cold
-    query's gather polls with it until its deadline (lake/ann.py `Segment._gather`)."""
-    todo = np.flatnonzero(missing)
-    parts = getattr(array, "parts", None)
-    if parts is None:
-        _read_part(array, todo, rows[todo], out, missing)
-        return
-    which = np.searchsorted(array.starts, rows[todo], side="right") - 1
-    for j in np.unique(which).tolist():
-        mine = todo[which == j]
-        _read_part(parts[j], mine, rows[mine] - array.starts[j], out, missing)
-
-
-def _read_part(part, where: np.ndarray, rows: np.ndarray, out: np.ndarray, missing: np.ndarray) -> None:
-    mm, path, flag = _file_map(part), getattr(part, "filename", None), getattr(os, "RWF_NOWAIT", None)
-    if mm is None or path is None or flag is None:
-        out[where], missing[where] = part[rows], False
-        return
-    width = int(part.shape[1]) * part.dtype.itemsize
-    start = _offset_in_map(part, mm) + int(part.offset) // mmap.ALLOCATIONGRANULARITY * mmap.ALLOCATIONGRANULARITY
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_RANDOM)  # a missed read starts no readahead window (8 MB here)
-        for i, row in zip(where.tolist(), rows.tolist()):
-            try:
-                missing[i] = os.preadv(fd, [out[i]], start + row * width, flag) != width  # short: a page not read yet
-            except BlockingIOError:
-                pass
-            except OSError as e:  # no RWF_NOWAIT here: wait for the row
-                if e.errno not in (errno.EOPNOTSUPP, errno.EINVAL):
-                    raise
-                out[i], missing[i] = part[row], False
-    finally:
-        os.close(fd)
+def file_start(part) -> Optional[tuple[str, int]]:
+    """(file path, byte offset of row 0) of `part`, a view of a np.memmap; None when it is not a file
+    map (an array in this process). lake/cold.py reads rows at these offsets with pread."""
+    mm, path = _file_map(part), getattr(part, "filename", None)
+    if mm is None or path is None:
+        return None
+    return path, _offset_in_map(part, mm) + int(part.offset) // mmap.ALLOCATIONGRANULARITY * mmap.ALLOCATIONGRANULARITY
 
 
 def _offset_in_map(array, mm) -> int:

@@ -233,9 +233,10 @@ def test_a_memory_warms_its_segments_from_its_first_query_only_when_they_fit_in_
 
 
 def test_a_read_that_must_not_wait_takes_the_cached_rows_and_leaves_the_others(cold_file):
-    """lake/vectors.py `read_cached`: RWF_NOWAIT reads copy the rows whose pages are cached and leave
-    the others missing; once they are read, a second call fills them, row for row as the map."""
-    from lake.vectors import MappedRows, read_cached
+    """lake/cold.py `read_cached`: RWF_NOWAIT reads copy the rows whose pages are cached and leave
+    the others unread; once they are read, a second call fills them, row for row as the map."""
+    from lake.cold import read_cached
+    from lake.vectors import MappedRows
 
     dim, rows = 1024, np.array([3, 700, 2500, 5000])  # 2 KB rows: 12 MB in two maps of 6 MB
     m = np.memmap(cold_file, np.uint8, mode="r")
@@ -248,18 +249,18 @@ def test_a_read_that_must_not_wait_takes_the_cached_rows_and_leaves_the_others(c
             os.pread(fd, 2048, off)
     finally:
         os.close(fd)
-    out, missing = np.zeros((4, dim), np.float16), np.ones(4, bool)
-    read_cached(both, rows, out, missing)
-    assert missing.tolist()[:2] == [False, True] and not missing[3]  # row 2500's page was never read either
+    out = np.zeros((4, dim), np.float16)
+    read = read_cached(both, rows, out, np.ones(4, bool))
+    assert read.tolist()[:2] == [True, False] and read[3]  # row 2500's page was never read either
     want = np.asarray(both[rows]).view(np.uint16)  # every row read now, waiting (as bits: random bytes hold NaNs)
-    assert np.array_equal(out.view(np.uint16)[~missing], want[~missing]) and not out[1].any()
-    read_cached(both, rows, out, missing)
-    assert not missing.any() and np.array_equal(out.view(np.uint16), want)
+    assert np.array_equal(out.view(np.uint16)[read], want[read]) and not out[1].any()
+    assert read_cached(both, rows, out, ~read).tolist() == (~read).tolist()  # only the rows asked
+    assert np.array_equal(out.view(np.uint16), want)
 
 
 def _cold_segment(rows: np.ndarray):
     """A segment over in-process rows that gathers as a cold one does (its rows tracked, fresh ones
-    read by `read_cached`)."""
+    read by lake/cold.py)."""
     from lake.ann import AnnParams, Segment
 
     built = Segment.in_memory(
@@ -279,7 +280,7 @@ def test_a_cold_query_whose_wait_is_spent_ranks_its_unread_rows_by_their_codes(m
     again: the same query afterwards, rows all read, answers as a segment that never waited."""
     import lake.ann as ann_module
     from lake.ann import _scores, query_wait
-    from lake.vectors import read_cached
+    from lake.cold import read_cached
 
     rng = np.random.default_rng(4)
     centres = rng.normal(0, 1, (12, 128))
@@ -289,10 +290,8 @@ def test_a_cold_query_whose_wait_is_spent_ranks_its_unread_rows_by_their_codes(m
     want_scores, want_rows = patient.search(q, 20)
     slow = set(want_rows[np.argsort(-want_scores)][:2].tolist())  # the true best two: the disk has not read them
 
-    def disk(array, asked, out, missing):
-        keep = missing & np.isin(asked, list(slow))
-        read_cached(array, asked, out, missing & ~keep)
-        missing[:] = keep
+    def disk(array, rows, out, asked):
+        return read_cached(array, rows, out, asked & ~np.isin(rows, list(slow)))
 
     monkeypatch.setattr(ann_module, "read_cached", disk)
     seg = _cold_segment(rows)
@@ -328,9 +327,57 @@ def test_a_memory_with_a_cold_wait_reports_its_late_rows(monkeypatch):
     assert "late_rows" not in timing  # no wait budget: a query waits for the disk
     for seg in mem._all_segments()[("a", "front")]:
         seg._touched = np.zeros(len(seg), bool)  # as a memory whose warmer has not finished
-    monkeypatch.setattr(ann_module, "read_cached", lambda array, asked, out, missing: None)  # a disk that reads nothing
+    monkeypatch.setattr(ann_module, "read_cached", lambda array, rows, out, asked: np.zeros(len(rows), bool))  # reads nothing
     mem.cold_wait_ms = 1.0
     got, timing = mem.search(rows[9], k=10, m=1, mode="filtered", camera="front")
     assert timing["late_rows"] >= 10 and len(got) == 10
     _, timing = mem.search(rows[9], k=10, m=1, mode="filtered", camera="front")
     assert timing["late_rows"] >= 10  # still unread: asked again, late again
+
+
+def test_a_cold_segment_with_a_wait_budget_reads_its_rows_from_disk_off_its_thread(tmp_path):
+    """The real path of lake/cold.py: a segment mapped over an evicted file, searched with a wait
+    budget. With time to wait, its rows' reads are queued by the advisor's thread and taken as they
+    land: the same answer as the rows in this process, no row late, the rows' pages cached after;
+    with none, the rows not landed at the first look are late and still queued (cached soon after)."""
+    from lake.ann import AnnParams, Segment, query_wait
+    from lake.cold import read_cached
+
+    rng = np.random.default_rng(6)
+    dim, n = 256, 8192
+    rows = _unit(rng.normal(0, 1, (24, dim))[rng.integers(0, 24, n)] + rng.normal(0, 0.7, (n, dim))).astype(np.float16)
+    path = tmp_path / "rows.f16"
+    path.write_bytes(rows.tobytes())
+    _evict(path)
+    if _cached(path, n * dim):
+        pytest.skip("this filesystem keeps the file's pages in memory (tmpfs): nothing to observe")
+    built = Segment.in_memory(rows, [f"e{i // 30}" for i in range(n)], np.arange(n) % 30, AnnParams(min_rows=1000))
+    want = built.search(rows[11].astype(np.float32), 20)
+
+    def mapped():
+        view = np.memmap(path, np.float16, mode="r").reshape(n, dim)
+        return Segment(view, built.params, ids=built._ids, index=built.index, cold=True), view
+
+    seg, view = mapped()
+    with query_wait(5.0) as budget:
+        got = seg.search(rows[11].astype(np.float32), 20)
+    assert budget.late_rows == 0 and budget.wait_s < 5.0  # it waited, and read them all
+    assert np.array_equal(got[1], want[1]) and np.allclose(got[0], want[0], atol=1e-6)
+    touched = np.flatnonzero(seg._touched)
+    assert (
+        len(touched) >= 20
+        and read_cached(view, touched, np.empty((len(touched), dim), np.float16), np.ones(len(touched), bool)).all()
+    )
+    _evict(path)
+    seg, view = mapped()
+    with query_wait(0.0) as budget:
+        got = seg.search(rows[11].astype(np.float32), 20)
+    assert budget.late_rows > 0 and len(got[1]) == 20
+    candidates = seg._candidates(rows[11].astype(np.float32), seg.params.rescored(n, 20), seg.nprobe)[0]
+    late = np.setdiff1d(candidates, np.flatnonzero(seg._touched))
+    assert len(late) == budget.late_rows
+    m = np.memmap(path, np.uint8, mode="r")
+    deadline = time.monotonic() + 10
+    while not all(_resident(m, int(r) * dim * 2) for r in late):  # mincore: reads nothing itself
+        assert time.monotonic() < deadline, "the late rows' reads were not queued"
+        time.sleep(0.01)
