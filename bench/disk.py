@@ -8,7 +8,8 @@ file whose pages it drops before and after. This bench writes `--write-gb` of ra
 under DIR (fsynced, its pages dropped), then probes that file `--probes` times, `--gap-s` apart, each
 probe `--bursts` bursts 5 ms apart, and prints per probe (one line as each ends; with --json one
 object at the end, the probes in its `probes`) the seconds since the write ended and a burst's
-p50 / p99 / max ms and how many took over 20 ms: whether a lake just written stalls a
+p50 / p99 / max ms, how many took over 20 ms and the slowest queueing and reading halves (the
+queueing, posix_fadvise's submission, itself waits during a stall): whether a lake just written stalls a
 serving process's first queries, and for how long (README "Open-X scale" (l); bench/retrieval.py
 `settle` waits for it). The file is removed at the end."""
 
@@ -28,9 +29,13 @@ ROW = 2176 * 2  # one float16 embedding row
 BURST_ROWS = 344  # a 3M query's rescored rows
 
 
-def burst_ms(path: Path, seed: int, bursts: int, rows: int = BURST_ROWS, gap_s: float = 0.005) -> list[float]:
+def burst_ms(
+    path: Path, seed: int, bursts: int, rows: int = BURST_ROWS, gap_s: float = 0.005, halves: list | None = None
+) -> list[float]:
     """`bursts` times, `rows` random ROW-sized rows of `path`, their reads queued together (posix_fadvise
-    WILLNEED each) and then read: the ms each burst took. The file's pages are dropped before each."""
+    WILLNEED each) and then read: the ms each burst took. The file's pages are dropped before each.
+    `halves`: each burst's (queueing ms, reading ms) appended to it: during a stall the queueing
+    itself waits (lake/cold.py)."""
     rng, out = np.random.default_rng(seed), []
     fd = os.open(path, os.O_RDONLY)
     try:
@@ -41,9 +46,12 @@ def burst_ms(path: Path, seed: int, bursts: int, rows: int = BURST_ROWS, gap_s: 
             t = time.perf_counter()
             for off in offsets:
                 os.posix_fadvise(fd, off, ROW, os.POSIX_FADV_WILLNEED)
+            queued = time.perf_counter()
             for off in offsets:
                 os.pread(fd, ROW, off)
             out.append((time.perf_counter() - t) * 1e3)
+            if halves is not None:
+                halves.append(((queued - t) * 1e3, (time.perf_counter() - queued) * 1e3))
             time.sleep(gap_s)
         os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
     finally:
@@ -51,15 +59,20 @@ def burst_ms(path: Path, seed: int, bursts: int, rows: int = BURST_ROWS, gap_s: 
     return out
 
 
-def summary(ms: list[float]) -> dict:
-    """A probe's bursts: p50 / p99 / max ms and the count over 20 ms."""
+def summary(ms: list[float], halves: list | None = None) -> dict:
+    """A probe's bursts: p50 / p99 / max ms and the count over 20 ms; with `halves`, the slowest
+    queueing and reading halves too."""
     a = np.asarray(ms, float)
-    return {
+    out = {
         "p50_ms": round(float(np.percentile(a, 50)), 1),
         "p99_ms": round(float(np.percentile(a, 99)), 1),
         "max_ms": round(float(a.max()), 1),
         "over_20ms": int((a > 20).sum()),
     }
+    if halves:
+        h = np.asarray(halves, float)
+        out["queue_max_ms"], out["read_max_ms"] = round(float(h[:, 0].max()), 1), round(float(h[:, 1].max()), 1)
+    return out
 
 
 def write_random(path: Path, gb: float, seed: int) -> float:
@@ -96,7 +109,9 @@ def main(argv=None) -> int:
         ended = time.monotonic()
         for i in range(a.probes):
             since = round(time.monotonic() - ended, 1)
-            result["probes"].append({"since_write_s": since, **summary(burst_ms(path, a.seed + i, a.bursts))})
+            halves: list = []
+            ms = burst_ms(path, a.seed + i, a.bursts, halves=halves)
+            result["probes"].append({"since_write_s": since, **summary(ms, halves)})
             _say(a.json, result["probes"][-1])
             time.sleep(a.gap_s)
     finally:

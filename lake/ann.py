@@ -793,7 +793,7 @@ class Segment:
         rows, estimates = keys[order], estimates[order]
         if len(rows) <= k:
             return self._rescore(q, rows, estimates)
-        block, late = self._gather(rows, late_ok=True)
+        block, late = self._gather(rows, estimates)
         if late is not None:  # the query's wait spent: the rows not read yet ranked by their codes
             scores = _with_estimates(_scores(block, q), estimates, late)
             kept = np.sort(np.argpartition(-scores, k - 1)[:k])
@@ -869,15 +869,17 @@ class Segment:
         keys = np.asarray(keys, np.int64)
         order = np.argsort(keys, kind="stable")  # ascending: one forward pass over the mapped file
         rows = keys[order]
-        block, late = self._gather(rows, late_ok=estimates is not None)
+        estimates = None if estimates is None else np.asarray(estimates, np.float32)[order]
+        block, late = self._gather(rows, estimates)
         scores = _scores(block, q)
         if late is not None:
-            scores = _with_estimates(scores, np.asarray(estimates, np.float32)[order], late)
+            scores = _with_estimates(scores, estimates, late)
         return scores, rows
 
-    def _gather(self, rows: np.ndarray, late_ok: bool = False) -> tuple[np.ndarray, Optional[np.ndarray]]:
-        """(the rows (ascending), None) or, when `late_ok` and the query has a wait budget
-        (`query_wait`), (the rows, a mask of those not read when it ran out: zeros in the block). Until
+    def _gather(self, rows: np.ndarray, estimates: Optional[np.ndarray] = None) -> tuple[np.ndarray, Optional[np.ndarray]]:
+        """(the rows (ascending), None) or, given the rows' `estimates` (their codes') when the query
+        has a wait budget (`query_wait`), (the rows, a mask of those not read when it ran out: zeros
+        in the block). Until
         the memory's warmer has read its whole queue, or always in a memory larger than RAM, the
         reads of the rows no earlier gather took are queued together first (lake/vectors.py
         `prefetch`): a cold query's ~350 rows then wait on the disk once, not one fault after
@@ -886,7 +888,7 @@ class Segment:
         and the rows read as they land without waiting (lake/cold.py), looked for again every
         COLD_POLL_S until all are read or the budget is spent; a row still unread is counted late
         and asked for again by the next gather that needs it."""
-        budget = getattr(_QUERY, "budget", None) if late_ok else None
+        budget = getattr(_QUERY, "budget", None) if estimates is not None else None
         if self._touched is None:
             return self.vectors[rows], None
         if self._warmer is not None and self._warmer.finished:
@@ -897,12 +899,16 @@ class Segment:
         if budget is None or not fresh.any():
             prefetch(self.vectors, rows[fresh])
             return self.vectors[rows], None
-        return self._gather_by(rows, fresh, budget)
+        return self._gather_by(rows, fresh, budget, estimates)
 
-    def _gather_by(self, rows: np.ndarray, fresh: np.ndarray, budget: "ColdBudget") -> tuple[np.ndarray, Optional[np.ndarray]]:
+    def _gather_by(
+        self, rows: np.ndarray, fresh: np.ndarray, budget: "ColdBudget", estimates: np.ndarray
+    ) -> tuple[np.ndarray, Optional[np.ndarray]]:
         block = np.empty((len(rows), self.vectors.shape[1]), np.float16)
         late, started = fresh.copy(), time.monotonic()
-        ticket, total = ADVISOR.advise(self.vectors, rows, np.flatnonzero(fresh)), int(fresh.sum())  # lake/cold.py
+        best_first = np.flatnonzero(fresh)
+        best_first = best_first[np.argsort(-estimates[best_first], kind="stable")]
+        ticket, total = ADVISOR.advise(self.vectors, rows, best_first), len(best_first)  # lake/cold.py
         while True:
             waited = time.monotonic() - started
             spent = waited >= budget.wait_s
@@ -913,6 +919,7 @@ class Segment:
                 break
             time.sleep(COLD_POLL_S)
         budget.wait_s = max(0.0, budget.wait_s - waited)
+        ticket.cancelled = True  # (queued already, or not needed again by this gather)
         read = ~late  # gathered through the map, cached now: a pread copies without mapping the
         block[read] = self.vectors[rows[read]]  # pages, and the next query touching them faulted instead (+1.2-1.9 ms)
         if not late.any():

@@ -8,7 +8,8 @@ device's queue is full: the advice of 344 rows took up to 116 ms of a 262 ms bur
 8 GB write, `bench/disk.py`'s bursts timed in two halves) and reading them. So here:
 
 - `Advisor`: one daemon thread queues each gather's reads (`posix_fadvise(WILLNEED)`, which releases
-  the GIL), in the rows' order, and counts them off in the gather's `Ticket` as it goes;
+  the GIL), the rows its codes estimate best first, and counts them off in the gather's `Ticket`
+  as it goes: the rows a spent wait leaves unread are the least likely to matter;
 - `read_cached`: the query's thread copies the rows already advised whose pages have landed with
   `pread(RWF_NOWAIT)`, which fails at once (EAGAIN) on a page still being read instead of waiting
   (~2 us a row), and looks again every lake/ann.py COLD_POLL_S until its wait budget is spent
@@ -63,22 +64,39 @@ def spots(array, rows: np.ndarray, where: np.ndarray) -> list[Spots]:
 
 @dataclass
 class Ticket:
-    """A gather's fresh rows handed to the `Advisor`: `done` of them (in `spots` order) have had
-    their reads queued so far."""
+    """A gather's fresh rows handed to the `Advisor`, in the order their reads are queued (the best
+    estimated first: when the wait is spent, the rows left are the least likely to matter): `done`
+    of them have been queued so far."""
 
-    spots: list[Spots]
+    where: np.ndarray  # the rows' places in the gather, in that order
+    reads: list[tuple[Optional[str], int, int]]  # (file or None: in this process, offset, bytes) each
     done: int = 0
+    cancelled: bool = False  # its gather stopped waiting: the reads not queued yet are dropped, so
+    # the next gathers' tickets do not queue behind them (a later gather asks again for what it needs)
 
     def ready(self, size: int) -> np.ndarray:
         """A mask over the gather's `size` rows: those whose reads are queued."""
         mask = np.zeros(size, bool)
-        left = self.done
-        for s in self.spots:
-            if left <= 0:
-                break
-            mask[s.where[:left]] = True
-            left -= len(s.where)
+        mask[self.where[: self.done]] = True
         return mask
+
+
+def ticket(array, rows: np.ndarray, where: np.ndarray) -> Ticket:
+    """The reads of rows `rows[where]` of `array` (a view of a np.memmap, or a MappedRows), in the
+    order of `where`."""
+    parts = getattr(array, "parts", None)
+    if parts is None:
+        parts, which, local = [array], np.zeros(len(where), np.int64), rows[where]
+    else:
+        which = np.searchsorted(array.starts, rows[where], side="right") - 1
+        local = rows[where] - array.starts[which]
+    starts = {j: file_start(parts[j]) for j in np.unique(which).tolist()}
+    reads = []
+    for j, row in zip(which.tolist(), local.tolist()):
+        width = int(parts[j].shape[1]) * parts[j].dtype.itemsize
+        start = starts[j]
+        reads.append((None, 0, 0) if start is None else (start[0], start[1] + row * width, width))
+    return Ticket(np.asarray(where), reads)
 
 
 class Advisor:
@@ -91,41 +109,38 @@ class Advisor:
         self._thread: Optional[threading.Thread] = None
 
     def advise(self, array, rows: np.ndarray, where: np.ndarray) -> Ticket:
-        ticket = Ticket(spots(array, rows, where))
-        self._jobs.put(ticket)
+        """Queue the reads of rows `rows[where]` of `array`, in the order of `where`."""
+        job = ticket(array, rows, where)
+        self._jobs.put(job)
         with self._lock:
             if self._thread is None:
                 self._thread = threading.Thread(target=self._run, name="rtcache-advisor", daemon=True)
                 self._thread.start()
-        return ticket
+        return job
 
     def _run(self) -> None:
         while True:
-            ticket = self._jobs.get()
-            for s in ticket.spots:
-                _advise(s, ticket)
+            _advise(self._jobs.get())
 
 
-def _advise(s: Spots, ticket: Ticket) -> None:
-    if s.start is None:  # in this process: nothing to read
-        ticket.done += len(s.where)
-        return
-    path, start = s.start
-    width = s.width
+def _advise(job: Ticket) -> None:
+    fds: dict[str, int] = {}
     try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        ticket.done += len(s.where)  # its reads then wait as the map's would
-        return
-    try:
-        for row in s.rows.tolist():
-            try:
-                os.posix_fadvise(fd, start + row * width, width, os.POSIX_FADV_WILLNEED)
-            except OSError:
-                pass
-            ticket.done += 1
+        for path, offset, width in job.reads:
+            if job.cancelled:
+                return
+            if path is not None:
+                try:
+                    fd = fds.get(path)
+                    if fd is None:
+                        fd = fds[path] = os.open(path, os.O_RDONLY)
+                    os.posix_fadvise(fd, offset, width, os.POSIX_FADV_WILLNEED)
+                except OSError:
+                    pass  # a file that cannot be opened: its rows then wait as the map's reads would
+            job.done += 1
     finally:
-        os.close(fd)
+        for fd in fds.values():
+            os.close(fd)
 
 
 ADVISOR = Advisor()  # the process's: its thread idles on an empty queue

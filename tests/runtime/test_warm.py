@@ -295,8 +295,17 @@ def test_a_cold_query_whose_wait_is_spent_ranks_its_unread_rows_by_their_codes(m
 
     monkeypatch.setattr(ann_module, "read_cached", disk)
     seg = _cold_segment(rows)
+    advised, advise = [], ann_module.ADVISOR.advise
+    monkeypatch.setattr(
+        ann_module.ADVISOR, "advise", lambda array, asked, where: advised.append((asked, where)) or advise(array, asked, where)
+    )
     with query_wait(0.002) as budget:
         scores, found = seg.search(q, 20)
+    asked, where = advised[-1]
+    keys, estimates = seg._candidates(q, seg.params.rescored(len(rows), 20), seg.nprobe)
+    by_row = dict(zip(keys.tolist(), estimates.tolist()))
+    queued = [by_row[r] for r in asked[where].tolist()]
+    assert len(queued) == len(keys) and queued == sorted(queued, reverse=True)  # best estimated first
     assert budget.late_rows == 2 and slow <= set(found.tolist())  # ranked by estimates, they still make the top 20
     assert budget.wait_s == 0.0  # spent waiting for them
     exact = dict(zip(found.tolist(), _scores(np.asarray(seg.vectors)[found], q).tolist()))
@@ -339,7 +348,8 @@ def test_a_cold_segment_with_a_wait_budget_reads_its_rows_from_disk_off_its_thre
     """The real path of lake/cold.py: a segment mapped over an evicted file, searched with a wait
     budget. With time to wait, its rows' reads are queued by the advisor's thread and taken as they
     land: the same answer as the rows in this process, no row late, the rows' pages cached after;
-    with none, the rows not landed at the first look are late and still queued (cached soon after)."""
+    with none, the rows not landed at the first look are late, and asked for again by the next
+    search, which then answers exactly."""
     from lake.ann import AnnParams, Segment, query_wait
     from lake.cold import read_cached
 
@@ -374,10 +384,26 @@ def test_a_cold_segment_with_a_wait_budget_reads_its_rows_from_disk_off_its_thre
         got = seg.search(rows[11].astype(np.float32), 20)
     assert budget.late_rows > 0 and len(got[1]) == 20
     candidates = seg._candidates(rows[11].astype(np.float32), seg.params.rescored(n, 20), seg.nprobe)[0]
-    late = np.setdiff1d(candidates, np.flatnonzero(seg._touched))
-    assert len(late) == budget.late_rows
-    m = np.memmap(path, np.uint8, mode="r")
-    deadline = time.monotonic() + 10
-    while not all(_resident(m, int(r) * dim * 2) for r in late):  # mincore: reads nothing itself
-        assert time.monotonic() < deadline, "the late rows' reads were not queued"
-        time.sleep(0.01)
+    assert len(np.setdiff1d(candidates, np.flatnonzero(seg._touched))) == budget.late_rows  # asked again next time
+    with query_wait(5.0) as budget:
+        again = seg.search(rows[11].astype(np.float32), 20)
+    assert budget.late_rows == 0 and np.array_equal(again[1], want[1])
+
+
+def test_a_tickets_reads_are_the_rows_file_offsets_in_the_order_given(cold_file):
+    from lake.cold import ticket
+    from lake.vectors import MappedRows
+
+    dim = 1024  # 2 KB rows, two maps of 6 MB from 2 MB and 12 MB
+    m = np.memmap(cold_file, np.uint8, mode="r")
+    both = MappedRows([m[o : o + 6 * MB].view(np.float16).reshape(-1, dim) for o in (2 * MB, 12 * MB)], dim)
+    rows, where = np.array([3, 700, 2500, 5000]), np.array([3, 0, 2])
+    job = ticket(both, rows, where)
+    assert [(str(path), offset, width) for path, offset, width in job.reads] == [
+        (str(cold_file), 12 * MB + (5000 - 3072) * 2048, 2048),
+        (str(cold_file), 2 * MB + 3 * 2048, 2048),
+        (str(cold_file), 2 * MB + 2500 * 2048, 2048),
+    ]
+    job.done = 2
+    assert job.ready(4).tolist() == [True, False, False, True]
+    assert ticket(np.zeros((4, dim), np.float16), rows[:2] % 4, np.array([1])).reads == [(None, 0, 0)]  # in this process
