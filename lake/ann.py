@@ -879,12 +879,11 @@ class Segment:
     def _gather(self, rows: np.ndarray, estimates: Optional[np.ndarray] = None) -> tuple[np.ndarray, Optional[np.ndarray]]:
         """(the rows (ascending), None) or, given the rows' `estimates` (their codes') when the query
         has a wait budget (`query_wait`), (the rows, a mask of those not read when it ran out: zeros
-        in the block). Until
-        the memory's warmer has read its whole queue, or always in a memory larger than RAM, the
-        reads of the rows no earlier gather took are queued together first (lake/vectors.py
-        `prefetch`): a cold query's ~350 rows then wait on the disk once, not one fault after
-        another, and a row gathered before (mapped since) costs no call (README "Open-X scale" (g),
-        (h)). With a wait budget, the fresh rows' reads are queued by a background thread instead
+        in the block). Until the memory's warmer has read its whole queue, or always in a memory
+        larger than RAM, the reads of the rows no earlier gather took are queued together first
+        (lake/vectors.py `prefetch`): a cold query's ~350 rows then wait on the disk once, not one
+        fault after another, and a row gathered before (mapped since) costs no call (README "Open-X
+        scale" (g), (h)). With a wait budget, the fresh rows' reads are queued by a background thread instead
         and the rows read as they land without waiting (lake/cold.py), looked for again every
         COLD_POLL_S until all are read or the budget is spent; a row still unread is counted late
         and asked for again by the next gather that needs it."""
