@@ -883,10 +883,10 @@ class Segment:
         larger than RAM, the reads of the rows no earlier gather took are queued together first
         (lake/vectors.py `prefetch`): a cold query's ~350 rows then wait on the disk once, not one
         fault after another, and a row gathered before (mapped since) costs no call (README "Open-X
-        scale" (g), (h)). With a wait budget, the fresh rows' reads are queued by a background thread instead
-        and the rows read as they land without waiting (lake/cold.py), looked for again every
-        COLD_POLL_S until all are read or the budget is spent; a row still unread is counted late
-        and asked for again by the next gather that needs it."""
+        scale" (g), (h)). With a wait budget, the fresh rows' reads are queued by a background
+        thread instead and the rows read as they land without waiting (lake/cold.py), looked for
+        again every COLD_POLL_S until all are read or the budget is spent; a row still unread is
+        counted late and asked for again by the next gather that needs it."""
         budget = getattr(_QUERY, "budget", None) if estimates is not None else None
         if self._touched is None:
             return self.vectors[rows], None

@@ -17,7 +17,8 @@ device's queue is full: the advice of 344 rows took up to 116 ms of a 262 ms bur
   would itself submit its read.
 
 A row still unread when the budget is spent is ranked by its codes' estimate (lake/ann.py
-`Segment._gather`); its read stays queued, so a later query finds it cached. numpy only."""
+`Segment._gather`); what its ticket had not queued yet is dropped (`Ticket.cancelled`), and the next
+gather that needs the row asks for it again. numpy only."""
 
 from __future__ import annotations
 
@@ -48,17 +49,24 @@ class Spots:
         return int(self.part.shape[1]) * self.part.dtype.itemsize
 
 
+def _locate(array, rows: np.ndarray) -> tuple[list, np.ndarray, np.ndarray]:
+    """(the parts of `array`, a view of a np.memmap or a MappedRows; the part each of `rows` lies in;
+    its row number within that part)."""
+    parts = getattr(array, "parts", None)
+    if parts is None:
+        return [array], np.zeros(len(rows), np.int64), rows
+    which = np.searchsorted(array.starts, rows, side="right") - 1
+    return parts, which, rows - array.starts[which]
+
+
 def spots(array, rows: np.ndarray, where: np.ndarray) -> list[Spots]:
     """The rows `rows[where]` of `array` (a view of a np.memmap, or a MappedRows) by the part they
     lie in, in the order of `where` (ascending rows: the parts in order)."""
-    parts = getattr(array, "parts", None)
-    if parts is None:
-        return [Spots(where, rows[where], array, file_start(array))]
-    which = np.searchsorted(array.starts, rows[where], side="right") - 1
+    parts, which, local = _locate(array, rows[where])
     out = []
     for j in np.unique(which).tolist():
-        mine = where[which == j]
-        out.append(Spots(mine, rows[mine] - array.starts[j], parts[j], file_start(parts[j])))
+        mine = which == j
+        out.append(Spots(where[mine], local[mine], parts[j], file_start(parts[j])))
     return out
 
 
@@ -84,12 +92,7 @@ class Ticket:
 def ticket(array, rows: np.ndarray, where: np.ndarray) -> Ticket:
     """The reads of rows `rows[where]` of `array` (a view of a np.memmap, or a MappedRows), in the
     order of `where`."""
-    parts = getattr(array, "parts", None)
-    if parts is None:
-        parts, which, local = [array], np.zeros(len(where), np.int64), rows[where]
-    else:
-        which = np.searchsorted(array.starts, rows[where], side="right") - 1
-        local = rows[where] - array.starts[which]
+    parts, which, local = _locate(array, rows[where])
     starts = {j: file_start(parts[j]) for j in np.unique(which).tolist()}
     reads = []
     for j, row in zip(which.tolist(), local.tolist()):

@@ -83,7 +83,15 @@ class MemoryService:
     """What the server serves: the encoder, the newest version (followed as appends land), pinned
     versions, and a controller per (version, spec, excluded datasets)."""
 
-    def __init__(self, root: str, encoder_name: str, encoder, weights_hash: str, where: tuple[str, ...] = ()):
+    def __init__(
+        self,
+        root: str,
+        encoder_name: str,
+        encoder,
+        weights_hash: str,
+        where: tuple[str, ...] = (),
+        cold_wait_ms: Optional[float] = None,
+    ):
         self.root, self.encoder_name, self.encoder = root, encoder_name, encoder
         self.weights_hash, self.where = weights_hash, where
         self.lock = threading.Lock()
@@ -94,7 +102,7 @@ class MemoryService:
         self.stage_ms: dict[str, collections.deque] = collections.defaultdict(lambda: collections.deque(maxlen=2000))
         self.requests: collections.Counter = collections.Counter()
         self.default_mode: Optional[str] = None  # `rtcache serve --mode`: a search request's mode when it names none
-        self.cold_wait_ms: Optional[float] = None  # `rtcache serve --cold-wait-ms`: every opened memory's (runtime/memory.py)
+        self.cold_wait_ms = cold_wait_ms  # `rtcache serve --cold-wait-ms`: every opened memory's (runtime/memory.py)
         self.current = self._open(None, frozenset())
 
     # --- versions --------------------------------------------------------------------------------
@@ -422,13 +430,11 @@ def serve_root(
         name = DEFAULT_ENCODER
     if load_model:
         info = resolve_encoder(name, model_dir_for(root, model_dir))
-        service = MemoryService(root, name, load_encoder(info, device), info.weights_hash, info.part_dirs)
+        service = MemoryService(root, name, load_encoder(info, device), info.weights_hash, info.part_dirs, cold_wait_ms)
     else:  # the robot embeds its frames itself and sends vectors
-        service = MemoryService(
-            root, name, None, version.artifacts.embeddings[name].weights_hash if name in version.artifacts.embeddings else ""
-        )
+        weights = version.artifacts.embeddings[name].weights_hash if name in version.artifacts.embeddings else ""
+        service = MemoryService(root, name, None, weights, cold_wait_ms=cold_wait_ms)
     service.default_mode = default_mode
-    service.cold_wait_ms = service.current.memory.cold_wait_ms = cold_wait_ms  # (the first version opened already)
     server = Server(service, token)
 
     def ready(bound: int) -> None:
