@@ -33,8 +33,8 @@ reads for up to a minute while the disk absorbs it): `disk_settle_s` is the wait
 (`memory_read_gb_s`), the machine's speed the warm figures were measured at; `cpu_steal_ms_first_pass`,
 `_after_100` and `_warm`: the vCPU time the hypervisor took during those queries (/proc/stat), a
 tail's other cause beside the disk. `--cold-wait-ms MS` serves with the memory's `cold_wait_ms` (a
-query waits at most MS in all for rows the disk has not read and ranks those by their codes' estimates:
-lake/ann.py `query_wait`): `late_rows_first_pass`, `late_queries_first_pass` and
+query waits for rows the disk has not read until the disk has stood still MS, or 500 ms in all, and
+ranks those left by their codes' estimates: lake/ann.py `query_wait`): `late_rows_first_pass`, `late_queries_first_pass` and
 `late_rows_after_100` count them, and the recall figures (measured on the first pass's first
 queries, the coldest) include their effect."""
 

@@ -1391,8 +1391,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--cold-wait-ms",
         type=float,
         default=None,
-        help="a query waits at most this long for rows the disk has not read, then ranks them by their codes "
-        "(the answer's late_rows; default: waits for the disk)",
+        help="a query waits for rows the disk has not read until the disk has stood still this long (or 500 ms "
+        "in all), then ranks those left by their codes (the answer's late_rows; default: waits for the disk)",
     )
     serve_cmd.set_defaults(func=cmd_serve)
 

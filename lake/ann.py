@@ -885,8 +885,9 @@ class Segment:
         fault after another, and a row gathered before (mapped since) costs no call (README "Open-X
         scale" (g), (h)). With a wait budget, the fresh rows' reads are queued by a background
         thread instead and the rows read as they land without waiting (lake/cold.py), looked for
-        again every COLD_POLL_S until all are read or the budget is spent; a row still unread is
-        counted late and asked for again by the next gather that needs it."""
+        again every COLD_POLL_S until all are read, or the disk has not moved for what is left of
+        the budget (`query_wait`); a row still unread is counted late and asked for again by the
+        next gather that needs it."""
         budget = getattr(_QUERY, "budget", None) if estimates is not None else None
         if self._touched is None:
             return self.vectors[rows], None
@@ -908,16 +909,17 @@ class Segment:
         best_first = np.flatnonzero(fresh)
         best_first = best_first[np.argsort(-estimates[best_first], kind="stable")]
         ticket, total = ADVISOR.advise(self.vectors, rows, best_first), len(best_first)  # lake/cold.py
+        progress, since = -1, started
         while True:
-            waited = time.monotonic() - started
-            spent = waited >= budget.wait_s
-            if ticket.done >= total or spent:  # the rows land together: looked for once all are
-                # advised (looking as they were advised was no faster: 5.8-8.2 ms for 344 cold rows either way)
-                late &= ~read_cached(self.vectors, rows, block, late & ticket.ready(len(rows)))
-            if not late.any() or spent:
+            late &= ~read_cached(self.vectors, rows, block, late & ticket.ready(len(rows)))
+            now = time.monotonic()
+            moved = ticket.done + total - int(late.sum())  # reads queued, rows landed: the disk is moving
+            if moved > progress:
+                progress, since = moved, now
+            if not late.any() or now - since >= budget.wait_s or now - started >= budget.cap_s:
                 break
             time.sleep(COLD_POLL_S)
-        budget.wait_s = max(0.0, budget.wait_s - waited)
+        budget.spend(now - since, now - started)
         ticket.cancelled = True  # (queued already, or not needed again by this gather)
         read = ~late  # gathered through the map, cached now: a pread copies without mapping the
         block[read] = self.vectors[rows[read]]  # pages, and the next query touching them faulted instead (+1.2-1.9 ms)
@@ -941,28 +943,38 @@ def _with_estimates(scores: np.ndarray, estimates: np.ndarray, late: np.ndarray)
 
 
 COLD_POLL_S = 0.0005  # how often a cold gather with a wait budget looks again for its rows
+COLD_CAP_S = 0.5  # however steadily its rows land, a query with a wait budget waits at most this in all
 
 
 @dataclass
 class ColdBudget:
-    """What is left of a query's time to wait on the disk for its rows (seconds, spent by each of
-    its gathers' waits), and the rows scored by their codes' estimates because the disk had not read
-    them when it ran out (`Segment._gather`)."""
+    """A query's wait budget (`query_wait`): how long its gathers may still wait on a disk that
+    does not move (`wait_s`: no read queued, no row landed; spent by each gather's last still
+    spell), how long they may wait in all (`cap_s`), and the rows scored by their codes' estimates
+    because the disk had not read them when either ran out (`Segment._gather`)."""
 
     wait_s: float
+    cap_s: float = COLD_CAP_S
     late_rows: int = 0
+
+    def spend(self, still_s: float, waited_s: float) -> None:
+        self.wait_s = max(0.0, self.wait_s - still_s)
+        self.cap_s = max(0.0, self.cap_s - waited_s)
 
 
 @contextlib.contextmanager
 def query_wait(seconds: Optional[float]):
-    """The gathers of this thread's segments while it holds the context wait, all together, at most
-    `seconds` for rows the disk has not read yet (None: as long as the disk takes); yields the
-    `ColdBudget` (None without one), whose `late_rows` count the rows scored by their codes'
-    estimates instead. Only waiting for rows spends it, not reading a segment's index on first use.
-    A memory holds it for each query when its `cold_wait_ms` is set (runtime/memory.py). Why: on
-    this machine's disk a burst of reads stalls 100-260 ms now and then (README "Open-X scale" (l)),
-    and a robot at 10 Hz would rather act on a few estimated scores than wait; a warm memory's rows
-    are all cached, so it never applies there."""
+    """The gathers of this thread's segments while it holds the context wait for rows the disk has
+    not read yet only while the disk moves: once `seconds` pass with no read queued and no row
+    landed (a stall), or COLD_CAP_S in all, the rows still unread are scored by their codes'
+    estimates (None: as long as the disk takes). Yields the `ColdBudget` (None without one), whose
+    `late_rows` count those rows. Only waiting for rows spends it, not reading a segment's index on
+    first use. A memory holds it for each query when its `cold_wait_ms` is set (runtime/memory.py).
+    Why: on this machine's disk a burst of reads stalls 100-260 ms now and then (README "Open-X
+    scale" (l)), and a robot at 10 Hz would rather act on a few estimated scores than wait; but in a
+    fresh process's first seconds the disk is slow without stalling (the warmer streams, indexes
+    load), and a budget of all waiting left most of the first queries' rows late (recall@50
+    0.85-0.88, (m)); a warm memory's rows are all cached, so it never applies there."""
     before = getattr(_QUERY, "budget", None)
     _QUERY.budget = ColdBudget(seconds) if seconds is not None else None
     try:

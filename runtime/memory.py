@@ -70,8 +70,9 @@ class Memory:
     # query, the ones searched first, when the memory's vectors fit in RAM (lake/warm.py;
     # bench/retrieval.py --no-warm measures without)
     warm_segments = True
-    # filtered: a query waits at most this long in all (ms) for rows the disk has not read
-    # yet, and ranks those by their codes' estimates (lake/ann.py `query_wait`;
+    # filtered: a query waits for rows the disk has not read yet until it has stood still this
+    # long (ms; no read queued, no row landed) or 500 ms in all, and ranks those left by their
+    # codes' estimates (lake/ann.py `query_wait`;
     # the count in the timing's `late_rows`); None: it waits for the disk (bench/retrieval.py --cold-wait-ms)
     cold_wait_ms: Optional[float] = None
 

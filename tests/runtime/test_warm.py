@@ -323,6 +323,61 @@ def test_a_cold_query_whose_wait_is_spent_ranks_its_unread_rows_by_their_codes(m
     assert seg._touched[list(slow)].all()
 
 
+def _moving_disk(rate: float, stall_after: int | None = None):
+    """A disk that lands `rate` of the rows asked a second from its first look, and none after the
+    `stall_after`th (a stall)."""
+    from lake.cold import read_cached
+
+    state = {"t0": None, "landed": 0}
+
+    def disk(array, rows, out, asked):
+        now = time.monotonic()
+        state["t0"] = now if state["t0"] is None else state["t0"]
+        allowed = int((now - state["t0"]) * rate) if stall_after is None else min(int((now - state["t0"]) * rate), stall_after)
+        mask = np.zeros(len(rows), bool)
+        mask[np.flatnonzero(asked)[: max(0, allowed - state["landed"])]] = True
+        got = read_cached(array, rows, out, mask)
+        state["landed"] += int(got.sum())
+        return got
+
+    return disk, state
+
+
+@pytest.mark.parametrize("case", ["moving", "stalled", "capped"])
+def test_a_cold_wait_is_spent_only_while_the_disk_does_not_move(monkeypatch, case):
+    """A query's wait budget is spent by a disk standing still (no read queued, no row landed), not
+    by a slow one: rows landing steadily are all waited for, however long past the budget (up to its
+    cap in all); when they stop landing, the rest are late once the budget passes."""
+    import lake.ann as ann_module
+    from lake.ann import COLD_CAP_S, query_wait
+
+    rng = np.random.default_rng(8)
+    rows = _unit(rng.normal(0, 1, (12, 96))[rng.integers(0, 12, 6000)] + rng.normal(0, 0.8, (6000, 96)))
+    q = _unit((rows[23] + rng.normal(0, 0.2, 96))[None])[0]
+    want = _cold_segment(rows).search(q, 20)
+    rate, stall_after = {"moving": (4_000, None), "stalled": (10_000, 50), "capped": (2_000, None)}[case]
+    disk, state = _moving_disk(rate, stall_after)
+    monkeypatch.setattr(ann_module, "read_cached", disk)
+    seg = _cold_segment(rows)
+    started = time.monotonic()
+    with query_wait(0.02) as budget:  # (wider than a poll: the advisor's thread may wait for a core)
+        if case == "capped":
+            budget.cap_s = 0.04
+        got = seg.search(q, 20)
+    waited = time.monotonic() - started
+    asked = seg.params.rescored(len(rows), 20)
+    if case == "moving":  # 4 rows a ms: the gather waits for all 320, far past its 20 ms
+        assert budget.late_rows == 0 and state["landed"] == asked and waited > 0.05
+        assert budget.wait_s == 0.02 and budget.cap_s < COLD_CAP_S  # no still spell: none of the budget spent
+        assert np.array_equal(got[1], want[1]) and np.array_equal(got[0], want[0])
+    elif case == "stalled":
+        assert state["landed"] == 50 and budget.late_rows == asked - 50 and budget.wait_s == 0.0
+        assert waited < 0.25  # not the cap's wait
+    else:  # still moving at the cap: the rest late, the stall budget untouched
+        assert 0 < state["landed"] < asked and budget.late_rows == asked - state["landed"] and budget.cap_s == 0.0
+        assert budget.wait_s > 0.0
+
+
 def test_a_memory_with_a_cold_wait_reports_its_late_rows(monkeypatch):
     import lake.ann as ann_module
     from runtime.memory import Block, Memory
@@ -350,7 +405,7 @@ def test_a_cold_segment_with_a_wait_budget_reads_its_rows_from_disk_off_its_thre
     land: the same answer as the rows in this process, no row late, the rows' pages cached after;
     with none, the rows not landed at the first look are late, and asked for again by the next
     search, which then answers exactly."""
-    from lake.ann import AnnParams, Segment, query_wait
+    from lake.ann import COLD_CAP_S, AnnParams, Segment, query_wait
     from lake.cold import read_cached
 
     rng = np.random.default_rng(6)
@@ -371,7 +426,8 @@ def test_a_cold_segment_with_a_wait_budget_reads_its_rows_from_disk_off_its_thre
     seg, view = mapped()
     with query_wait(5.0) as budget:
         got = seg.search(rows[11].astype(np.float32), 20)
-    assert budget.late_rows == 0 and budget.wait_s < 5.0  # it waited, and read them all
+    assert budget.late_rows == 0 and budget.wait_s == 5.0 and budget.cap_s < COLD_CAP_S  # it waited as the rows
+    # landed (none of the stall budget spent), and read them all
     assert np.array_equal(got[1], want[1]) and np.allclose(got[0], want[0], atol=1e-6)
     touched = np.flatnonzero(seg._touched)
     assert (
