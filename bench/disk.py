@@ -17,9 +17,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import mmap
 import os
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -88,6 +90,62 @@ def write_random(path: Path, gb: float, seed: int) -> float:
         os.fsync(f.fileno())
         os.posix_fadvise(f.fileno(), 0, 0, os.POSIX_FADV_DONTNEED)
     return time.perf_counter() - t
+
+
+class DiskWatch:
+    """A thread that reads one 4 KB page of `path` every `gap_s` past the page cache (O_DIRECT, at
+    random offsets), so each read times the device itself while something else runs: what a serving
+    process's first queries met (bench/retrieval.py), at ~50 reads a second, too few to load the disk.
+    Where O_DIRECT is refused (tmpfs) it records nothing. `summary(since, until)`: the reads started
+    in that window (monotonic seconds)."""
+
+    PAGE = 4096
+
+    def __init__(self, path: Path, seed: int, gap_s: float = 0.02):
+        self.path, self.gap_s = Path(path), gap_s
+        self.rng = np.random.default_rng(seed)
+        self.reads: list[tuple[float, float]] = []  # (start, ms)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="disk-watch", daemon=True)
+
+    def __enter__(self) -> "DiskWatch":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def _run(self) -> None:
+        try:
+            fd = os.open(self.path, os.O_RDONLY | os.O_DIRECT)
+        except OSError:
+            return
+        buf = mmap.mmap(-1, self.PAGE)  # page-aligned, as O_DIRECT wants
+        pages = max(1, os.fstat(fd).st_size // self.PAGE)
+        try:
+            while not self._stop.wait(self.gap_s):
+                t = time.monotonic()
+                try:
+                    os.preadv(fd, [buf], int(self.rng.integers(0, pages)) * self.PAGE)
+                except OSError:
+                    return
+                self.reads.append((t, (time.monotonic() - t) * 1e3))
+        finally:
+            os.close(fd)
+            buf.close()
+
+    def summary(self, since: float = 0.0, until: float = float("inf")) -> dict:
+        ms = [m for t, m in self.reads if since <= t < until]
+        if not ms:
+            return {"reads": 0}
+        a = np.asarray(ms)
+        return {
+            "reads": len(ms),
+            "p50_ms": round(float(np.median(a)), 2),
+            "max_ms": round(float(a.max()), 1),
+            "over_20ms": int((a > 20).sum()),
+        }
 
 
 def main(argv=None) -> int:

@@ -32,7 +32,10 @@ reads for up to a minute while the disk absorbs it): `disk_settle_s` is the wait
 `memory_read_gb_s_before_warm` / `_after_whole`: one thread's memory read speed at those moments
 (`memory_read_gb_s`), the machine's speed the warm figures were measured at; `cpu_steal_ms_first_pass`,
 `_after_100` and `_warm`: the vCPU time the hypervisor took during those queries (/proc/stat), a
-tail's other cause beside the disk. `--cold-wait-ms MS` serves with the memory's `cold_wait_ms` (a
+tail's other cause beside the disk; `disk_watch_*_first_pass` and `_after_100`: the device's own
+latency meanwhile (bench/disk.py `DiskWatch`: 4 KB O_DIRECT reads of the largest embeddings file,
+50 a second; their count, p50, max and how many took over 20 ms), so a run says whether its disk
+stalled. `--cold-wait-ms MS` serves with the memory's `cold_wait_ms` (a
 query waits for rows the disk has not read until the disk has stood still MS, or 500 ms in all, and
 ranks those left by their codes' estimates: lake/ann.py `query_wait`): `late_rows_first_pass`, `late_queries_first_pass` and
 `late_rows_after_100` count them, and the recall figures (measured on the first pass's first
@@ -249,6 +252,15 @@ def disk_burst_ms(root: Path, seed: int, bursts: int = PROBE_BURSTS) -> list[flo
     return burst_ms(files[-1], seed, bursts) if files else []
 
 
+def disk_watch(root: Path, seed: int):
+    """A bench/disk.py `DiskWatch` over the lake's largest embeddings file (none: a file of its own
+    that does not exist, which records nothing)."""
+    from bench.disk import DiskWatch
+
+    files = sorted((root / "lake" / "data" / "embeddings").rglob("*.parquet"), key=lambda f: f.stat().st_size)
+    return DiskWatch(files[-1] if files else root / "none", seed)
+
+
 def settle(root: Path, max_s: float, seed: int, limit_ms: float = 20.0) -> dict:
     """Wait, up to `max_s` seconds, until the disk serves a cold query's reads without stalling: a
     lake just written (~15 GB at 3M, fsynced) is still being absorbed below this machine. For 20-70 s
@@ -341,20 +353,26 @@ def serve(
     weights = np.array([s for _, s, _ in spec], float)
     owner = qrng.choice(len(spec), queries, p=weights / weights.sum())
     qs = [frames(qrng, spec[d][2], 1, spectrum=shape)[0] for d in owner]
+    watch = disk_watch(Path(root), seed)
+    watch.__enter__()  # the device's own latency during the first pass (its 50 reads a second)
     first_at = time.monotonic()
     late = [mem.search(qs[0], k=50, m=m, mode="filtered", camera="front")[1].get("late_rows", 0.0)]
     first_s = time.perf_counter() - t0
     samples.append(memory_split())
     out: dict = {"open_s": round(open_s, 3), "open_plus_first_filtered_s": round(first_s, 3)}
     index_ms, filtered, stolen_at_start, stolen_at_100 = [], [], steal_ms(), None
+    at_100 = float("inf")
     for i, q in enumerate(qs):
         if i == 100:
-            stolen_at_100 = steal_ms()
+            stolen_at_100, at_100 = steal_ms(), time.monotonic()
         got, timing = mem.search(q, k=50, m=m, mode="filtered", camera="front")
         index_ms.append(timing["knn"])
         late.append(timing.get("late_rows", 0.0))
         filtered.append([(x.dataset, x.episode_id, x.step_id) for x in got])
     stolen = steal_ms()
+    watch.__exit__(None, None, None)
+    for name, window in (("first_pass", watch.summary()), ("after_100", watch.summary(since=at_100))):
+        out.update({f"disk_watch_{k}_{name}": v for k, v in window.items()})
     out["cpu_steal_ms_first_pass"] = round(stolen - stolen_at_start, 1)  # the hypervisor's share of the wait
     out["cpu_steal_ms_after_100"] = round(stolen - stolen_at_100, 1) if stolen_at_100 is not None else None
     if cold_wait_ms is not None:  # rows ranked by their codes, the wait spent (the first query's included)

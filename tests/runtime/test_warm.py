@@ -463,3 +463,26 @@ def test_a_tickets_reads_are_the_rows_file_offsets_in_the_order_given(cold_file)
     job.done = 2
     assert job.ready(4).tolist() == [True, False, False, True]
     assert ticket(np.zeros((4, dim), np.float16), rows[:2] % 4, np.array([1])).reads == [(None, 0, 0)]  # in this process
+
+
+def test_a_disk_watch_times_reads_past_the_page_cache_in_its_window(tmp_path):
+    """bench/disk.py `DiskWatch`: reads of a file at its pace while it is held, none after; its
+    summary counts the reads of a window; the file's pages stay out of the cache (O_DIRECT)."""
+    from bench.disk import DiskWatch
+
+    path = tmp_path / "rows.bin"
+    path.write_bytes(np.random.default_rng(9).bytes(4 * MB))
+    _evict(path)
+    with DiskWatch(path, seed=1, gap_s=0.005) as watch:
+        time.sleep(0.3)
+        middle = time.monotonic()
+        time.sleep(0.1)
+    if not watch.reads:
+        pytest.skip("this filesystem refuses O_DIRECT (tmpfs): nothing to time")
+    count = len(watch.reads)
+    time.sleep(0.05)
+    assert len(watch.reads) == count >= 10  # it stopped with the context
+    whole, late = watch.summary(), watch.summary(since=middle)
+    assert whole["reads"] == count and 0 < late["reads"] < count and whole["max_ms"] >= whole["p50_ms"] > 0
+    assert whole["over_20ms"] == sum(ms > 20 for _, ms in watch.reads)
+    assert not _cached(path, 2 * MB)
