@@ -39,7 +39,8 @@ stalled. `--cold-wait-ms MS` serves with the memory's `cold_wait_ms` (a
 query waits for rows the disk has not read until the disk has stood still MS, or 500 ms in all, and
 ranks those left by their codes' estimates: lake/ann.py `query_wait`): `late_rows_first_pass`, `late_queries_first_pass` and
 `late_rows_after_100` count them, and the recall figures (measured on the first pass's first
-queries, the coldest) include their effect."""
+queries, the coldest) include their effect; `filtered_recall_at_50_warm` is the same queries' recall
+in the warm pass, where no row is left to the disk."""
 
 from __future__ import annotations
 
@@ -387,9 +388,11 @@ def serve(
         done = mem.warmer.finished_at  # None: it was given nothing to read
         out["warmed_s_after_first_query"] = round(done - first_at, 2) if done is not None else 0.0
     out["memory_read_gb_s_before_warm"] = memory_read_gb_s()
-    warm_ms, stolen = [], steal_ms()
+    warm_ms, warm, stolen = [], [], steal_ms()
     for q in qs:  # again, every page these queries touch now mapped into the process
-        warm_ms.append(mem.search(q, k=50, m=m, mode="filtered", camera="front")[1]["knn"])
+        got, timing = mem.search(q, k=50, m=m, mode="filtered", camera="front")
+        warm_ms.append(timing["knn"])
+        warm.append([(x.dataset, x.episode_id, x.step_id) for x in got])
     out["cpu_steal_ms_warm"] = round(steal_ms() - stolen, 1)
     samples.append(memory_split())
     paced_ms = []
@@ -464,6 +467,7 @@ def serve(
             "exact_p50_ms": pct(exact_ms, 50),
             "filtered_recall_at_10": recall(filtered, 10),
             "filtered_recall_at_50": recall(filtered, 50),
+            "filtered_recall_at_50_warm": recall(warm, 50),  # the same queries, no row left to the disk
             "hierarchical_recall_at_10": recall(hier, 10),
             "hierarchical_recall_at_50": recall(hier, 50),
             "routing_accuracy": {
