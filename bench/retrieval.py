@@ -45,6 +45,7 @@ in the warm pass, where no row is left to the disk."""
 from __future__ import annotations
 
 import argparse
+import atexit
 import json
 import os
 import resource
@@ -488,6 +489,25 @@ def serve(
     return out
 
 
+def own_prefect_server() -> bool:
+    """Whether this run's builds will start the local Prefect server (flows/server.py): none runs for
+    this PREFECT_HOME yet and no PREFECT_API_URL names another."""
+    from flows import server
+
+    return not os.environ.get("PREFECT_API_URL") and server.running() is None
+
+
+def stop_own_prefect(own: bool) -> None:
+    """At exit, the local Prefect server and warm runner this run started, when it started them (a
+    server the user had running is left running); they would otherwise idle for
+    RTCACHE_SERVER_IDLE_S (1800 s) after the bench."""
+    if own:
+        from flows import runner, server
+
+        runner.stop()
+        server.stop()
+
+
 def main(argv=None) -> int:
     import shutil
     import subprocess
@@ -529,6 +549,7 @@ def main(argv=None) -> int:
         print(json.dumps(out))
         return 0
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "ERROR")
+    atexit.register(stop_own_prefect, own_prefect_server())
     results = []
     for size in (int(x) for x in a.sizes.split(",")):
         work = Path(a.keep) / str(size) if a.keep else Path(tempfile.mkdtemp(prefix=f"rtcache-retrieval-{size}-"))
