@@ -971,10 +971,10 @@ def query_wait(seconds: Optional[float]):
     `late_rows` count those rows. Only waiting for rows spends it, not reading a segment's index on
     first use. A memory holds it for each query when its `cold_wait_ms` is set (runtime/memory.py).
     Why: on this machine's disk a burst of reads stalls 100-260 ms now and then (README "Open-X
-    scale" (l)), and a robot at 10 Hz would rather act on a few estimated scores than wait; but in a
-    fresh process's first seconds the disk is slow without stalling (the warmer streams, indexes
-    load), and a budget of all waiting left most of the first queries' rows late (recall@50
-    0.85-0.88, (m)); a warm memory's rows are all cached, so it never applies there."""
+    scale" (l)), and a robot at 10 Hz would rather act on a few estimated scores than wait; a budget
+    of all waiting cut a slow disk as it cut a stall ((m)), this one waits while rows land ((n):
+    the first queries' late rows were then the device itself standing still). A warm memory's rows
+    are all cached, so it never applies there."""
     before = getattr(_QUERY, "budget", None)
     _QUERY.budget = ColdBudget(seconds) if seconds is not None else None
     try:

@@ -14,8 +14,8 @@ device's queue is full: the advice of 344 rows took up to 116 ms of a 262 ms bur
   `pread(RWF_NOWAIT)`, which fails at once (EAGAIN) on a page still being read instead of waiting
   (~2 us a row), and looks again every lake/ann.py COLD_POLL_S until its wait budget is spent
   (`query_wait`: spent only while the disk stands still, no read queued and no row landed, so a
-  slow disk is waited for and a stalled one is not). Only advised rows are tried: a NOWAIT read of a page not in the cache at all
-  would itself submit its read.
+  slow disk is waited for and a stalled one is not). Only advised rows are tried: a NOWAIT read of
+  a page not in the cache at all would itself submit its read.
 
 A row still unread when the budget is spent is ranked by its codes' estimate (lake/ann.py
 `Segment._gather`); what its ticket had not queued yet is dropped (`Ticket.cancelled`), and the next
