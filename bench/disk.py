@@ -61,14 +61,14 @@ def burst_ms(
     return out
 
 
-def summary(ms: list[float], halves: list | None = None) -> dict:
-    """A probe's bursts: p50 / p99 / max ms and the count over 20 ms; with `halves`, the slowest
-    queueing and reading halves too."""
+def summary(ms: list[float], halves: list | None = None, digits: int = 1) -> dict:
+    """A probe's bursts (or `DiskWatch`'s reads): p50 / p99 / max ms and the count over 20 ms; with
+    `halves`, the slowest queueing and reading halves too."""
     a = np.asarray(ms, float)
     out = {
-        "p50_ms": round(float(np.percentile(a, 50)), 1),
-        "p99_ms": round(float(np.percentile(a, 99)), 1),
-        "max_ms": round(float(a.max()), 1),
+        "p50_ms": round(float(np.percentile(a, 50)), digits),
+        "p99_ms": round(float(np.percentile(a, 99)), digits),
+        "max_ms": round(float(a.max()), digits),
         "over_20ms": int((a > 20).sum()),
     }
     if halves:
@@ -108,13 +108,19 @@ class DiskWatch:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="disk-watch", daemon=True)
 
-    def __enter__(self) -> "DiskWatch":
+    def start(self) -> "DiskWatch":
         self._thread.start()
         return self
 
-    def __exit__(self, *exc) -> None:
+    def stop(self) -> None:
         self._stop.set()
         self._thread.join()
+
+    def __enter__(self) -> "DiskWatch":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
 
     def _run(self) -> None:
         try:
@@ -137,15 +143,7 @@ class DiskWatch:
 
     def summary(self, since: float = 0.0, until: float = float("inf")) -> dict:
         ms = [m for t, m in self.reads if since <= t < until]
-        if not ms:
-            return {"reads": 0}
-        a = np.asarray(ms)
-        return {
-            "reads": len(ms),
-            "p50_ms": round(float(np.median(a)), 2),
-            "max_ms": round(float(a.max()), 1),
-            "over_20ms": int((a > 20).sum()),
-        }
+        return {"reads": len(ms), **summary(ms, digits=2)} if ms else {"reads": 0}
 
 
 def main(argv=None) -> int:

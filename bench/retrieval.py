@@ -245,13 +245,19 @@ def evict(root: Path) -> int:
 PROBE_BURSTS, PROBE_GAP_S = 40, 10.0  # a settle probe: bursts of a cold query's reads, and the wait between probes
 
 
+def largest_embeddings_file(root: Path) -> Path | None:
+    """The lake's largest embeddings file, which the disk probes read (None: the lake has none)."""
+    files = sorted((root / "lake" / "data" / "embeddings").rglob("*.parquet"), key=lambda f: f.stat().st_size)
+    return files[-1] if files else None
+
+
 def disk_burst_ms(root: Path, seed: int, bursts: int = PROBE_BURSTS) -> list[float]:
     """What a cold query's gather waits for on this disk now (bench/disk.py `burst_ms`): bursts of a
     3M query's rescored rows, read together from the lake's largest embeddings file."""
     from bench.disk import burst_ms
 
-    files = sorted((root / "lake" / "data" / "embeddings").rglob("*.parquet"), key=lambda f: f.stat().st_size)
-    return burst_ms(files[-1], seed, bursts) if files else []
+    path = largest_embeddings_file(root)
+    return burst_ms(path, seed, bursts) if path else []
 
 
 def disk_watch(root: Path, seed: int):
@@ -259,8 +265,7 @@ def disk_watch(root: Path, seed: int):
     that does not exist, which records nothing)."""
     from bench.disk import DiskWatch
 
-    files = sorted((root / "lake" / "data" / "embeddings").rglob("*.parquet"), key=lambda f: f.stat().st_size)
-    return DiskWatch(files[-1] if files else root / "none", seed)
+    return DiskWatch(largest_embeddings_file(root) or root / "none", seed)
 
 
 def settle(root: Path, max_s: float, seed: int, limit_ms: float = 20.0) -> dict:
@@ -355,8 +360,7 @@ def serve(
     weights = np.array([s for _, s, _ in spec], float)
     owner = qrng.choice(len(spec), queries, p=weights / weights.sum())
     qs = [frames(qrng, spec[d][2], 1, spectrum=shape)[0] for d in owner]
-    watch = disk_watch(Path(root), seed)
-    watch.__enter__()  # the device's own latency during the first pass (its 50 reads a second)
+    watch = disk_watch(Path(root), seed).start()  # the device's own latency during the first pass (50 reads a second)
     first_at = time.monotonic()
     late = [mem.search(qs[0], k=50, m=m, mode="filtered", camera="front")[1].get("late_rows", 0.0)]
     first_s = time.perf_counter() - t0
@@ -372,7 +376,7 @@ def serve(
         late.append(timing.get("late_rows", 0.0))
         filtered.append([(x.dataset, x.episode_id, x.step_id) for x in got])
     stolen = steal_ms()
-    watch.__exit__(None, None, None)
+    watch.stop()
     for name, window in (("first_pass", watch.summary()), ("after_100", watch.summary(since=at_100))):
         out.update({f"disk_watch_{k}_{name}": v for k, v in window.items()})
     out["cpu_steal_ms_first_pass"] = round(stolen - stolen_at_start, 1)  # the hypervisor's share of the wait
