@@ -96,13 +96,13 @@ class DiskWatch:
     """A thread that reads one 4 KB page of `path` every `gap_s` past the page cache (O_DIRECT, at
     random offsets), so each read times the device itself while something else runs: what a serving
     process's first queries met (bench/retrieval.py), at ~50 reads a second, too few to load the disk.
-    Where O_DIRECT is refused (tmpfs) it records nothing. `summary(since, until)`: the reads started
-    in that window (monotonic seconds)."""
+    Where O_DIRECT is refused (tmpfs), or with no `path`, it records nothing. `summary(since, until)`:
+    the reads started in that window (monotonic seconds)."""
 
     PAGE = 4096
 
-    def __init__(self, path: Path, seed: int, gap_s: float = 0.02):
-        self.path, self.gap_s = Path(path), gap_s
+    def __init__(self, path: Path | None, seed: int, gap_s: float = 0.02):
+        self.path, self.gap_s = path, gap_s
         self.rng = np.random.default_rng(seed)
         self.reads: list[tuple[float, float]] = []  # (start, ms)
         self._stop = threading.Event()
@@ -123,6 +123,8 @@ class DiskWatch:
         self.stop()
 
     def _run(self) -> None:
+        if self.path is None:
+            return
         try:
             fd = os.open(self.path, os.O_RDONLY | os.O_DIRECT)
         except OSError:

@@ -261,11 +261,11 @@ def disk_burst_ms(root: Path, seed: int, bursts: int = PROBE_BURSTS) -> list[flo
 
 
 def disk_watch(root: Path, seed: int):
-    """A bench/disk.py `DiskWatch` over the lake's largest embeddings file (none: a file of its own
-    that does not exist, which records nothing)."""
+    """A bench/disk.py `DiskWatch` over the lake's largest embeddings file (the lake has none: one
+    that records nothing)."""
     from bench.disk import DiskWatch
 
-    return DiskWatch(largest_embeddings_file(root) or root / "none", seed)
+    return DiskWatch(largest_embeddings_file(root), seed)
 
 
 def settle(root: Path, max_s: float, seed: int, limit_ms: float = 20.0) -> dict:
